@@ -1,0 +1,50 @@
+"""`python -m experiments <subcommand> [flags]`: the project's command-line entry point.
+
+Each subcommand is a module with a frozen `Config` dataclass and `run(config)`; flags map one to
+one onto the config's fields.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from experiments.cli import add_config_arguments, config_from_args
+
+# subcommand -> (module, one-line description)
+SUBCOMMANDS = {
+    "quickstart": ("experiments.quickstart", "the main job: the whole pipeline on a CPU laptop, with a results table"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments",
+        description="Learning manipulation skills from demonstrations: auto-conditioned recurrent MDNs (armdn) "
+                    "and task-parameterised HSMMs (hsmm) in batched MJX Sawyer scenes (envs).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND", required=True)
+    for name, (module_name, text) in SUBCOMMANDS.items():
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=text, description=(module.__doc__ or text).strip(),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        add_config_arguments(p, module.Config)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    module = args._module
+    try:
+        config = config_from_args(module.Config, args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    module.run(config)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
