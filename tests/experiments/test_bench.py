@@ -1,0 +1,48 @@
+"""The benchmark harness: its records and JSON carry the fields it promises."""
+
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import bench
+
+
+def test_time_fn_reports_compile_apart_and_statistics(tmp_path):
+    calls = []
+
+    def slow_numpy(x):
+        calls.append(1)
+        time.sleep(0.01)
+        return x
+
+    base = bench.time_fn("sleep 10 ms", slow_numpy, np.ones(3), n_runs=5, n_warmup=1, jit=False)
+    assert len(calls) == 1 + 1 + 5  # first call, warm-up, timed runs
+    assert base["compile_s"] is None
+    assert 0.009 < base["min_s"] <= base["median_s"] <= base["max_s"]
+    assert base["iqr_s"] >= 0
+
+    f = jax.jit(lambda x: jnp.sin(x) @ x.T)
+    rec = bench.time_fn("sin-matmul", f, jnp.ones((64, 64)), n_runs=4, sizes={"n": 64})
+    assert rec["compile_s"] > 0 and rec["n_runs"] == 4 and rec["sizes"] == {"n": 64}
+    assert rec["device"]["backend"] == jax.default_backend()
+    bench.add_ratio(rec, base)
+    assert rec["speedup_vs_baseline"] == pytest.approx(base["median_s"] / rec["median_s"])
+
+    path = bench.write_json("unit", [rec, base], out_dir=tmp_path)
+    doc = json.loads(path.read_text())
+    assert doc["bench"] == "unit" and len(doc["records"]) == 2
+    for r in doc["records"]:
+        assert set(bench.RECORD_FIELDS) <= set(r)
+    assert doc["device"]["device_kind"]
+    assert not list(tmp_path.glob(".*"))  # no temporary file left behind
+    table = bench.markdown_table(doc["records"])
+    assert "sin-matmul" in table and "n=64" in table
+
+
+def test_time_fn_rejects_zero_runs():
+    with pytest.raises(ValueError, match="n_runs"):
+        bench.time_fn("x", lambda: 0, n_runs=0, jit=False)
