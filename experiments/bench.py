@@ -119,12 +119,20 @@ def write_json(bench: str, records: Sequence[dict[str, Any]], out_dir: str | os.
     return path
 
 
+def skipped(name: str, reason: str, sizes: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A record for a benchmark that cannot run here (no GPU, a missing package), with why."""
+    return {"name": name, "device": device_info(), "skipped": reason, "sizes": dict(sizes or {})}
+
+
 def markdown_table(records: Sequence[dict[str, Any]]) -> str:
     """A Markdown table of records: name, sizes, device, compile, median (spread), ratio."""
     rows = ["| benchmark | sizes | device | compile (s) | median (ms) | IQR (ms) | ratio |",
             "|---|---|---|---|---|---|---|"]
     for r in records:
         sizes = ", ".join(f"{k}={v}" for k, v in r.get("sizes", {}).items())
+        if "skipped" in r:
+            rows.append(f"| {r['name']} | {sizes} | {r['device']['device_kind']} | skipped: {r['skipped']} | | | |")
+            continue
         comp = "-" if r.get("compile_s") is None else f"{r['compile_s']:.2f}"
         ratio = next((f"{v:.1f}x" for k, v in r.items() if k.startswith("speedup")), "")
         rows.append(f"| {r['name']} | {sizes} | {r['device']['device_kind']} | {comp} | "
