@@ -1,0 +1,14 @@
+"""armdn: the auto-conditioned recurrent mixture density network (Zhang et al. 2019).
+
+Modules: `mdn` (mixture head), `model` (LSTM stack + head), `unroll` (auto-conditioned
+training unroll, generation), `train` (loss, optax, `make_train`, checkpoints), `smooth`
+(trajectory optimiser; `armdn.smooth` is its function, import the module's other names with
+`from armdn.smooth import ...`), `policy` (adapter for `envs.rollout`), `synthetic` (test data).
+"""
+
+from armdn import mdn, model, policy, synthetic, train, unroll  # noqa: F401
+from armdn.mdn import Mixture, log_prob, mean, mode, sample  # noqa: F401
+from armdn.model import ModelConfig, Normalizer, Params  # noqa: F401
+from armdn.smooth import smooth  # noqa: F401
+from armdn.train import TrainConfig, make_train  # noqa: F401
+from armdn.unroll import UnrollConfig, generate, schedule_mask, train_unroll  # noqa: F401

@@ -1,0 +1,318 @@
+"""Training: masked NLL / MSE, optax with gradient clipping, the whole loop in `lax.scan`.
+
+    data = prepare_data(states, lengths)                  # validated, before any jit
+    train = make_train(config)                            # train(key, data) -> TrainResult
+    result = jax.jit(train)(key, data)
+    sweep = jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)   # a seed sweep
+
+A demonstration of length T_i gives the pairs (s_t, s_{t+1}) for t = 0 .. T_i - 2; padded steps
+are masked out of the loss. The loss of a minibatch is the mean over its valid pairs of
+e_MDN = -log p(s*_{t+1}[:D] | x_0..x_t) (Zhang et al. 2019, Sec. III-A) or of the squared
+error (MSE head), with x_t the auto-conditioned inputs (`armdn.unroll.train_unroll`).
+
+Minibatch indices of step k are drawn from `fold_in(loop_key, k)`, so a run resumed from a
+checkpoint at step k reproduces the uninterrupted run exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from armdn import model as M
+from armdn.unroll import UnrollConfig, train_unroll
+from hsmm.validate import check_array, check_int, check_keys
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static training configuration (model, schedule, optimiser, loop)."""
+
+    model: M.ModelConfig = dataclasses.field(default_factory=M.ModelConfig, metadata={"help": "model"})
+    unroll: UnrollConfig = dataclasses.field(default_factory=UnrollConfig, metadata={"help": "training schedule"})
+    batch_size: int = dataclasses.field(default=32, metadata={"help": "sequences per minibatch (drawn with replacement)"})
+    n_steps: int = dataclasses.field(default=2000, metadata={"help": "optimiser steps"})
+    learning_rate: float = dataclasses.field(default=1e-3, metadata={"help": "Adam learning rate"})
+    clip_norm: float = dataclasses.field(default=1.0, metadata={"help": "global gradient-norm clip"})
+    min_std: float = dataclasses.field(default=1e-3, metadata={"help": "floor on normalisation std"})
+
+    def __post_init__(self):
+        check_int("TrainConfig.batch_size", self.batch_size, low=1)
+        check_int("TrainConfig.n_steps", self.n_steps, low=0)
+        for name in ("learning_rate", "clip_norm", "min_std"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)!r}")
+
+
+class TrainData(NamedTuple):
+    """Padded training sequences (N demos, T_max steps, S state dim).
+
+    Fields:
+      states: [N, T, S] unnormalised states s_t = (delta q_t, gripper, phi_t, psi).
+      lengths: [N] int32 number of valid steps of each demo (>= 2).
+    """
+
+    states: jax.Array
+    lengths: jax.Array
+
+
+class TrainState(NamedTuple):
+    """Everything a checkpoint holds besides the config.
+
+    Fields:
+      params: model parameters (`armdn.model.Params`).
+      opt_state: the optax state.
+      step: [] int32 optimiser steps taken.
+      norm: `Normalizer` fitted on the training set (mean, std [S]).
+    """
+
+    params: M.Params
+    opt_state: Any
+    step: jax.Array
+    norm: M.Normalizer
+
+
+class TrainResult(NamedTuple):
+    """Result of `train`.
+
+    Fields:
+      state: the final TrainState.
+      metrics: dict of [n_steps] arrays: "loss" (masked mean loss of the minibatch, before the
+        update), "grad_norm" (global gradient norm before clipping).
+    """
+
+    state: TrainState
+    metrics: dict[str, jax.Array]
+
+
+def states_from_arrays(qpos, gripper, phi, psi, lengths) -> np.ndarray:
+    """States [N, T, S] from demo arrays (contract layout): delta q_t = qpos_t - qpos_{t-1}
+    (0 at t = 0), gripper command [N, T] or [N, T, G], phi [N, T, n_phi], psi [N, n_psi]
+    broadcast over time. Padding (t >= length) repeats the last valid row, so its delta is 0."""
+    dims: dict[str, int] = {}
+    check_array("qpos", qpos, ("N", "T", "J"), dims=dims)
+    gripper = np.asarray(gripper)
+    if gripper.ndim == 2:
+        gripper = gripper[..., None]
+    check_array("gripper", gripper, ("N", "T", None), dims=dims)
+    check_array("phi", phi, ("N", "T", None), dims=dims)
+    check_array("psi", psi, ("N", None), dims=dims)
+    check_array("lengths", lengths, ("N",), dtype="int", dims=dims, min_value=1, max_value=dims["T"])
+    qpos = np.asarray(qpos)
+    dq = np.concatenate([np.zeros_like(qpos[:, :1]), np.diff(qpos, axis=1)], axis=1)
+    psi = np.broadcast_to(np.asarray(psi)[:, None, :], qpos.shape[:2] + (np.shape(psi)[-1],))
+    return np.concatenate([dq, gripper.astype(qpos.dtype), np.asarray(phi, qpos.dtype), psi.astype(qpos.dtype)], axis=-1)
+
+
+def data_from_demos(demos, dtype=np.float32) -> TrainData:
+    """TrainData from an object with the contract's demo fields (`envs.data.Demos`, a dict or
+    an npz): qpos, gripper, phi, psi, lengths."""
+    get = (lambda k: demos[k]) if hasattr(demos, "keys") else (lambda k: getattr(demos, k))
+    if hasattr(demos, "keys"):
+        check_keys("demos", demos, ("qpos", "gripper", "phi", "psi", "lengths"))
+    states = states_from_arrays(*(np.asarray(get(k)) for k in ("qpos", "gripper", "phi", "psi", "lengths")))
+    return prepare_data(states.astype(dtype), np.asarray(get("lengths")).astype(np.int32))
+
+
+def prepare_data(states, lengths, config: TrainConfig | None = None) -> TrainData:
+    """Validate (before jit) and wrap training data; with `config`, check S against the model.
+
+    Raises:
+      ValueError: wrong shapes or dtypes, non-finite states, lengths outside [2, T].
+    """
+    dims: dict[str, int] = {}
+    if config is not None:
+        dims["S"] = config.model.state_dim
+    check_array("states", states, ("N", "T", "S"), dims=dims)
+    check_array("lengths", lengths, ("N",), dtype="int", dims=dims, min_value=2, max_value=dims["T"])
+    if dims["N"] < 1:
+        raise ValueError("states: expected at least one demonstration, got N = 0")
+    return TrainData(jnp.asarray(states), jnp.asarray(lengths, jnp.int32))
+
+
+def valid_mask(lengths: jax.Array, T: int) -> jax.Array:
+    """[N, T] bool: step t is a valid state (t < length)."""
+    return jnp.arange(T)[None, :] < lengths[:, None]
+
+
+def fit_normalizer(data: TrainData, min_std: float = 1e-3) -> M.Normalizer:
+    """Mean and std of each state entry over the valid steps; std floored at `min_std`, and set
+    to 1 where an entry is (nearly) constant, so one-hot task descriptions stay as they are."""
+    w = valid_mask(data.lengths, data.states.shape[1]).astype(data.states.dtype)[..., None]
+    n = jnp.sum(w)
+    mean = jnp.sum(w * data.states, axis=(0, 1)) / n
+    var = jnp.sum(w * (data.states - mean) ** 2, axis=(0, 1)) / n
+    std = jnp.sqrt(var)
+    std = jnp.where(std < min_std * 1e-3, 1.0, jnp.maximum(std, min_std))
+    return M.Normalizer(mean, std)
+
+
+def sequence_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig):
+    """(sum of per-pair losses, number of valid pairs) over normalised sequences [.., T, S]
+    with lengths [..]: pairs (x_t -> s*_{t+1}) for t + 1 < length."""
+    D = params.config.out_dim
+    un = train_unroll(params, states, key, config)
+    out = M.head(params, un.features[..., :-1, :])
+    per = M.step_loss(params, out, states[..., 1:, :D])  # [.., T-1]
+    w = (jnp.arange(1, states.shape[-2]) < lengths[..., None]).astype(per.dtype)
+    return jnp.sum(per * w), jnp.sum(w)
+
+
+def batch_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig) -> jax.Array:
+    """Mean loss over the valid pairs of a normalised batch [B, T, S] (one batched unroll)."""
+    tot, cnt = sequence_loss(params, states, lengths, key, config)
+    return tot / jnp.maximum(cnt, 1.0)
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """clip_by_global_norm(clip_norm) then Adam(learning_rate)."""
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(config.learning_rate))
+
+
+def init_state(key: jax.Array, data: TrainData, config: TrainConfig) -> TrainState:
+    """Fresh parameters, optimiser state, step 0 and the normaliser fitted on `data`."""
+    params = M.init(key, config.model, data.states.dtype)
+    return TrainState(params, make_optimizer(config).init(params), jnp.zeros((), jnp.int32),
+                      fit_normalizer(data, config.min_std))
+
+
+def _global_norm(tree) -> jax.Array:
+    """sqrt(sum of squares) over all leaves (what clip_by_global_norm clips)."""
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
+
+
+def make_train_step(config: TrainConfig):
+    """train_step(state, batch_states [B, T, S] unnormalised, lengths [B], key) -> (state, metrics)."""
+    opt = make_optimizer(config)
+
+    def train_step(state: TrainState, states: jax.Array, lengths: jax.Array, key: jax.Array):
+        x = M.normalize(state.norm, states)
+        loss, grads = jax.value_and_grad(batch_loss)(state.params, x, lengths, key, config.unroll)
+        updates, opt_state = opt.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"loss": loss, "grad_norm": _global_norm(grads)}
+        return TrainState(params, opt_state, state.step + 1, state.norm), metrics
+
+    return train_step
+
+
+def make_train_steps(config: TrainConfig, n_steps: int):
+    """run(state, data, loop_key) -> TrainResult: `n_steps` steps in one `lax.scan`, from
+    `state.step` on; step k draws its minibatch and feedback noise from fold_in(loop_key, k)."""
+    train_step = make_train_step(config)
+    n_steps = check_int("n_steps", n_steps, low=0)
+
+    def one(state: TrainState, data: TrainData, loop_key: jax.Array):
+        k = jax.random.fold_in(loop_key, state.step)
+        k_idx, k_step = jax.random.split(k)
+        idx = jax.random.randint(k_idx, (config.batch_size,), 0, data.states.shape[0])
+        return train_step(state, data.states[idx], data.lengths[idx], k_step)
+
+    def run(state: TrainState, data: TrainData, loop_key: jax.Array) -> TrainResult:
+        state, metrics = jax.lax.scan(lambda s, _: one(s, data, loop_key), state, None, length=n_steps)
+        return TrainResult(state, metrics)
+
+    return run
+
+
+def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(init_key, loop_key) used by `train`; `resume` needs the same loop_key."""
+    k_init, k_loop = jax.random.split(key)
+    return k_init, k_loop
+
+
+def make_train(config: TrainConfig):
+    """train(key, data) -> TrainResult: init and `config.n_steps` steps, all jittable, so
+    `jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)` is a seed sweep."""
+    run = make_train_steps(config, config.n_steps)
+
+    def train(key: jax.Array, data: TrainData) -> TrainResult:
+        check_array("data.states", data.states, (None, None, config.model.state_dim))
+        k_init, k_loop = split_key(key)
+        return run(init_state(k_init, data, config), data, k_loop)
+
+    return train
+
+
+def resume(config: TrainConfig, state: TrainState, data: TrainData, key: jax.Array, n_steps: int) -> TrainResult:
+    """Continue a run of `make_train(config)(key, data)` from `state` (e.g. restored) for
+    `n_steps` more steps; the result equals the uninterrupted run's at the same step."""
+    _, k_loop = split_key(key)
+    return jax.jit(make_train_steps(config, n_steps))(state, data, k_loop)
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    """JSON-able dict of a TrainConfig."""
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(d: dict[str, Any]) -> TrainConfig:
+    """Inverse of `config_to_dict`; unknown keys are an error."""
+    try:
+        d = dict(d)
+        return TrainConfig(model=M.ModelConfig(**d.pop("model")), unroll=UnrollConfig(**d.pop("unroll")), **d)
+    except (TypeError, KeyError) as e:
+        raise ValueError(f"checkpoint config: not a TrainConfig ({e})") from None
+
+
+def _template(config: TrainConfig, dtype=jnp.float32) -> TrainState:
+    S = config.model.state_dim
+    data = TrainData(jnp.zeros((1, 2, S), dtype), jnp.full((1,), 2, jnp.int32))
+    return jax.eval_shape(lambda k: init_state(k, data, config), jax.random.key(0))
+
+
+def _flat(tree) -> tuple[dict[str, Any], list, Any]:
+    """{path: leaf} of the non-empty leaves (orbax refuses zero-size arrays, e.g. `w_below` of
+    a one-layer model), all leaves, and the tree structure."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
+    flat = {jax.tree_util.keystr(k): v for k, v in leaves if np.prod(np.shape(v)) > 0}
+    return flat, [v for _, v in leaves], treedef
+
+
+def save_checkpoint(path: str | os.PathLike, state: TrainState, config: TrainConfig) -> Path:
+    """Write params, optimiser state, step, normaliser (orbax) and the config (JSON) to the
+    directory `path` (orbax writes to a temporary directory and renames it when complete)."""
+    import orbax.checkpoint as ocp
+
+    path = Path(path).absolute()
+    meta = {"version": CHECKPOINT_VERSION, "config": config_to_dict(config),
+            "dtype": str(jnp.asarray(state.params.w_in).dtype)}
+    flat, _, _ = _flat(state)
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+        ckptr.save(path, ocp.args.Composite(state=ocp.args.StandardSave(flat), meta=ocp.args.JsonSave(meta)), force=True)
+    return path
+
+
+def restore_checkpoint(path: str | os.PathLike) -> tuple[TrainState, TrainConfig]:
+    """Read a checkpoint written by `save_checkpoint`: (state, config).
+
+    Raises:
+      ValueError: no checkpoint there, or not one of ours.
+    """
+    import orbax.checkpoint as ocp
+
+    path = Path(path).absolute()
+    if not (path / "meta").exists() or not (path / "state").exists():
+        raise ValueError(f"checkpoint {path}: not an armdn checkpoint (expected 'meta' and 'state' inside)")
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+        meta = ckptr.restore(path, ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        if not isinstance(meta, dict) or meta.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"checkpoint {path}: unknown version {meta.get('version') if isinstance(meta, dict) else meta!r}")
+        config = config_from_dict(meta["config"])
+        template = _template(config, jnp.dtype(meta.get("dtype", "float32")))
+        flat_t, leaves_t, treedef = _flat(template)
+        flat = ckptr.restore(path, ocp.args.Composite(state=ocp.args.StandardRestore(flat_t)))["state"]
+    keys = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(template)[0]]
+    leaves = [flat[k] if k in flat else jnp.zeros(t.shape, t.dtype) for k, t in zip(keys, leaves_t)]
+    return jax.tree_util.tree_unflatten(treedef, leaves), config

@@ -1,0 +1,169 @@
+"""Training loop: overfitting, seed sweeps, checkpoints, data validation, policy adapter."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from armdn import model as M
+from armdn import policy as P
+from armdn import synthetic
+from armdn import train as T
+from armdn import unroll as U
+from tests.helpers import assert_trees_close
+
+
+def _data(n=6, t_max=24, seed=0):
+    return T.data_from_demos(synthetic.make_demos(n, t_max, seed=seed))
+
+
+def _config(n_steps=40, head="mdn", v=3, n_layers=3, **kw):
+    return T.TrainConfig(model=M.ModelConfig(n_layers=n_layers, hidden=16, n_components=3, head=head),
+                         unroll=U.UnrollConfig(u=3, v=v), batch_size=6, n_steps=n_steps, learning_rate=5e-3, **kw)
+
+
+def test_states_from_arrays_layout():
+    d = synthetic.make_demos(3, 10)
+    s = T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"])
+    assert s.shape == (3, 10, 7 + 1 + 3 + 3)
+    np.testing.assert_array_equal(s[:, 0, :7], 0.0)
+    np.testing.assert_allclose(s[:, 5, :7], d["qpos"][:, 5] - d["qpos"][:, 4], rtol=1e-6)
+    np.testing.assert_array_equal(s[:, :, 7], d["gripper"])
+    np.testing.assert_array_equal(s[:, 4, 11:], d["psi"])
+
+
+def test_normalizer_ignores_padding():
+    states = np.zeros((2, 5, 14), np.float32)
+    states[0, :3, 0] = [1.0, 2.0, 3.0]
+    states[0, 3:, 0] = 1e6  # padding, must not count
+    states[1, :2, 0] = [4.0, 5.0]
+    norm = T.fit_normalizer(T.prepare_data(states, np.array([3, 2], np.int32)))
+    np.testing.assert_allclose(float(norm.mean[0]), 3.0, rtol=1e-6)
+    np.testing.assert_allclose(float(norm.std[0]), np.std([1, 2, 3, 4, 5.0]), rtol=1e-5)
+    assert float(norm.std[5]) == 1.0  # constant entry: left unscaled
+
+
+def test_padding_is_masked_in_loss():
+    data = _data()
+    cfg = _config()
+    p = M.init(jax.random.key(0), cfg.model)
+    x = data.states
+    garbage = x.at[:, -1].set(1e3)  # the last row is padding for every demo shorter than T
+    short = np.asarray(data.lengths) < x.shape[1]
+    assert short.all()
+    loss = jax.jit(T.batch_loss, static_argnums=4)
+    l1 = loss(p, x, data.lengths, jax.random.key(1), cfg.unroll)
+    l2 = loss(p, garbage, data.lengths, jax.random.key(1), cfg.unroll)
+    np.testing.assert_allclose(float(l1), float(l2), rtol=1e-6)
+
+
+@pytest.mark.parametrize("head", ["mdn", "mse"])
+def test_overfits_tiny_dataset(head):
+    data = _data(n=4, t_max=20)
+    cfg = _config(n_steps=300, head=head)
+    res = jax.jit(T.make_train(cfg))(jax.random.key(0), data)
+    loss = np.asarray(res.metrics["loss"])
+    assert np.all(np.isfinite(loss))
+    first, last = loss[:5].mean(), loss[-20:].mean()
+    if head == "mse":  # normalised squared error falls by a large factor
+        assert last < first / 20, (first, last)
+    else:  # NLL per 8-dim step falls by many nats (a likelihood ratio of e^10 and more)
+        assert last < first - 10.0, (first, last)
+    assert int(res.state.step) == 300
+
+
+def test_seed_sweep_under_vmap_equals_separate_runs():
+    data = _data()
+    cfg = _config(n_steps=6, v=0, n_layers=2)
+    train = T.make_train(cfg)
+    keys = jax.random.split(jax.random.key(3), 3)
+    sweep = jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)
+    single = jax.jit(train)
+    for i in range(3):
+        one = single(keys[i], data)
+        assert_trees_close(jax.tree.map(lambda a: a[i], sweep.metrics), one.metrics, rtol=2e-4, atol=1e-5)
+        assert_trees_close(jax.tree.map(lambda a: a[i], sweep.state.params), one.state.params, rtol=2e-4, atol=1e-5)
+    # different seeds give different runs
+    assert not np.allclose(np.asarray(sweep.metrics["loss"][0]), np.asarray(sweep.metrics["loss"][1]))
+
+
+def test_checkpoint_save_restore_resume(tmp_path):
+    data = _data()
+    key = jax.random.key(7)
+    cfg = _config(n_steps=14, v=0, n_layers=1)
+    full = jax.jit(T.make_train(cfg))(key, data)
+    half_cfg = _config(n_steps=8, v=0, n_layers=1)
+    half = jax.jit(T.make_train(half_cfg))(key, data)
+    path = T.save_checkpoint(tmp_path / "ckpt", half.state, cfg)
+    state, cfg2 = T.restore_checkpoint(path)
+    assert cfg2 == cfg
+    assert_trees_close(state, half.state, rtol=0, atol=0)
+    assert int(state.step) == 8
+    rest = T.resume(cfg2, state, data, key, 6)
+    assert_trees_close(rest.state.params, full.state.params, rtol=1e-5, atol=1e-6)
+    assert_trees_close(rest.state.opt_state, full.state.opt_state, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(rest.metrics["loss"]), np.asarray(full.metrics["loss"][8:]), rtol=1e-5)
+    # the normaliser travels with the checkpoint
+    assert_trees_close(state.norm, T.fit_normalizer(data, cfg.min_std), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="not an armdn checkpoint"):
+        T.restore_checkpoint(tmp_path / "nothing")
+
+
+def test_bad_data_raises_before_jit():
+    d = synthetic.make_demos(3, 10)
+    with pytest.raises(ValueError, match="lengths"):
+        T.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([2, 11, 3], np.int32))
+    with pytest.raises(ValueError, match="lengths"):
+        T.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([1, 5, 3], np.int32))
+    with pytest.raises(ValueError, match="lengths"):
+        T.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([2, 5], np.int32))
+    bad = np.zeros((3, 10, 14), np.float32)
+    bad[1, 2, 3] = np.nan
+    with pytest.raises(ValueError, match="states"):
+        T.prepare_data(bad, np.array([4, 5, 6], np.int32))
+    with pytest.raises(ValueError, match="states"):
+        T.prepare_data(np.zeros((3, 10, 13), np.float32), np.array([4, 5, 6], np.int32), _config())
+    with pytest.raises(ValueError, match="lengths"):
+        T.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([4.0, 5.0, 6.0]))
+    d2 = dict(d)
+    d2["phi"] = d["phi"][:, :5]
+    with pytest.raises(ValueError, match="phi"):
+        T.data_from_demos(d2)
+    d3 = {k: v for k, v in d.items() if k != "psi"}
+    with pytest.raises(ValueError, match="psi"):
+        T.data_from_demos(d3)
+    with pytest.raises(ValueError, match="data.states"):
+        T.make_train(_config())(jax.random.key(0), T.prepare_data(np.zeros((3, 10, 13), np.float32), np.array([4, 5, 6], np.int32)))
+    with pytest.raises(ValueError, match="batch_size"):
+        T.TrainConfig(batch_size=0)
+
+
+def test_policy_adapter_follows_model():
+    cfg = _config()
+    data = _data()
+    params = M.init(jax.random.key(0), cfg.model)
+    norm = T.fit_normalizer(data)
+    pol = P.make_policy(cfg.model, how="mean")
+    pp = P.policy_params(params, norm)
+    obs = {"qpos": jnp.arange(7.0) * 0.1, "qvel": jnp.zeros(7), "gripper": jnp.ones(1), "ee_pos": jnp.zeros(3),
+           "phi": jnp.array([0.2, -0.1, 0.3]), "psi": jnp.array([1.0, 0.0, 0.0])}
+    init, apply = jax.jit(pol.init), jax.jit(pol.apply)
+    carry = init(pp, obs, jax.random.key(0))
+    action, carry2 = apply(pp, obs, carry, jax.random.key(1))
+    assert action.shape == (8,) and action.dtype == jnp.float32
+    # by hand: s_0 = (0, 0, phi, psi) through the model, target = qpos + mean delta
+    s0 = jnp.concatenate([jnp.zeros(8), obs["phi"], obs["psi"]])
+    pred = jax.jit(lambda s: M.denormalize(norm, M.predict(params, M.step(params, M.init_carry(cfg.model), M.normalize(norm, s))[1], how="mean")))(s0)
+    np.testing.assert_allclose(np.asarray(action[:7]), np.asarray(obs["qpos"] + pred[:7]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(action[7]), float(jnp.clip(pred[7], 0, 1)), atol=1e-6)
+    # the next state uses the measured motion
+    obs2 = dict(obs, qpos=obs["qpos"] + 0.05)
+    _, carry3 = apply(pp, obs2, carry2, jax.random.key(2))
+    np.testing.assert_allclose(np.asarray(carry3.prev_qpos), np.asarray(obs2["qpos"]))
+    # vmap over environments works (what envs.rollout does)
+    batched = jax.tree.map(lambda a: jnp.stack([a, a]), obs)
+    c = jax.vmap(pol.init, in_axes=(None, 0, 0))(pp, batched, jax.random.split(jax.random.key(0), 2))
+    a, _ = jax.vmap(pol.apply, in_axes=(None, 0, 0, 0))(pp, batched, c, jax.random.split(jax.random.key(1), 2))
+    np.testing.assert_allclose(np.asarray(a[0]), np.asarray(action), rtol=1e-5, atol=1e-6)
