@@ -1,0 +1,269 @@
+"""Benchmark of the HSMM kernels (`hsmm.forward`, `hsmm.posterior`, `hsmm.viterbi`).
+
+    python -m experiments.bench_hsmm --suite cpu   # -> experiments/results/bench/hsmm_kernels_cpu.json
+    python -m experiments.bench_hsmm --suite gpu   # -> experiments/results/bench/hsmm_kernels_gpu.json
+
+CPU suite: one sequence per call at (T, K, D) = (200, 10, 40) and (1000, 20, 100), the jitted
+kernels against the explicit numpy recursion of the tests (`tests/hsmm/reference.py`: Python
+loops over t and d, numpy over k, float64) and a vectorised numpy forward (a loop over t,
+numpy over [D, K]), all on the same inputs; compile time apart. It also records the published
+timings of a Cython/Eigen HSMM implementation measured on these 2-core machines
+(forward-backward messages 1.75 ms and 41 ms, Viterbi 3.2 ms and 28 ms) and the ratio to them.
+
+GPU suite: `jax.jit(jax.vmap(kernel))` over B padded sequences at (500, 20, 100), B in
+{1, 256, 4096} (posterior: {1, 256, 1024}, its O(T K D) memory per sequence), as sequences/s;
+with a count of the floating-point operations, transcendentals and bytes of one batch, the
+device's measured ceilings (a copy; fused chains of exponentials and of multiply-adds) and the
+floor time they imply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+import hsmm
+from experiments import bench
+
+CPU_SIZES = ((200, 10, 40), (1000, 20, 100))
+# Cython/Eigen HSMM (forward-backward messages, Viterbi), ms, measured on these 2-core machines.
+REFERENCE_MS = {(200, 10, 40): {"posterior": 1.75, "viterbi": 3.2},
+                (1000, 20, 100): {"posterior": 41.0, "viterbi": 28.0}}
+GPU_SIZE = (500, 20, 100)
+GPU_BATCHES = {"forward": (1, 256, 4096), "viterbi": (1, 256, 4096), "posterior": (1, 256, 1024)}
+
+
+def make_problem(T: int, K: int, D: int, seed: int = 0, dtype=np.float32):
+    """Random normalised parameters with Gaussian durations and Gaussian emission log-likelihoods
+    of data sampled around state centres (float32 numpy arrays)."""
+    rng = np.random.default_rng(seed)
+    init = rng.dirichlet(np.ones(K))
+    trans = rng.dirichlet(np.ones(K), size=K)
+    np.fill_diagonal(trans, 0.0)
+    trans /= trans.sum(1, keepdims=True)
+    mu = rng.uniform(0.2 * D, 0.6 * D, size=K)
+    sigma = rng.uniform(0.05 * D, 0.2 * D, size=K)
+    with np.errstate(divide="ignore"):
+        params = hsmm.HSMMParams(np.log(init).astype(dtype), np.log(trans).astype(dtype),
+                                 np.asarray(hsmm.duration_logpmf(mu, sigma, D), dtype))
+    centres = rng.normal(size=K) * 2
+    x = centres[rng.integers(0, K, size=T)] + rng.normal(size=T)
+    log_lik = (-0.5 * (x[:, None] - centres[None, :]) ** 2).astype(dtype)
+    return params, log_lik
+
+
+# ----------------------------------------------------------------------------------------------
+# vectorised numpy baseline
+
+def _np_lse(x: np.ndarray, axis: int) -> np.ndarray:
+    m = np.max(x, axis=axis, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        return np.log(np.sum(np.exp(x - m), axis=axis)) + np.squeeze(m, axis)
+
+
+def numpy_forward_vectorised(params, log_lik):
+    """The kernel's in-progress-segment forward recursion, in numpy (loop over t, vectorised
+    over [D, K]); returns (log_alpha, log_occupancy, log_likelihood)."""
+    log_init, log_trans, log_dur = (np.asarray(p, np.float64) for p in params)
+    ll = np.asarray(log_lik, np.float64)
+    T, K = ll.shape
+    D = log_dur.shape[1]
+    A = log_trans.copy()
+    np.fill_diagonal(A, -np.inf)
+    logp = log_dur.T
+    logS = np.stack([_np_lse(log_dur[:, d:], 1) for d in range(D)])  # [D, K]
+    M = np.full((D, K), -np.inf)
+    start = log_init
+    alpha, occ, o = np.empty((T, K)), np.empty((T, K)), 0.0
+    for t in range(T):
+        M = np.concatenate([start[None], M[:-1]]) + ll[t][None]
+        a = _np_lse(M + logp, 0)
+        alpha[t] = a + o
+        occ[t] = _np_lse(M + logS, 0) + o
+        start = _np_lse(a[:, None] + A, 0)
+        c = np.max(start)
+        c = c if np.isfinite(c) else 0.0
+        M, start, o = M - c, start - c, o + c
+    return alpha, occ, _np_lse(alpha[-1], 0)
+
+
+# ----------------------------------------------------------------------------------------------
+# suites
+
+def _time(*args: Any, **kwargs: Any) -> dict[str, Any]:
+    """`bench.time_fn` plus the host's 1-minute load average right after the timing."""
+    rec = bench.time_fn(*args, **kwargs)
+    rec["load_avg_1min"] = os.getloadavg()[0]
+    return rec
+
+
+def _jitted(name: str):
+    fn = {"forward": hsmm.forward, "posterior": hsmm.posterior, "viterbi": hsmm.viterbi}[name]
+    return jax.jit(lambda p, x: fn(p, x))
+
+
+def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
+    from tests.hsmm import reference as ref  # the explicit numpy recursion of the tests
+
+    explicit = {"forward": ref.forward_ref, "posterior": ref.posterior_ref, "viterbi": ref.viterbi_ref}
+    records = []
+    for T, K, D in CPU_SIZES:
+        sizes = dict(T=T, K=K, D=D)
+        params, log_lik = make_problem(T, K, D)
+        big = T * K * D > 1e6
+        base = {}
+        for name, fn in explicit.items():
+            base[name] = _time(f"{name} numpy explicit (float64)", fn, params, log_lik, jit=False,
+                                       n_runs=3 if big else 5, n_warmup=0, sizes=sizes)
+            records.append(base[name])
+        vec = _time("forward numpy vectorised (float64)", numpy_forward_vectorised, params, log_lik,
+                            jit=False, n_runs=5, n_warmup=0, sizes=sizes)
+        records.append(bench.add_ratio(vec, base["forward"], key="speedup_vs_numpy_explicit"))
+        jp = jax.tree_util.tree_map(jnp.asarray, params)
+        jl = jnp.asarray(log_lik)
+        for name in ("forward", "posterior", "viterbi"):
+            rec = _time(f"{name} jit", _jitted(name), jp, jl, n_runs=n_runs if not big else n_runs // 2,
+                                n_warmup=3, sizes=sizes)
+            bench.add_ratio(rec, base[name], key="speedup_vs_numpy_explicit")
+            if name == "forward":
+                rec["speedup_vs_numpy_vectorised"] = vec["median_s"] / rec["median_s"]
+            ref_ms = REFERENCE_MS[(T, K, D)].get(name)
+            if ref_ms is not None:
+                rec["cython_eigen_reference_ms"] = ref_ms
+                rec["speedup_vs_cython_eigen"] = 1e-3 * ref_ms / rec["median_s"]
+            records.append(rec)
+        # the public call as users make it: validation of concrete inputs, then the jitted kernel
+        records.append(_time("forward public call (validation + kernel)", hsmm.forward, params, log_lik,
+                                     jit=False, n_runs=n_runs, n_warmup=3, sizes=sizes))
+    return records
+
+
+def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4) -> dict[str, float]:
+    """Operations and bytes of one batch, counted from the recursions (per step and sequence).
+
+    A log-sum-exp over n entries costs ~4n flops (add, max, subtract, sum) and n exponentials;
+    the shift-and-add of the [D, K] messages 2DK flops. Bytes: the inputs and outputs (floor),
+    and with the [D, K] carry read and written once per step (what a scan without on-chip
+    carries moves).
+    """
+    DK, KK = D * K, K * K
+    if name == "forward":  # alpha and occupancy lse over [D, K], next starts over [K, K], rescale
+        flops, trans = 2 * DK + 2 * 5 * DK + 5 * KK + DK, 2 * DK + KK
+        io = T * K * (1 + 2)  # log_lik in, alpha and occupancy out
+        carry_io = 2 * DK
+    elif name == "viterbi":  # max/argmax over [D, K] and [K, K]
+        flops, trans = 2 * DK + 3 * DK + 3 * KK + DK, 0
+        io = T * K * (1 + 3) + T  # log_lik in, delta / best-d / pred stored, states out
+        carry_io = 2 * DK
+    else:  # forward alpha + backward (logaddexp over [D, K], lse over [K, K]) + gamma + counts
+        flops = (2 * DK + 5 * DK + 5 * KK + DK) + (DK + 6 * DK + 5 * KK) + 5 * DK + 5 * DK + 5 * KK
+        trans = (DK + KK) + (2 * DK + KK) + DK + DK + KK
+        io = T * K * (1 + 1) + 2 * T * DK  # log_lik in, gamma out, the stacked [T, D, K] messages
+        carry_io = 4 * DK
+    return {
+        "flops": float(B * T * flops),
+        "transcendentals": float(B * T * trans),
+        "bytes_floor": float(B * io * dtype_bytes),
+        "bytes_with_carry": float(B * (io + T * carry_io) * dtype_bytes),
+    }
+
+
+def measure_ceilings(n: int = 1 << 27) -> dict[str, float]:
+    """Device ceilings measured here (float32): a copy (bytes/s), a fused chain of 32
+    exponentials per element (exp/s) and of 64 multiply-adds per element (flop/s), both
+    compute-bound, which is the kind of work the kernels do (no matrix products)."""
+    x = jnp.full((n,), 0.5, jnp.float32)
+    c = _time("ceiling copy", jax.jit(lambda a: a * 1.0001), x, n_runs=5)
+    m = max(n // 8, 1)
+    y = x[:m]
+
+    def exp_chain(a):
+        return lax.fori_loop(0, 32, lambda i, v: jnp.exp(-v), a, unroll=True)
+
+    def fma_chain(a):
+        return lax.fori_loop(0, 64, lambda i, v: v * 0.999 + 0.001, a, unroll=True)
+
+    e = _time("ceiling exp", jax.jit(exp_chain), y, n_runs=5)
+    f = _time("ceiling fma", jax.jit(fma_chain), y, n_runs=5)
+    del x, y
+    return {"bytes_per_s": 2 * 4 * n / c["median_s"], "exp_per_s": 32 * m / e["median_s"],
+            "flops_per_s": 2 * 64 * m / f["median_s"]}
+
+
+def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
+            batches_by_kernel: dict[str, tuple[int, ...]] | None = None,
+            ceiling_n: int = 1 << 27) -> list[dict[str, Any]]:
+    """Batched throughput of the kernels (on whatever device JAX runs; small sizes run on CPUs)."""
+    T, K, D = size
+    params, _ = make_problem(T, K, D)
+    jp = jax.tree_util.tree_map(jnp.asarray, params)
+    ceilings = measure_ceilings(ceiling_n)
+    records = []
+    rng = np.random.default_rng(1)
+    for name, batches in (batches_by_kernel or GPU_BATCHES).items():
+        fn = {"forward": hsmm.forward, "posterior": hsmm.posterior, "viterbi": hsmm.viterbi}[name]
+        batched = jax.jit(jax.vmap(lambda x, m, n: fn(jp, x, m, n), in_axes=(0, 0, 0)))
+        for B in batches:
+            lls = np.stack([make_problem(T, K, D, seed=int(s))[1] for s in rng.integers(0, 1 << 30, size=min(B, 8))])
+            lls = jnp.asarray(np.resize(lls, (B, T, K)))
+            masks = jnp.ones((B, T), bool)
+            lengths = jnp.full((B,), T, jnp.int32)
+            sizes = dict(T=T, K=K, D=D, B=B)
+            try:
+                rec = _time(f"{name} vmap", batched, lls, masks, lengths, n_runs=n_runs, n_warmup=2,
+                                    sizes=sizes)
+            except Exception as e:  # e.g. out of device memory: record it, go on
+                records.append({"name": f"{name} vmap", "sizes": sizes, "error": f"{type(e).__name__}: {e}"[:300],
+                                "device": bench.device_info(), "median_s": float("nan"), "iqr_s": float("nan"),
+                                "compile_s": None})
+                continue
+            counts = _counts(name, T, K, D, B)
+            floor = max(counts["flops"] / ceilings["flops_per_s"], counts["transcendentals"] / ceilings["exp_per_s"],
+                        counts["bytes_floor"] / ceilings["bytes_per_s"])
+            floor_carry = max(floor, counts["bytes_with_carry"] / ceilings["bytes_per_s"])
+            rec.update(counts)
+            rec.update(ceilings=ceilings, sequences_per_s=B / rec["median_s"], floor_s=floor,
+                       floor_with_carry_s=floor_carry, fraction_of_floor=floor / rec["median_s"],
+                       goal_s=0.05 if B == 4096 else None)
+            records.append(rec)
+    return records
+
+
+def run(suite: str = "cpu", out_dir: str | None = None) -> list[dict[str, Any]]:
+    """Run one suite ("cpu" or "gpu"), write `hsmm_kernels_<suite>.json`, return the records.
+
+    Each record also holds the host's 1-minute load average when it finished (the CPU suite's
+    timings depend on what else runs on the 2 cores)."""
+    if suite not in ("cpu", "gpu"):
+        raise ValueError(f"suite: expected 'cpu' or 'gpu', got {suite!r}")
+    records = run_cpu() if suite == "cpu" else run_gpu()
+    path = bench.write_json(f"hsmm_kernels_{suite}", records, out_dir)
+    print(bench.markdown_table([r for r in records if "error" not in r]))
+    for r in records:
+        extra = {k: round(v, 1) for k, v in r.items() if k.startswith("speedup_vs_") or k == "sequences_per_s"}
+        if extra:
+            print(f"{r['name']} {r['sizes']}: {extra}")
+        if "error" in r:
+            print(f"{r['name']} {r['sizes']}: {r['error']}")
+    print(f"wrote {path}")
+    return records
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", choices=("cpu", "gpu"), default="cpu")
+    parser.add_argument("--out", default=None, help="output folder (default experiments/results/bench)")
+    args = parser.parse_args(argv)
+    run(args.suite, args.out)
+
+
+if __name__ == "__main__":
+    main()

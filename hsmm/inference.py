@@ -1,0 +1,532 @@
+"""HSMM inference kernels: forward, Viterbi and forward-backward as `lax.scan` recursions.
+
+Definitions follow `HSMM_SPEC.md` (segmentations, complete vs censored ending, masks, padding
+with `length`). A segmentation (k_1, d_1) ... (k_n, d_n) of steps 0..L-1 has probability
+
+    P = pi_{k_1} p_{k_1}(d_1) prod_{i>=2} a_{k_{i-1} k_i} p_{k_i}(d_i) prod_{t observed} b_{s_t}(xi_t),
+
+with p_{k_n}(d_n) replaced by the survival S_{k_n}(d_n) = sum_{d >= d_n} p_{k_n}(d) when
+`censored=True`. Emissions stay outside: callers pass log_lik[t, k] = log b_k(xi_t).
+
+How the recursions run (one `lax.scan` step per time step, O(K (D + K)) work each):
+
+* Forward. The carry holds the in-progress segment messages
+  M_t(k, d) = start_{t-d+1}(k) prod_{u=t-d+1..t} b_k(xi_u) for d = 1..D, where start_0 = pi and
+  start_s(k) = sum_h alpha_{s-1}(h) a_hk. A step shifts M by one duration slot, inserts
+  start_t, adds log b_k(xi_t), then alpha_t(k) = sum_d M_t(k, d) p_k(d) (eq. (2) of the
+  sequencing paper), the occupancy sum_d M_t(k, d) S_k(d) and start_{t+1} = alpha_t a. No
+  prefix sums of log-likelihoods are formed (they would lose precision as T grows); the
+  messages are rescaled by c_t = max_k log start_{t+1}(k) at every step (the log of a true
+  message is its scaled value plus o_t = sum_{u<t} c_u), so they stay O(1) and float32 at
+  T = 10,000 agrees with float64 (tested).
+* Backward (posterior). R_t(k, tau) = sum_{d >= tau} p_k(d) prod_{u=t+1..t-tau+d} b_k(xi_u)
+  beta_{t-tau+d}(k) is the probability of the rest of the data given that state k has been
+  occupied for tau steps at t; R_t(k, tau) = p_k(tau) beta_t(k) + b_k(xi_{t+1}) R_{t+1}(k, tau+1)
+  and beta_t(k) = sum_j a_kj b_j(xi_{t+1}) R_{t+1}(j, 1). Then
+  p(s_t = k, data) = sum_tau M_t(k, tau) R_t(k, tau). The backward messages are scaled with
+  the forward's c_t, so posteriors never subtract large logs.
+* Viterbi. The same forward recursion with max in place of sum, keeping delta_t(k) (the best
+  segmentation of 0..t whose last segment is k and ends at t) and the start messages ([T, K]
+  each); a reverse scan backtracks, recomputing for each chosen segment its best duration
+  (from the start messages and a window sum of the last D log-likelihoods) and predecessor.
+
+-inf is handled without NaN (never -inf - -inf, guarded log-sum-exp), also in gradients: the
+kernels are differentiable in the parameters and in `log_lik`.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from hsmm.validate import check_array, check_int, is_concrete
+
+Array = jax.Array
+
+# Probabilities of concrete parameters must sum to 1 within this (|sum - 1| <= tol).
+NORMALISATION_TOL = 1e-3
+# Partial unroll of the forward and Viterbi time scans (fewer loop iterations, compile size
+# independent of T); the posterior's scans, which stack [D, K] messages, run faster without.
+_UNROLL = 2
+
+
+class HSMMParams(NamedTuple):
+    """Parameters of an HSMM with K states and maximum duration D, in log space.
+
+    Attributes:
+      log_init: [K] log pi_k, the first segment is in state k.
+      log_trans: [K, K] log a_hk, the next segment is in k given the last one was in h. The
+        diagonal is -inf (no self-transitions); a row may be all -inf (no successor).
+      log_dur: [K, D] log p_k(d) for d = 1..D, stored at index d - 1.
+    """
+
+    log_init: Array
+    log_trans: Array
+    log_dur: Array
+
+
+class ForwardResult(NamedTuple):
+    """Result of `forward` (L = length; rows t >= L hold -inf).
+
+    Attributes:
+      log_alpha: [T, K] log alpha_t(k) = log sum of P over segmentations of steps 0..t whose last
+        segment is in k and ends exactly at t (eq. (2) of the sequencing paper).
+      log_occupancy: [T, K] log p(s_t = k, observed xi_0..t)
+        = log sum_{tau=1..min(D, t+1)} start_{t-tau+1}(k) S_k(tau) prod_{u=t-tau+1..t} b_k(xi_u);
+        argmax_k gives the marginally most probable state at t.
+      log_likelihood: [] log sum of P over all segmentations of 0..L-1 (complete or censored).
+    """
+
+    log_alpha: Array
+    log_occupancy: Array
+    log_likelihood: Array
+
+
+class ViterbiResult(NamedTuple):
+    """Result of `viterbi`.
+
+    Attributes:
+      states: [T] int32 s*_t, the state sequence of argmax over segmentations of P (ties: any);
+        -1 at t >= length.
+      log_prob: [] log P of that segmentation (max over segmentations); -inf when every
+        segmentation has probability 0 (then `states` is arbitrary).
+    """
+
+    states: Array
+    log_prob: Array
+
+
+class Posterior(NamedTuple):
+    """Result of `posterior` (forward-backward): the expected statistics that EM needs.
+
+    Attributes:
+      log_gamma: [T, K] log p(s_t = k | observed data), normalised over k; -inf rows at t >= L.
+      log_trans_counts: [K, K] log E[#segment transitions h -> k | data].
+      log_dur_counts: [K, D] log E[#segments of state k with duration d | data] (index d - 1).
+        With `censored=True` the last segment, of observed length d_n, adds
+        p_k(d) / S_k(d_n) of its probability at every d >= d_n.
+      log_init_counts: [K] log p(k_1 = k | data).
+      log_likelihood: [] log p(data), equal to `forward`'s.
+    If the likelihood is 0, `log_likelihood` is -inf and every other field is -inf.
+    """
+
+    log_gamma: Array
+    log_trans_counts: Array
+    log_dur_counts: Array
+    log_init_counts: Array
+    log_likelihood: Array
+
+
+# ----------------------------------------------------------------------------------------------
+# numerics
+
+def _finite_or_zero(x: Array) -> Array:
+    return jnp.where(jnp.isfinite(x), x, jnp.zeros_like(x))
+
+
+def _lse(x: Array, axis: int) -> Array:
+    """log sum exp along `axis`; -inf for an all -inf slice, with finite (zero) gradients there."""
+    m = lax.stop_gradient(_finite_or_zero(jnp.max(x, axis=axis, keepdims=True)))
+    s = jnp.sum(jnp.exp(x - m), axis=axis)
+    pos = s > 0
+    out = jnp.log(jnp.where(pos, s, jnp.ones_like(s))) + jnp.squeeze(m, axis)
+    return jnp.where(pos, out, -jnp.inf)
+
+
+def _logaddexp(a: Array, b: Array) -> Array:
+    """log(e^a + e^b) with -inf inputs giving -inf and no NaN in value or gradient."""
+    hi = jnp.maximum(a, b)
+    lo = jnp.minimum(a, b)
+    finite = hi > -jnp.inf
+    diff = jnp.where(finite, lo - jnp.where(finite, hi, jnp.zeros_like(hi)), -jnp.inf)
+    # log(1 + e^diff) rather than log1p: the result is hi + O(e^diff), so log1p's extra
+    # accuracy for tiny e^diff is below the rounding of hi, and XLA:CPU's log1p is slow in loops.
+    return hi + jnp.log(1 + jnp.exp(diff))
+
+
+def _log_survival(log_dur: Array) -> Array:
+    """[K, D] log S_k(d) = log sum_{d' >= d} p_k(d')."""
+    D = log_dur.shape[-1]
+    upper = np.triu(np.ones((D, D), bool))  # upper[j, d] = d >= j
+    x = jnp.where(upper[None], log_dur[:, None, :], -jnp.inf)
+    return _lse(x, axis=2)
+
+
+def _log_cumulative(x: Array) -> Array:
+    """[D, K] log sum_{d' <= d} exp x(d', k)."""
+    D = x.shape[0]
+    lower = np.tril(np.ones((D, D), bool))  # lower[d, d'] = d' <= d
+    return _lse(jnp.where(lower[:, :, None], x[None, :, :], -jnp.inf), axis=1)
+
+
+def _shift_in(front: Array, M: Array) -> Array:
+    """[D, K]: row 0 = front, row d = M[d - 1] (the oldest duration slot drops out)."""
+    return jnp.concatenate([front[None, :], M[:-1]], axis=0)
+
+
+def _shift_out(R: Array) -> Array:
+    """[D, K]: row d = R[d + 1], last row -inf."""
+    return jnp.concatenate([R[1:], jnp.full_like(R[:1], -jnp.inf)], axis=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# shared preparation (messages are laid out [D, K]: reductions over durations run along the
+# major axis, which XLA:CPU compiles to fewer, vectorised loops)
+
+class _Prepared(NamedTuple):
+    log_init: Array  # [K]
+    log_trans: Array  # [K, K] (h, k), diagonal -inf
+    log_dur: Array  # [D, K] log p_k(d)
+    log_surv: Array  # [D, K] log S_k(d)
+    ll: Array  # [T, K], 0 where unobserved or padding
+    length: Array  # [] int32
+    valid: Array  # [T] bool, t < length
+
+
+def _prepare(params: HSMMParams, log_lik: Array, mask: Array, length: Array) -> _Prepared:
+    dtype = jnp.result_type(params.log_init, params.log_trans, params.log_dur, log_lik, jnp.float32)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.float32
+    T, K = log_lik.shape
+    log_init = jnp.asarray(params.log_init, dtype)
+    log_trans = jnp.where(jnp.eye(K, dtype=bool), -jnp.inf, jnp.asarray(params.log_trans, dtype))
+    log_dur = jnp.asarray(params.log_dur, dtype)
+    length = jnp.asarray(length, jnp.int32)
+    valid = jnp.arange(T) < length
+    keep = valid & jnp.asarray(mask, bool)
+    ll = jnp.where(keep[:, None], jnp.asarray(log_lik, dtype), jnp.zeros((), dtype))
+    return _Prepared(log_init, log_trans, log_dur.T, _log_survival(log_dur).T, ll, length, valid)
+
+
+def _exclusive_cumsum(c: Array) -> Array:
+    return jnp.concatenate([jnp.zeros_like(c[:1]), jnp.cumsum(c[:-1])])
+
+
+# ----------------------------------------------------------------------------------------------
+# forward
+
+def _forward_scan(p: _Prepared, *, occupancy: bool, keep_messages: bool):
+    """Scaled forward recursion. Returns per-step (alpha, occ, c, M) with true = scaled + o_t."""
+    D, K = p.log_dur.shape
+    dtype = p.log_dur.dtype
+    both = jnp.stack([p.log_dur, p.log_surv])  # [2, D, K]
+
+    # The carry is rescaled lazily: the previous step's c enters this step's shift-and-add, so
+    # the [D, K] messages are read and written once per step.
+    def step(carry, ll_t):
+        M, start, c_prev = carry
+        M = _shift_in(start, M) + (ll_t - c_prev)[None, :]
+        out = {}
+        if occupancy:
+            ao = _lse(M[None] + both, axis=1)
+            alpha = ao[0]
+            out["occ"] = ao[1]
+        else:
+            alpha = _lse(M + p.log_dur, axis=0)
+        nxt = _lse(alpha[:, None] + p.log_trans, axis=0)
+        # any c gives the same result (it cancels exactly), so no gradient flows through it
+        c = lax.stop_gradient(_finite_or_zero(jnp.max(nxt)))
+        out["alpha"] = alpha
+        out["c"] = c
+        if keep_messages:
+            out["M"] = M
+        return (M, nxt, c), out
+
+    M0 = jnp.full((D, K), -jnp.inf, dtype)
+    _, out = lax.scan(step, (M0, p.log_init, jnp.zeros((), dtype)), p.ll, unroll=1 if keep_messages else _UNROLL)
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("censored",))
+def _forward_kernel(params, log_lik, mask, length, censored: bool) -> ForwardResult:
+    p = _prepare(params, log_lik, mask, length)
+    out = _forward_scan(p, occupancy=True, keep_messages=False)
+    o = _exclusive_cumsum(out["c"])
+    last = p.length - 1
+    final = out["occ"][last] if censored else out["alpha"][last]
+    log_likelihood = _lse(final, axis=0) + o[last]
+    rows = p.valid[:, None]
+    return ForwardResult(
+        log_alpha=jnp.where(rows, out["alpha"] + o[:, None], -jnp.inf),
+        log_occupancy=jnp.where(rows, out["occ"] + o[:, None], -jnp.inf),
+        log_likelihood=log_likelihood,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# posterior (forward-backward)
+
+@functools.partial(jax.jit, static_argnames=("censored",))
+def _posterior_kernel(params, log_lik, mask, length, censored: bool) -> Posterior:
+    p = _prepare(params, log_lik, mask, length)
+    T, K = p.ll.shape
+    D = p.log_dur.shape[0]
+    dtype = p.ll.dtype
+    fw = _forward_scan(p, occupancy=False, keep_messages=True)
+    alpha, c, Ms = fw["alpha"], fw["c"], fw["M"]  # [T, K], [T], [T, D, K]
+    o = _exclusive_cumsum(c)
+    last = p.length - 1
+    M_last = Ms[last]
+    zs = _lse(M_last + p.log_surv, axis=0) if censored else alpha[last]
+    zs = _lse(zs, axis=0)  # log p(data) - o_{L-1}
+    ok = zs > -jnp.inf
+    zs_safe = jnp.where(ok, zs, jnp.zeros_like(zs))
+    R_last = (p.log_surv if censored else p.log_dur) - zs_safe
+    trans_T = p.log_trans.T  # (j, k) -> a_kj
+
+    ll_next = jnp.concatenate([p.ll[1:], jnp.zeros_like(p.ll[:1])])
+    ts = jnp.arange(T, dtype=jnp.int32)
+
+    def step(R, xs):
+        t, ll1, c_t, M_t = xs
+        w = ll1 - c_t
+        bs = w + R[0]  # scaled log bstart_{t+1}
+        beta = _lse(trans_T + bs[:, None], axis=0)
+        R_new = _logaddexp(p.log_dur + beta[None, :], _shift_out(R) + w[None, :])
+        is_last = t == last
+        beta = jnp.where(is_last, -zs_safe, beta)
+        R_new = jnp.where(is_last, R_last, R_new)
+        return R_new, (_lse(M_t + R_new, axis=0), beta, bs)
+
+    R_T = jnp.full((D, K), -jnp.inf, dtype)
+    R0, (gamma, beta, bs) = lax.scan(step, R_T, (ts, ll_next, c, Ms), reverse=True)
+
+    rows = p.valid[:, None]
+    log_gamma = jnp.where(rows, gamma, -jnp.inf)
+    # Segments of k with duration d ending at e: M_e(d, k) p_k(d) beta_e(k) / p(data).
+    ends = (ts < last) if censored else p.valid
+    beta = jnp.where(ends[:, None], beta, -jnp.inf)
+    dur = _lse(Ms + p.log_dur[None] + beta[:, None, :], axis=0)
+    if censored:  # the last segment, observed for d_n steps, counts p_k(d) / S_k(d_n) at d >= d_n
+        dur = _logaddexp(dur, _log_cumulative(M_last) - zs_safe + p.log_dur)
+    # Transitions h -> k into a segment starting at s = t + 1 <= L - 1.
+    starts = (ts < last)[:, None, None]
+    trans = _lse(jnp.where(starts, alpha[:, :, None] + p.log_trans[None] + bs[:, None, :], -jnp.inf), axis=0)
+    init = p.log_init + p.ll[0] + R0[0]
+    none = jnp.full((), -jnp.inf, dtype)
+    return Posterior(
+        log_gamma=jnp.where(ok, log_gamma, none),
+        log_trans_counts=jnp.where(ok, trans, none),
+        log_dur_counts=jnp.where(ok, dur.T, none),
+        log_init_counts=jnp.where(ok, init, none),
+        log_likelihood=zs + o[last],
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Viterbi
+
+@functools.partial(jax.jit, static_argnames=("censored",))
+def _viterbi_kernel(params, log_lik, mask, length, censored: bool) -> ViterbiResult:
+    p = _prepare(params, log_lik, mask, length)
+    T, K = p.ll.shape
+    D = p.log_dur.shape[0]
+    dtype = p.ll.dtype
+    last = p.length - 1
+    ts = jnp.arange(T, dtype=jnp.int32)
+
+    # Forward max-product; only maxima are kept (argmax reductions are costly in the loop):
+    # the backtracking recomputes the best duration and predecessor of the few chosen segments.
+    def step(carry, xs):
+        M, start, c_prev = carry  # rescaled lazily, as in the forward
+        t, ll_t = xs
+        M = _shift_in(start, M) + (ll_t - c_prev)[None, :]
+        dur = jnp.where(t == last, p.log_surv, p.log_dur) if censored else p.log_dur
+        delta = jnp.max(M + dur, axis=0)
+        nxt = jnp.max(delta[:, None] + p.log_trans, axis=0)
+        c = _finite_or_zero(jnp.max(nxt))
+        return (M, nxt, c), (start - c_prev, delta, c)
+
+    M0 = jnp.full((D, K), -jnp.inf, dtype)
+    _, (starts, delta, c) = lax.scan(step, (M0, p.log_init, jnp.zeros((), dtype)), (ts, p.ll), unroll=_UNROLL)
+    # starts[t]: log start_t (scaled by o_t); delta[t]: best segmentation of 0..t ending at t.
+    o = _exclusive_cumsum(c)
+    final = delta[last]
+    log_prob = jnp.max(final) + o[last]
+    k_end = jnp.argmax(final).astype(jnp.int32)
+
+    # Windows of the last D steps, state-major, padded in front: column t + j <-> step t - D + 1 + j.
+    pad = lambda x, v: jnp.concatenate([jnp.full((D - 1,) + x.shape[1:], v, dtype), x]).T
+    starts_w, ll_w, c_w = pad(starts, -jnp.inf), pad(p.ll, 0.0), pad(c[:, None], 0.0)[0]
+    dur_p, dur_s = p.log_dur.T, p.log_surv.T  # [K, D]
+
+    def best_duration(t, k):
+        """argmax_d of log start_{t-d+1}(k) + sum_{u=t-d+1..t} log b_k(xi_u) + log p_k(d) (scaled)."""
+        st = lax.dynamic_slice(starts_w, (k, t), (1, D))[0, ::-1]  # d = 1..D
+        ll_sum = jnp.cumsum(lax.dynamic_slice(ll_w, (k, t), (1, D))[0, ::-1])
+        c_rev = lax.dynamic_slice(c_w, (t,), (D,))[::-1]
+        c_sum = jnp.cumsum(c_rev) - c_rev[0]  # sum_{u=t-d+1..t-1} c_u: rescaling inside the segment
+        dur = jnp.where(t == last, dur_s[k], dur_p[k]) if censored else dur_p[k]
+        return jnp.argmax(st + ll_sum - c_sum + dur).astype(jnp.int32)  # = d - 1
+
+    def back(carry, xs):
+        k, s = carry
+        t, delta_t = xs
+        new_seg = (t == last) | ((t < s) & (t < last))
+        # best predecessor of the segment of k that starts at s = t + 1
+        pred = jnp.argmax(delta_t + p.log_trans[:, jnp.maximum(k, 0)]).astype(jnp.int32)
+        k = jnp.where(t == last, k_end, jnp.where(new_seg, pred, k))
+        d_idx = best_duration(t, jnp.maximum(k, 0))
+        s = jnp.where(new_seg, t - d_idx, s).astype(jnp.int32)  # segment start = t - (d - 1)
+        return (k, s), jnp.where(t <= last, k, -1)
+
+    init = (jnp.int32(-1), jnp.int32(T))
+    _, states = lax.scan(back, init, (ts, delta), reverse=True, unroll=_UNROLL)
+    return ViterbiResult(states=states.astype(jnp.int32), log_prob=log_prob)
+
+
+# ----------------------------------------------------------------------------------------------
+# validation and public entry points
+
+def _check_log_probs(name: str, x: np.ndarray, axis: int, allow_zero_rows: bool = False) -> None:
+    """Concrete log-probabilities: no NaN or +inf, and normalised along `axis`."""
+    if np.isnan(x).any() or np.isposinf(x).any():
+        bad = np.argwhere(np.isnan(x) | np.isposinf(x))[0]
+        raise ValueError(f"{name}: expected log-probabilities (finite or -inf), got "
+                         f"{x[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+    with np.errstate(divide="ignore"):
+        total = np.exp(x.astype(np.float64)).sum(axis=axis)
+    bad = np.abs(total - 1.0) > NORMALISATION_TOL
+    if allow_zero_rows:
+        bad &= total != 0.0
+    if bad.any():
+        i = np.argwhere(np.atleast_1d(bad))[0]
+        where = "" if x.ndim == 1 else f" row {int(i[0])}"
+        raise ValueError(f"{name}:{where} probabilities sum to {np.atleast_1d(total)[tuple(i)]:.6g}, "
+                         f"expected 1 (within {NORMALISATION_TOL})")
+
+
+def _validate(params, log_lik, mask, length):
+    if not isinstance(params, HSMMParams):
+        if isinstance(params, tuple) and len(params) == 3:
+            params = HSMMParams(*params)
+        else:
+            raise ValueError(f"params: expected HSMMParams(log_init, log_trans, log_dur), got {type(params).__name__}")
+    dims: dict[str, int] = {}
+    check_array("log_lik", log_lik, ("T", "K"), dims=dims, finite=False)
+    check_array("params.log_init", params.log_init, ("K",), dims=dims, finite=False)
+    check_array("params.log_trans", params.log_trans, ("K", "K"), dims=dims, finite=False)
+    check_array("params.log_dur", params.log_dur, ("K", "D"), dims=dims, finite=False)
+    T, K, D = dims["T"], dims["K"], dims["D"]
+    if T < 1:
+        raise ValueError(f"log_lik: expected at least one time step, got shape [{T}, {K}]")
+    if K < 1:
+        raise ValueError(f"log_lik: expected at least one state, got shape [{T}, {K}]")
+    if D < 1:
+        raise ValueError(f"params.log_dur: expected a maximum duration D >= 1, got shape [{K}, {D}]")
+    if mask is None:
+        mask = np.ones((T,), bool)
+    else:
+        check_array("mask", mask, ("T",), dtype="bool", dims=dims)
+    if length is None:
+        length = T
+    elif isinstance(length, (int, np.integer)) and not isinstance(length, bool):
+        check_int("length", length, low=1, high=T)
+    else:
+        check_array("length", length, (), dtype="int", finite=False)
+        if is_concrete(length):
+            check_int("length", int(np.asarray(length)), low=1, high=T)
+
+    if all(is_concrete(x) for x in params):
+        _check_log_probs("params.log_init", np.asarray(params.log_init), axis=0)
+        lt = np.asarray(params.log_trans)
+        diag = np.diagonal(lt)
+        if np.isfinite(diag).any():
+            i = int(np.argwhere(np.isfinite(diag))[0, 0])
+            raise ValueError(f"params.log_trans: expected a -inf diagonal (no self-transitions), "
+                             f"got {diag[i]} at index ({i}, {i})")
+        _check_log_probs("params.log_trans", lt, axis=1, allow_zero_rows=True)
+        _check_log_probs("params.log_dur", np.asarray(params.log_dur), axis=1)
+    if is_concrete(log_lik) and is_concrete(mask) and is_concrete(length):
+        ll = np.asarray(log_lik)
+        used = (np.asarray(mask, bool) & (np.arange(T) < int(np.asarray(length))))[:, None]
+        bad = used & (np.isnan(ll) | np.isposinf(ll))
+        if bad.any():
+            i = tuple(int(j) for j in np.argwhere(bad)[0])
+            raise ValueError(f"log_lik: expected finite values or -inf at observed steps, got {ll[i]} at index {i}")
+    return params, mask, length
+
+
+def forward(params: HSMMParams, log_lik: Array, mask: Array | None = None,
+            length: Array | int | None = None, censored: bool = False) -> ForwardResult:
+    """HSMM forward recursion: alpha, occupancy and the log-likelihood of one sequence.
+
+    alpha_t(k) = sum_{d=1..D} start_{t-d+1}(k) p_k(d) prod_{u=t-d+1..t} b_k(xi_u), with
+    start_0 = pi and start_s(k) = sum_h alpha_{s-1}(h) a_hk (eq. (2) of the sequencing paper,
+    written with explicit segment starts). Unobserved steps (mask False) contribute b = 1, which
+    gives the paper's prediction of future states without observations.
+
+    Args:
+      params: HSMMParams with log_init [K], log_trans [K, K], log_dur [K, D].
+      log_lik: [T, K] log b_k(xi_t); ignored where `mask` is False and at t >= length.
+      mask: [T] bool, True where xi_t is observed (default all True).
+      length: int (may be traced under vmap), 1 <= length <= T; steps >= length are padding.
+      censored: if True the last segment may continue past length - 1 (survival S instead of p).
+
+    Returns:
+      ForwardResult(log_alpha [T, K], log_occupancy [T, K], log_likelihood []).
+
+    Raises:
+      ValueError: on shapes that disagree, D < 1, a wrong mask, length outside [1, T], or (for
+        concrete arrays) probabilities that do not normalise, a finite diagonal of log_trans,
+        NaN or +inf at observed steps of log_lik.
+    """
+    params, mask, length = _validate(params, log_lik, mask, length)
+    return _forward_kernel(params, log_lik, mask, length, censored=bool(censored))
+
+
+def viterbi(params: HSMMParams, log_lik: Array, mask: Array | None = None,
+            length: Array | int | None = None, censored: bool = False) -> ViterbiResult:
+    """Most probable segmentation (HSMM Viterbi): delta_t(k) = max_d max_h delta_{t-d}(h) a_hk
+    p_k(d) prod_{u=t-d+1..t} b_k(xi_u), then backtracking.
+
+    With mask True only at 0 and length - 1 this is the modified Viterbi of the sequencing paper
+    (observations only at the start and the goal): the jointly most probable state sequence.
+    Arguments as in `forward`; returns ViterbiResult(states [T] int32, log_prob []).
+    """
+    params, mask, length = _validate(params, log_lik, mask, length)
+    return _viterbi_kernel(params, log_lik, mask, length, censored=bool(censored))
+
+
+def posterior(params: HSMMParams, log_lik: Array, mask: Array | None = None,
+              length: Array | int | None = None, censored: bool = False) -> Posterior:
+    """HSMM forward-backward: state marginals and the expected counts of EM.
+
+    With beta_t(k) = p(data after t | a segment of k ends at t) and
+    xi(k, s, d) = start_s(k) p_k(d) prod_{u=s..s+d-1} b_k(xi_u) beta_{s+d-1}(k) / p(data), the
+    posterior of a segment of k covering s..s+d-1: gamma_t(k) sums xi over segments covering t,
+    the duration counts sum xi over s, the transition counts sum alpha_{s-1}(h) a_hk
+    bstart_s(k) / p(data) over s. Memory O(T K D) (the forward messages are kept).
+    Arguments as in `forward`; returns a Posterior.
+    """
+    params, mask, length = _validate(params, log_lik, mask, length)
+    return _posterior_kernel(params, log_lik, mask, length, censored=bool(censored))
+
+
+def duration_logpmf(mu: Array, sigma: Array, D: int) -> Array:
+    """[K, D] log p_k(d) = log N(d | mu_k, sigma_k^2) / sum_{d'=1..D} N(d' | mu_k, sigma_k^2).
+
+    The Gaussian duration model of the HSMM papers (N(tau | mu_k^D, sigma_k^D)), discretised on
+    d = 1..D and normalised in log space (log-softmax), so it stays finite for mu_k far outside
+    1..D.
+
+    Args:
+      mu: [K] duration means (in steps).
+      sigma: [K] duration standard deviations, > 0.
+      D: maximum duration, a Python int >= 1.
+    """
+    D = check_int("D", D, low=1)
+    dims = check_array("mu", mu, ("K",))
+    check_array("sigma", sigma, ("K",), dims=dims)
+    if is_concrete(sigma) and np.any(np.asarray(sigma) <= 0):
+        raise ValueError(f"sigma: expected values > 0, got minimum {np.min(np.asarray(sigma))}")
+    mu = jnp.asarray(mu)
+    dtype = jnp.result_type(mu, sigma, jnp.float32)
+    d = jnp.arange(1, D + 1, dtype=dtype)
+    z = (d[None, :] - jnp.asarray(mu, dtype)[:, None]) / jnp.asarray(sigma, dtype)[:, None]
+    return jax.nn.log_softmax(-0.5 * z * z, axis=1)
