@@ -16,6 +16,7 @@ from pathlib import Path
 from experiments import bench
 
 BENCHMARKS = {
+    "ceilings": "experiments.bench_ceilings",
     "hsmm_kernels": "experiments.bench_hsmm",
     "envs": "experiments.bench_envs",
     "armdn_train_step": "experiments.bench_armdn",

@@ -10,6 +10,10 @@ from hsmm.inference import (
     posterior,
     viterbi,
 )
+from hsmm import gaussian, learn, lqt, sequence, tpgmm
+from hsmm.gaussian import Frames
+from hsmm.learn import Skill
+from hsmm.sequence import cascade, independent, plan, reproduce
 
 __all__ = [
     "ForwardResult",
@@ -20,4 +24,15 @@ __all__ = [
     "forward",
     "posterior",
     "viterbi",
+    "Frames",
+    "Skill",
+    "cascade",
+    "plan",
+    "reproduce",
+    "independent",
+    "gaussian",
+    "learn",
+    "lqt",
+    "sequence",
+    "tpgmm",
 ]
