@@ -15,6 +15,7 @@ from experiments.cli import add_config_arguments, config_from_args
 # subcommand -> (module, one-line description)
 SUBCOMMANDS = {
     "quickstart": ("experiments.quickstart", "the main job: the whole pipeline on a CPU laptop, with a results table"),
+    "demos": ("experiments.demos", "scripted-expert demonstrations of a scene -> dataset (.npz), with progress"),
     "hsmm-skills": ("experiments.hsmm_skills_demo", "learn two 2-D TP-HSMM skills, sequence them at new task parameters, plot"),
     "bench": ("experiments.benchmarks", "run the benchmarks: one JSON each and a Markdown table"),
 }

@@ -7,8 +7,8 @@
   </asset>
   <worldbody>
     <light pos="0.5 0 1.5" dir="0 0 -1" directional="true"/>
-    <camera name="front" pos="1.6 0 0.7" xyaxes="0 1 0 -0.35 0 0.94"/>
-    <geom name="table" type="plane" pos="0.6 0 0" size="0.6 0.6 0.02" material="table"/>
+    <camera name="front" pos="1.5 0 0.75" xyaxes="0 1 0 -0.45 0 0.89"/>
+    <geom name="table" type="plane" pos="0.6 0 0" size="0.6 0.6 0.02" material="table" rgba="1 1 1 1"/>
     <body name="goal" mocap="true" pos="0.6 0 0.2">
       <site name="goal" type="sphere" size="0.015" rgba="0 0.8 0 0.6"/>
     </body>

@@ -5,6 +5,10 @@ RethinkRobotics URDF). Collision geometry is primitive (capsules, boxes) and, fo
 broadphase), no arm geom collides: every contact of a scene is an explicit <pair> declared by
 the scene file (fingers-block, block-table, block-block). Gravity compensation on the arm and
 gripper bodies stands in for the robot's own controller, so the servos track without sag.
+The servos are affine actuators (force = kp (ctrl - q) - kv qdot, clipped to the force
+range). Note: while a servo saturates, C MuJoCo's and MJX-Warp's implicitfast drop its kv from
+the velocity derivative, MJX's JAX backend keeps it, so the JAX backend departs from C MuJoCo
+during saturation (tests/envs/test_backends.py measures both regimes).
 
 Actuators (ctrl order): right_j0..right_j6 position servos (radians), then the two finger
 servos (finger_l, finger_r: opening of each finger in metres, 0 closed .. 0.04 open).

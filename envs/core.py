@@ -1,0 +1,357 @@
+"""Scene machinery shared by reach / pick_place / stack: State, the Env base, backends, rollout.
+
+An env is a pure pair `reset(key) -> State`, `step(state, action) -> State` over one scene
+(batch with `jax.vmap`). The simulator is MJX with either backend, chosen by `config.impl`:
+
+  - "jax": MJX's XLA implementation (differentiable; the default on GPUs),
+  - "warp": MJX's Warp implementation (fast on CPUs; the default there),
+  - "auto": "warp" when `jax.default_backend() == "cpu"`, else "jax".
+
+The Warp backend shares one contact buffer of `naconmax` entries among all worlds of a vmapped
+batch, so `naconmax` must cover `contacts_per_env * batch` (the default covers a batch of
+`max_batch`); MJX's JAX backend allocates the scene's contact pairs per world.
+
+Action (contract): float32 [8] = 7 absolute joint-position targets (clipped to the joint
+ranges) + 1 gripper command in [0, 1] (0 open, 1 closed). Each `step` holds the targets for
+`ctrl_dt / sim_dt` physics steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs import sawyer
+
+TASKS = ("reach", "pick_place", "stack")
+ACTION_DIM = 8
+NO_CHANGE = 2**30  # goal-change step of an episode whose goal never changes
+
+
+def default_impl() -> str:
+    """'warp' on CPUs (MJX's JAX backend is ~100x slower there), 'jax' on accelerators."""
+    return "warp" if jax.default_backend() == "cpu" else "jax"
+
+
+def resolve_impl(impl: str) -> str:
+    if impl == "auto":
+        return default_impl()
+    if impl not in ("jax", "warp"):
+        raise ValueError(f"impl: expected 'auto', 'jax' or 'warp', got {impl!r}")
+    return impl
+
+
+@struct.dataclass
+class State:
+    """One environment's state (a pytree; batch with vmap).
+
+    Attributes:
+      data: the mjx.Data of the simulation.
+      obs: dict of float32 arrays: "qpos" [7], "qvel" [7], "gripper" [1] (measured finger
+        opening, 0 closed .. 1 open), "ee_pos" [3], "phi" [n_phi] (task input), "psi" [3]
+        (one-hot task description over TASKS).
+      reward: [] float32, the scene's shaped reward (negative distances).
+      done: [] bool, True once `step >= horizon`.
+      metrics: dict of [] arrays, including "success" (bool: the scene's success test now).
+      info: dict: "step" [] int32 (control steps taken), the goal schedule "goal_0" [3],
+        "goal_1" [3], "change_step" [] int32 (goal_1 applies from that step on; NO_CHANGE if
+        never), "goal" [3] (current), "frames_A" [P, 3, 3], "frames_b" [P, 3] (task frames,
+        world first), "gripper_cmd" [] float32 (last command), plus scene extras.
+    """
+
+    data: mjx.Data
+    obs: dict[str, jax.Array]
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict[str, jax.Array]
+    info: dict[str, Any]
+
+
+class Policy(NamedTuple):
+    """A pure policy: `init(params, obs, key) -> carry`, `apply(params, obs, carry, key) -> (action, carry)`."""
+
+    init: Callable[..., Any]
+    apply: Callable[..., Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Settings common to all scenes (each scene's Config extends it).
+
+    Attributes:
+      ctrl_dt: control period (s): one `step`.
+      sim_dt: physics time step (s).
+      horizon: episode length in control steps (`done` afterwards).
+      impl: "auto" | "jax" | "warp" (module docstring).
+      max_batch: the largest batch the Warp contact buffer is sized for (naconmax = 0 only).
+      naconmax: Warp contact buffer size shared by a batch (0: contacts_per_env * max_batch).
+      njmax: constraint rows per world (0: the scene's default).
+      goal_change_prob: probability that an episode's goal (reach) / target (pick_place)
+        moves once, mid-episode.
+      goal_change_time: (lo, hi) seconds: uniform range of the change time.
+    """
+
+    ctrl_dt: float = 0.025
+    sim_dt: float = 0.005
+    horizon: int = 120
+    impl: str = "auto"
+    max_batch: int = 4096
+    naconmax: int = 0
+    njmax: int = 0
+    goal_change_prob: float = 0.5
+    goal_change_time: tuple[float, float] = (0.8, 1.6)
+
+    @property
+    def n_substeps(self) -> int:
+        return max(1, int(round(self.ctrl_dt / self.sim_dt)))
+
+
+def validate_config(config: EnvConfig) -> None:
+    if config.sim_dt <= 0 or config.ctrl_dt < config.sim_dt:
+        raise ValueError(f"ctrl_dt, sim_dt: expected ctrl_dt >= sim_dt > 0, got {config.ctrl_dt}, {config.sim_dt}")
+    if abs(config.ctrl_dt / config.sim_dt - config.n_substeps) > 1e-6:
+        raise ValueError(f"ctrl_dt: expected a multiple of sim_dt={config.sim_dt}, got {config.ctrl_dt}")
+    if config.horizon < 1:
+        raise ValueError(f"horizon: expected >= 1, got {config.horizon}")
+    if not 0.0 <= config.goal_change_prob <= 1.0:
+        raise ValueError(f"goal_change_prob: expected in [0, 1], got {config.goal_change_prob}")
+    lo, hi = config.goal_change_time
+    if not 0.0 <= lo <= hi:
+        raise ValueError(f"goal_change_time: expected 0 <= lo <= hi, got {config.goal_change_time}")
+    resolve_impl(config.impl)
+
+
+def yaw_rotation(yaw: jax.Array) -> jax.Array:
+    """R_z(yaw) [3, 3]."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    z, o = jnp.zeros_like(yaw), jnp.ones_like(yaw)
+    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+
+
+def yaw_quat(yaw: jax.Array) -> jax.Array:
+    """Quaternion (w, x, y, z) of R_z(yaw)."""
+    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
+
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+    """Rotation matrix [3, 3] of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.stack([
+        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
+        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
+        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
+    ])
+
+
+class Env:
+    """Base of the scenes: the model on the chosen backend, action mapping, substepping, obs.
+
+    Subclasses set `name`, `n_phi`, `contacts_per_env`, and implement `_reset_task(key)` ->
+    (qpos [nq], info extras) and `_task(data, info) -> (phi, reward, success, metrics, frames)`.
+    """
+
+    name: str = ""
+    n_phi: int = 3
+    contacts_per_env: int = 0
+
+    def __init__(self, config: EnvConfig):
+        validate_config(config)
+        self.config = config
+        self.impl = resolve_impl(config.impl)
+        m = sawyer.load_model(self.name)
+        m.opt.timestep = config.sim_dt
+        if self.impl == "warp":
+            import warp
+
+            warp.config.quiet = True  # no per-kernel "Module ... load" lines
+        self.mj_model = m
+        self.mjx_model = mjx.put_model(m, impl=self.impl)
+        self.kin = sawyer.default_kinematics()
+        self.psi = np.eye(len(TASKS), dtype=np.float32)[TASKS.index(self.name)]
+        self.arm_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in sawyer.ARM_JOINTS])
+        self.arm_dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in sawyer.ARM_JOINTS])
+        self.finger_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in sawyer.FINGER_JOINTS])
+        self.ee_site = m.site(sawyer.EE_SITE).id
+        self.ctrl_lo = np.asarray(m.actuator_ctrlrange[:7, 0], np.float32)
+        self.ctrl_hi = np.asarray(m.actuator_ctrlrange[:7, 1], np.float32)
+        self.home_qpos = np.asarray(m.key_qpos[0], np.float32)
+        self.njmax = config.njmax or (16 + 4 * self.contacts_per_env)
+        self.naconmax = config.naconmax or max(1, self.contacts_per_env * config.max_batch)
+
+    # ----------------------------------------------------------------- simulation helpers
+    def make_data(self) -> mjx.Data:
+        """A fresh mjx.Data of the scene for the chosen backend."""
+        if self.impl == "warp":
+            return mjx.make_data(self.mj_model, impl="warp", naconmax=self.naconmax, njmax=self.njmax)
+        return mjx.make_data(self.mjx_model)
+
+    def action_to_ctrl(self, action: jax.Array) -> jax.Array:
+        """[8] action -> [9] ctrl: clipped joint targets, both fingers at 0.04 (1 - command)."""
+        q = jnp.clip(action[:7], self.ctrl_lo, self.ctrl_hi)
+        g = jnp.clip(action[7], 0.0, 1.0)
+        f = sawyer.FINGER_OPEN * (1.0 - g)
+        return jnp.concatenate([q, jnp.stack([f, f])]).astype(jnp.float32)
+
+    def physics(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+        """Hold `ctrl` for `n_substeps` MJX steps."""
+        data = data.replace(ctrl=ctrl)
+        return jax.lax.fori_loop(0, self.config.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+
+    def current_goal(self, info: dict[str, Any], step: jax.Array) -> jax.Array:
+        return jnp.where(step >= info["change_step"], info["goal_1"], info["goal_0"])
+
+    def sample_schedule(self, key: jax.Array, goal_0: jax.Array, goal_1: jax.Array) -> dict[str, jax.Array]:
+        """The goal-change schedule: with prob. goal_change_prob the goal becomes goal_1 at a
+        uniform time in goal_change_time (converted to a control step)."""
+        c = self.config
+        k1, k2 = jax.random.split(key)
+        change = jax.random.bernoulli(k1, c.goal_change_prob)
+        t = jax.random.uniform(k2, (), minval=c.goal_change_time[0], maxval=c.goal_change_time[1])
+        step = jnp.round(t / c.ctrl_dt).astype(jnp.int32)
+        return {"goal_0": goal_0, "goal_1": goal_1,
+                "change_step": jnp.where(change, step, NO_CHANGE).astype(jnp.int32)}
+
+    def observe(self, data: mjx.Data, phi: jax.Array) -> dict[str, jax.Array]:
+        f = data.qpos[self.finger_qadr]
+        return {
+            "qpos": data.qpos[self.arm_qadr].astype(jnp.float32),
+            "qvel": data.qvel[self.arm_dadr].astype(jnp.float32),
+            "gripper": (jnp.sum(f) / (2 * sawyer.FINGER_OPEN))[None].astype(jnp.float32),
+            "ee_pos": data.site_xpos[self.ee_site].astype(jnp.float32),
+            "phi": phi.astype(jnp.float32),
+            "psi": jnp.asarray(self.psi),
+        }
+
+    def gripper_opening(self, data: mjx.Data) -> jax.Array:
+        return jnp.sum(data.qpos[self.finger_qadr]) / (2 * sawyer.FINGER_OPEN)
+
+    # ----------------------------------------------------------------- the pure interface
+    def reset(self, key: jax.Array) -> State:
+        """A new episode: randomised task parameters, the arm at home, fingers open."""
+        qpos, info = self._reset_task(key)
+        data = self.make_data()
+        ctrl = jnp.concatenate([jnp.asarray(self.home_qpos[:7]),
+                                jnp.full((2,), sawyer.FINGER_OPEN, jnp.float32)])
+        data = data.replace(qpos=qpos.astype(jnp.float32), qvel=jnp.zeros_like(data.qvel), ctrl=ctrl)
+        info = dict(info, step=jnp.zeros((), jnp.int32), gripper_cmd=jnp.zeros((), jnp.float32))
+        info["goal"] = self.current_goal(info, info["step"])
+        data = data.replace(mocap_pos=data.mocap_pos.at[0].set(info["goal"]))
+        data = mjx.forward(self.mjx_model, data)
+        return self._finish(data, info, done=jnp.zeros((), bool))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Apply `action` [8] for one control period; advance the goal schedule."""
+        info = dict(state.info)
+        step = info["step"] + 1
+        info["step"] = step
+        info["gripper_cmd"] = jnp.clip(action[7], 0.0, 1.0).astype(jnp.float32)
+        info["goal"] = self.current_goal(info, step)
+        data = state.data.replace(mocap_pos=state.data.mocap_pos.at[0].set(info["goal"]))
+        data = self.physics(data, self.action_to_ctrl(action))
+        return self._finish(data, info, done=step >= self.config.horizon)
+
+    def _finish(self, data: mjx.Data, info: dict[str, Any], done: jax.Array) -> State:
+        phi, reward, success, metrics, (fa, fb) = self._task(data, info)
+        info = dict(info, frames_A=fa, frames_b=fb)
+        metrics = dict(metrics, success=success)
+        return State(data=data, obs=self.observe(data, phi), reward=reward.astype(jnp.float32),
+                     done=jnp.asarray(done), metrics=metrics, info=info)
+
+    def _reset_task(self, key: jax.Array):
+        raise NotImplementedError
+
+    def _task(self, data: mjx.Data, info: dict[str, Any]):
+        raise NotImplementedError
+
+
+def world_frame() -> tuple[jax.Array, jax.Array]:
+    return jnp.eye(3, dtype=jnp.float32), jnp.zeros(3, jnp.float32)
+
+
+def stack_frames(*frames: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    return (jnp.stack([a for a, _ in frames]).astype(jnp.float32),
+            jnp.stack([b for _, b in frames]).astype(jnp.float32))
+
+
+# --------------------------------------------------------------------------- rollout
+class Trajectory(NamedTuple):
+    """A batch of rollouts (E envs, T = horizon steps).
+
+    Attributes:
+      obs: dict of [E, T, ...]: the observation the policy acted on at each step.
+      action: [E, T, 8] the actions.
+      reward: [E, T] reward after each step.
+      done: [E, T] done after each step.
+      success: [E, T] the success metric after each step.
+      goal: [E, T, 3] the current goal after each step (schedule applied).
+      final_obs: dict of [E, ...] the observation after the last step.
+    """
+
+    obs: dict[str, jax.Array]
+    action: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    success: jax.Array
+    goal: jax.Array
+    final_obs: dict[str, jax.Array]
+
+
+def episode(env: Env, policy: Policy, params: Any, key: jax.Array, horizon: int) -> Trajectory:
+    """One episode: reset, then `horizon` policy steps in a lax.scan (unbatched)."""
+    k_reset, k_init, k_run = jax.random.split(key, 3)
+    state = env.reset(k_reset)
+    carry = policy.init(params, state.obs, k_init)
+
+    def body(c, k):
+        state, carry = c
+        action, carry = policy.apply(params, state.obs, carry, k)
+        nxt = env.step(state, jnp.asarray(action, jnp.float32))
+        out = (state.obs, action, nxt.reward, nxt.done, nxt.metrics["success"], nxt.info["goal"])
+        return (nxt, carry), out
+
+    (state, _), (obs, act, rew, done, succ, goal) = jax.lax.scan(
+        body, (state, carry), jax.random.split(k_run, horizon))
+    return Trajectory(obs, act, rew, done, succ, goal, state.obs)
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_rollout(env: Env, policy: Policy, n_envs: int, horizon: int):
+    def run(params, key):
+        keys = jax.random.split(key, n_envs)
+        traj = jax.vmap(lambda k: episode(env, policy, params, k, horizon))(keys)
+        metrics = {
+            "success": traj.success[:, -1],
+            "success_rate": jnp.mean(traj.success[:, -1].astype(jnp.float32)),
+            "return": jnp.sum(traj.reward, axis=1),
+        }
+        return traj, metrics
+
+    return jax.jit(run)
+
+
+def rollout(env: Env, policy: Policy, params: Any, key: jax.Array, n_envs: int, horizon: int | None = None):
+    """Roll `policy` out in `n_envs` independent episodes: jit(vmap(reset + lax.scan(step))).
+
+    Returns (Trajectory with leading axes [n_envs, horizon], metrics) where metrics has
+    "success" [n_envs] (success at the last step), "success_rate" [] and "return" [n_envs].
+    The env applies its own goal-change schedule inside `step`. Compiled functions are cached
+    per (env, policy, n_envs, horizon).
+    """
+    horizon = env.config.horizon if horizon is None else horizon
+    if not isinstance(policy, Policy):
+        raise ValueError(f"policy: expected envs.Policy(init, apply), got {type(policy).__name__}")
+    if int(n_envs) < 1 or int(horizon) < 1:
+        raise ValueError(f"n_envs, horizon: expected >= 1, got {n_envs}, {horizon}")
+    if env.impl == "warp" and n_envs * env.contacts_per_env > env.naconmax:
+        raise ValueError(f"n_envs: {n_envs} envs need naconmax >= {n_envs * env.contacts_per_env}, "
+                         f"the env has {env.naconmax} (make it with a larger max_batch or naconmax)")
+    return _compiled_rollout(env, policy, int(n_envs), int(horizon))(params, key)

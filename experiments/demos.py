@@ -1,0 +1,126 @@
+"""Generate scripted-expert demonstrations of one scene and write them as a dataset (.npz).
+
+    python -m experiments demos --task pick_place --n 50 --out experiments/results/demos/pick_place.npz
+
+The expert (envs.expert) plans minimum-jerk task-space segments, solves IK and executes them in
+the MJX scene, in batches of --batch episodes under one jit(vmap); the file format is
+envs/data.py's. A summary (success rate, grasp modes, timing) is written beside the dataset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    task: str = dataclasses.field(default="pick_place", metadata={
+        "help": "scene: reach, pick_place or stack", "choices": ("reach", "pick_place", "stack")})
+    n: int = dataclasses.field(default=50, metadata={"help": "number of demonstrations"})
+    out: str = dataclasses.field(default="experiments/results/demos/demos.npz",
+                                 metadata={"help": "output .npz path (written atomically)"})
+    seed: int = dataclasses.field(default=0, metadata={"help": "PRNG seed"})
+    backend: str = dataclasses.field(default="auto", metadata={
+        "help": "MJX backend: auto (warp on CPU, jax on GPU), jax or warp", "choices": ("auto", "jax", "warp")})
+    batch: int = dataclasses.field(default=64, metadata={"help": "episodes simulated together"})
+    goal_change_prob: float = dataclasses.field(default=-1.0, metadata={
+        "help": "probability of a mid-episode goal change (negative: the scene's default)"})
+    only_success: bool = dataclasses.field(default=False, metadata={
+        "help": "keep only successful demonstrations (more batches are run until n are collected)"})
+    plot: int = dataclasses.field(default=4, metadata={
+        "help": "plot the end-effector paths of the first PLOT demonstrations (PNG beside the dataset)"})
+    render: bool = dataclasses.field(default=False, metadata={
+        "help": "render the first demonstration (mp4 + PNG strip beside the dataset; needs EGL/OSMesa)"})
+
+    def __post_init__(self):
+        if self.n < 1 or self.batch < 1:
+            raise ValueError(f"n, batch: expected >= 1, got {self.n}, {self.batch}")
+        if not self.out.endswith(".npz"):
+            raise ValueError(f"out: expected a .npz path, got {self.out!r}")
+
+
+def generate(config: Config, progress=None):
+    """Run the expert; return (Demos, summary dict)."""
+    import envs
+    from envs import data, expert
+
+    overrides = {"impl": config.backend, "max_batch": config.batch}
+    if config.goal_change_prob >= 0:
+        overrides["goal_change_prob"] = config.goal_change_prob
+    env = envs.make(config.task, **overrides)
+    key = jax.random.key(config.seed)
+    chunks, kept, tried, t0 = [], 0, 0, time.perf_counter()
+    while kept < config.n:
+        if tried >= 4 * config.n + config.batch:
+            raise RuntimeError(f"only {kept} successful demonstrations after {tried} episodes")
+        key, sub = jax.random.split(key)
+        demo = expert.to_numpy(expert.demonstrations(env, sub, config.batch))
+        tried += config.batch
+        if config.only_success:
+            demo = {k: v[demo["success"]] for k, v in demo.items()}
+        chunks.append(demo)
+        kept += len(demo["success"])
+        if progress is not None:
+            progress(min(kept, config.n), tried)
+    cat = {k: np.concatenate([c[k] for c in chunks])[: config.n] for k in chunks[0]}
+    all_success = np.concatenate([c["success"] for c in chunks]) if not config.only_success else None
+    demos = data.from_expert(config.task, expert.Demo(**cat))
+    first = {k: cat[k][: max(config.plot, 1)] for k in ("ee_pos", "goal", "sim_qpos", "length")}
+    summary = {
+        "task": config.task, "n": config.n, "episodes_run": tried, "backend": env.impl,
+        "success_rate": float(np.mean(all_success)) if all_success is not None else kept / tried,
+        "grasp_mode_counts": {str(m): int(c) for m, c in zip(*np.unique(cat["grasp_mode"], return_counts=True))},
+        "mean_length": float(np.mean(cat["length"])), "max_ik_error_m": float(np.max(cat["ik_error"])),
+        "seconds": time.perf_counter() - t0, "jax_backend": jax.default_backend(),
+    }
+    summary["_first"] = first
+    return demos, summary
+
+
+def run(config: Config) -> dict:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from envs import data
+    from experiments.runs import write_json_atomic
+
+    console = Console()
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console) as bar:
+        task = bar.add_task(f"{config.task} demos", total=config.n, info="compiling...")
+        demos, summary = generate(config, lambda k, t: bar.update(task, completed=k, info=f"{t} episodes run"))
+    first = summary.pop("_first")
+    path = data.save(config.out, demos)
+    out = Path(config.out)
+    if config.plot > 0:
+        from envs import render
+
+        n = min(config.plot, config.n)
+        L = int(first["length"][:n].max())
+        png = render.plot_ee_path(first["ee_pos"][:n], first["goal"][:n], out.with_suffix(".paths.png"),
+                                  title=f"{config.task}: expert end-effector paths (goal changes marked)", length=L)
+        summary["path_plot"] = str(png)
+    if config.render:
+        from envs import render
+
+        ok, why = render.gl_available()
+        if ok:
+            L = int(first["length"][0])
+            frames = render.render_frames(config.task, first["sim_qpos"][0, :L], first["goal"][0, :L])
+            summary["strip"] = str(render.save_strip(frames, out.with_suffix(".strip.png"), n=8))
+            try:
+                summary["video"] = str(render.save_mp4(frames, out.with_suffix(".mp4"), fps=1 / 0.025))
+            except RuntimeError as e:
+                console.print(f"[yellow]no mp4: {e}")
+        else:
+            console.print(f"[yellow]not rendering: {why}")
+    write_json_atomic(Path(config.out).with_suffix(".summary.json"), {"config": dataclasses.asdict(config), **summary})
+    console.print(f"wrote {path}: {config.n} demonstrations of {config.task}, expert success "
+                  f"{summary['success_rate']:.1%} over {summary['episodes_run']} episodes "
+                  f"({summary['seconds']:.0f} s, backend {summary['backend']})")
+    return summary
