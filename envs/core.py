@@ -347,8 +347,9 @@ def rollout(env: Env, policy: Policy, params: Any, key: jax.Array, n_envs: int, 
     per (env, policy, n_envs, horizon).
     """
     horizon = env.config.horizon if horizon is None else horizon
-    if not isinstance(policy, Policy):
-        raise ValueError(f"policy: expected envs.Policy(init, apply), got {type(policy).__name__}")
+    if not (callable(getattr(policy, "init", None)) and callable(getattr(policy, "apply", None))):
+        raise ValueError(f"policy: expected a Policy(init, apply) of two functions, got {type(policy).__name__}")
+    policy = Policy(policy.init, policy.apply)
     if int(n_envs) < 1 or int(horizon) < 1:
         raise ValueError(f"n_envs, horizon: expected >= 1, got {n_envs}, {horizon}")
     if env.impl == "warp" and n_envs * env.contacts_per_env > env.naconmax:

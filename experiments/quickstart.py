@@ -1,7 +1,17 @@
-"""`python -m experiments quickstart`: the main job on a CPU laptop.
+"""`python -m experiments quickstart`: the main job, end to end, on a CPU laptop (minutes).
 
-Runs each stage of the pipeline that the library provides and prints what it did, with
-timings, into a results table; writes `config.json` and `metrics.json` to a run folder.
+1. Scripted-expert demonstrations of the reach scene (MJX, Warp backend on CPUs), with goal
+   changes mid-episode.
+2. Trains the auto-conditioned LSTM-MDN (armdn) on them, the whole loop under one jit.
+3. Evaluates it closed-loop in a batch of fresh episodes with mid-episode goal changes,
+   longer than every demonstration, and reports the success rate (end effector within 2 cm of
+   the current goal at the end).
+4. Smooths one generated joint trajectory with the trajectory optimiser.
+5. Learns two TP-HSMM skills (hsmm) from 2-D demonstrations, sequences them with the KL-based
+   cascade and the modified Viterbi at new task parameters, retrieves the path by LQT.
+
+Prints a results table and the paths of the plots; writes config.json, metrics.json and the
+plots to a new run folder.
 """
 
 from __future__ import annotations
@@ -14,29 +24,119 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from experiments import bench
 from experiments.runs import make_run_dir, write_json_atomic
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    out: str = dataclasses.field(default="runs", metadata={"help": "folder for the run folder"})
+    out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})
     seed: int = dataclasses.field(default=0, metadata={"help": "PRNG seed"})
+    n_demos: int = dataclasses.field(default=48, metadata={"help": "reach demonstrations"})
+    train_steps: int = dataclasses.field(default=1500, metadata={"help": "armdn optimiser steps"})
+    hidden: int = dataclasses.field(default=64, metadata={"help": "LSTM hidden units per layer (3 layers)"})
+    n_eval: int = dataclasses.field(default=64, metadata={"help": "evaluation episodes"})
+    eval_horizon: int = dataclasses.field(default=160, metadata={"help": "evaluation steps (demos: 120)"})
+    backend: str = dataclasses.field(default="auto", metadata={
+        "help": "MJX backend: auto (warp on CPU, jax on GPU), jax or warp", "choices": ("auto", "jax", "warp")})
+
+    def __post_init__(self):
+        for name in ("n_demos", "train_steps", "hidden", "n_eval", "eval_horizon"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
 
 
-def stage_device(config: Config) -> dict[str, Any]:
-    """Which device JAX runs on, and a jitted matmul timed by the benchmark harness."""
-    x = jax.random.normal(jax.random.key(config.seed), (256, 256))
-    rec = bench.time_fn("matmul 256", jax.jit(lambda a: a @ a), x, n_runs=5)
-    return {"device": rec["device"]["device_kind"], "backend": rec["device"]["backend"],
-            "matmul_256_ms": 1e3 * rec["median_s"], "compile_s": rec["compile_s"]}
+def stage_demos(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
+    """Expert demonstrations of `reach` (with goal changes), saved as a dataset."""
+    from experiments import demos as demos_cmd
+
+    cfg = demos_cmd.Config(task="reach", n=config.n_demos, out=str(run_dir / "reach_demos.npz"), seed=config.seed,
+                           backend=config.backend, batch=min(64, config.n_demos), plot=0)
+    demos, summary = demos_cmd.generate(cfg)
+    from envs import data
+
+    data.save(cfg.out, demos)
+    ctx["demos"] = demos
+    lengths = np.asarray(demos.lengths)
+    return {"n": int(len(lengths)), "expert_success": summary["success_rate"], "max_length": int(lengths.max()),
+            "dataset": cfg.out}
 
 
-STAGES: list[tuple[str, Callable[[Config], dict[str, Any]]]] = [
-    ("device and harness check", stage_device),
+def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
+    """Auto-conditioned LSTM-MDN (u = v = 5) trained on the demonstrations."""
+    from armdn import model as M
+    from armdn import train as T
+    from armdn.unroll import UnrollConfig
+
+    data = T.data_from_demos(ctx["demos"])
+    n_phi = int(np.asarray(ctx["demos"].phi).shape[-1])
+    tcfg = T.TrainConfig(model=M.ModelConfig(n_phi=n_phi, hidden=config.hidden, n_components=5),
+                         unroll=UnrollConfig(u=5, v=5), batch_size=16, n_steps=config.train_steps,
+                         learning_rate=3e-3)
+    result = jax.jit(T.make_train(tcfg))(jax.random.key(config.seed), data)
+    loss = np.asarray(result.metrics["loss"])
+    ckpt = T.save_checkpoint(run_dir / "armdn_checkpoint", result.state, tcfg)
+    ctx["train"] = (tcfg, result.state)
+    k = max(1, len(loss) // 20)
+    return {"nll_first": float(loss[:k].mean()), "nll_last": float(loss[-k:].mean()), "checkpoint": str(ckpt)}
+
+
+def stage_eval(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
+    """Closed-loop rollouts in fresh reach episodes with goal changes, longer than the demos."""
+    import envs
+    from armdn.policy import make_policy, policy_params
+
+    tcfg, state = ctx["train"]
+    env = envs.make("reach", impl=config.backend, goal_change_prob=1.0, horizon=config.eval_horizon,
+                    max_batch=config.n_eval)
+    policy = make_policy(tcfg.model, how="mean")
+    traj, metrics = envs.rollout(env, policy, policy_params(state.params, state.norm),
+                                 jax.random.key(config.seed + 1), config.n_eval, config.eval_horizon)
+    ee = np.asarray(traj.final_obs["ee_pos"])
+    goal = np.asarray(traj.goal[:, -1])
+    dist = np.linalg.norm(ee - goal, axis=-1)
+    ctx["traj"] = traj
+    from envs import render
+
+    png = render.plot_ee_path(np.asarray(traj.obs["ee_pos"][:4]), np.asarray(traj.goal[:4]), run_dir / "armdn_reach_paths.png",
+                              title="armdn (auto-conditioned LSTM-MDN): end-effector paths, goal changed mid-episode",
+                              length=config.eval_horizon)
+    return {"episodes": config.n_eval, "success_rate": float(metrics["success_rate"]),
+            "median_final_dist_cm": float(100 * np.median(dist)), "plot": str(png)}
+
+
+def stage_smooth(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
+    """The trajectory optimiser on one generated joint trajectory (first point pinned)."""
+    import armdn
+
+    q = np.asarray(ctx["traj"].obs["qpos"][0])
+    qs = np.asarray(armdn.smooth(q, 10.0, q_start=q[0]))
+    rough = lambda x: float(np.sum(np.diff(x, 2, axis=0) ** 2))
+    return {"gamma": 10.0, "roughness_before": rough(q), "roughness_after": rough(qs),
+            "max_deviation_rad": float(np.abs(qs - q).max())}
+
+
+def stage_hsmm(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
+    """TP-HSMM skills learned separately, cascaded, planned start-to-goal, retrieved by LQT."""
+    from experiments import hsmm_skills_demo as H
+
+    res = H.run(H.Config(compare_sgd=False, out=str(run_dir / "hsmm_sequencing.png")))
+    out = {}
+    for slot in ("left", "right"):
+        out[f"{slot}_goal_plan_error"] = res[f"goal_{slot}"]["plan_final_error"]
+        out[f"{slot}_goal_independent_error"] = res[f"goal_{slot}"]["independent_final_error"]
+    return {**out, "plot": str(run_dir / "hsmm_sequencing.png")}
+
+
+STAGES: list[tuple[str, Callable[[Config, Path, dict], dict[str, Any]]]] = [
+    ("reach demonstrations (expert)", stage_demos),
+    ("armdn training", stage_train),
+    ("armdn closed-loop evaluation", stage_eval),
+    ("trajectory smoothing", stage_smooth),
+    ("hsmm skill sequencing (2-D)", stage_hsmm),
 ]
 
 
@@ -44,21 +144,29 @@ def run(config: Config) -> dict[str, Any]:
     console = Console()
     run_dir = make_run_dir(config.out, "quickstart")
     write_json_atomic(run_dir / "config.json", config)
+    console.print(f"quickstart: JAX on {jax.default_backend()}, run folder {run_dir}")
     results: dict[str, Any] = {}
-    table = Table(title="quickstart")
+    ctx: dict[str, Any] = {}
+    table = Table(title="quickstart results")
     table.add_column("stage")
     table.add_column("result")
     table.add_column("time (s)", justify="right")
-    for name, stage in STAGES:
-        with console.status(f"{name} ..."):
+    for i, (name, stage) in enumerate(STAGES):
+        with console.status(f"[{i + 1}/{len(STAGES)}] {name} ..."):
             t0 = time.perf_counter()
-            out = stage(config)
+            out = stage(config, run_dir, ctx)
             dt = time.perf_counter() - t0
+        console.print(f"[{i + 1}/{len(STAGES)}] {name}: done in {dt:.0f} s")
         results[name] = {**out, "wall_s": dt}
-        table.add_row(name, ", ".join(f"{k}={_short(v)}" for k, v in out.items()), f"{dt:.1f}")
+        table.add_row(name, ", ".join(f"{k}={_short(v)}" for k, v in out.items() if k not in ("plot", "dataset", "checkpoint")),
+                      f"{dt:.0f}")
         write_json_atomic(run_dir / "metrics.json", results)
     console.print(table)
-    console.print(f"wrote {run_dir / 'config.json'} and {run_dir / 'metrics.json'}")
+    for r in results.values():
+        for k in ("plot", "dataset", "checkpoint"):
+            if k in r:
+                console.print(f"{k}: {r[k]}")
+    console.print(f"metrics: {run_dir / 'metrics.json'}")
     return results
 
 

@@ -160,8 +160,17 @@ def test_policy_adapter_follows_model():
     np.testing.assert_allclose(float(action[7]), float(jnp.clip(pred[7], 0, 1)), atol=1e-6)
     # the next state uses the measured motion
     obs2 = dict(obs, qpos=obs["qpos"] + 0.05)
-    _, carry3 = apply(pp, obs2, carry2, jax.random.key(2))
+    action2, carry3 = apply(pp, obs2, carry2, jax.random.key(2))
     np.testing.assert_allclose(np.asarray(carry3.prev_qpos), np.asarray(obs2["qpos"]))
+    # by hand, step 2: s_1 = (measured delta, last gripper command, phi, psi); the target
+    # integrates the predicted delta onto the previous target (not onto the measured qpos)
+    s1 = jnp.concatenate([obs2["qpos"] - obs["qpos"], jnp.clip(pred[7:8], 0, 1), obs["phi"], obs["psi"]])
+    lstm1 = M.step(params, M.init_carry(cfg.model), M.normalize(norm, s0))[0]
+    pred1 = M.denormalize(norm, M.predict(params, M.step(params, lstm1, M.normalize(norm, s1))[1], how="mean"))
+    np.testing.assert_allclose(np.asarray(action2[:7]), np.asarray(action[:7] + pred1[:7]), rtol=1e-5, atol=1e-5)
+    measured = P.make_policy(cfg.model, how="mean", targets="measured")
+    action2m, _ = measured.apply(pp, obs2, carry2, jax.random.key(2))
+    np.testing.assert_allclose(np.asarray(action2m[:7]), np.asarray(obs2["qpos"] + pred1[:7]), rtol=1e-5, atol=1e-5)
     # vmap over environments works (what envs.rollout does)
     batched = jax.tree.map(lambda a: jnp.stack([a, a]), obs)
     c = jax.vmap(pol.init, in_axes=(None, 0, 0))(pp, batched, jax.random.split(jax.random.key(0), 2))
