@@ -75,13 +75,12 @@ def render_frames(scene: str | mujoco.MjModel, qpos: np.ndarray, goal: np.ndarra
 
 
 def save_mp4(frames: np.ndarray, path: str | os.PathLike, fps: float = 20.0) -> Path:
-    """Write frames [T, H, W, 3] as an mp4 (imageio + imageio-ffmpeg)."""
-    import imageio.v2 as imageio
-
+    """Write frames [T, H, W, 3] as an mp4 (imageio + imageio-ffmpeg: the `render` extra)."""
     try:
+        import imageio.v2 as imageio
         import imageio_ffmpeg  # noqa: F401  (ships its own ffmpeg binary)
     except ImportError:
-        raise RuntimeError("writing mp4 needs imageio-ffmpeg: pip install imageio-ffmpeg "
+        raise RuntimeError("writing mp4 needs imageio and imageio-ffmpeg: pip install -e '.[render]' "
                            "(or use save_strip for PNGs)") from None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -90,8 +89,11 @@ def save_mp4(frames: np.ndarray, path: str | os.PathLike, fps: float = 20.0) -> 
 
 
 def save_strip(frames: np.ndarray, path: str | os.PathLike, n: int = 6) -> Path:
-    """Write `n` evenly spaced frames side by side as one PNG."""
-    import imageio.v2 as imageio
+    """Write `n` evenly spaced frames side by side as one RGB PNG (imageio: the `render` extra)."""
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        raise RuntimeError("writing a PNG strip needs imageio: pip install -e '.[render]'") from None
 
     idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int)
     path = Path(path)
