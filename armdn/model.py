@@ -1,7 +1,19 @@
 """The state transition model p(s_{t+1} | s_t): a stack of LSTM layers and a mixture head.
 
 State layout (contract with `envs`): s_t = (delta q_t [n_dq], gripper command [n_gripper],
-phi_t [n_phi] task-specific input, psi [n_psi] task description), dimension S. The model
+phi_t [n_phi] task-specific input, psi [n_psi] task description), dimension S. Two config
+fields fix what the entries mean (`armdn.train.states_from_arrays` builds them from demos,
+`armdn.policy` from observations, both from these fields):
+
+- `delta="commanded"` (default): delta q_t = c_{t-1} - c_{t-2}, the last joint-target increment
+  sent, and the gripper entry is the last command g_{t-1} (c_{-1} = c_{-2} = q_0, g_{-1} = 0), so
+  the prediction for s_{t+1} is exactly the command to send at step t. With position servos the
+  measured motion lags the commands; predicting the commands reproduces the demonstrator's
+  speed. `delta="measured"`: delta q_t = q_t - q_{t-1}, the measured motion, and the gripper
+  command g_t.
+- `phi_frame="ee"` (default): phi_t holds the task points (goal, block, target: xyz triples)
+  relative to the end effector, p - x_ee, the error the motion must close, which is what lets
+  the closed loop correct itself; `phi_frame="world"`: phi_t as the scene gives it. The model
 predicts the first `out_dim` entries of s_{t+1}: the controlled part (delta q, gripper) by
 default (`predict="control"`; phi and psi are measured / given, never generated), or the whole
 state (`predict="state"`, the paper's literal p(s_{t+1} | s_t)).
@@ -46,6 +58,11 @@ class ModelConfig:
     covariance: str = dataclasses.field(default="isotropic", metadata={"help": "kernel covariance", "choices": ("isotropic", "diagonal")})
     head: str = dataclasses.field(default="mdn", metadata={"help": "output head", "choices": ("mdn", "mse")})
     predict: str = dataclasses.field(default="control", metadata={"help": "predicted part of s_{t+1}", "choices": ("control", "state")})
+    delta: str = dataclasses.field(default="commanded", metadata={
+        "help": "joint deltas in the state: last commanded target increment, or measured motion",
+        "choices": ("commanded", "measured")})
+    phi_frame: str = dataclasses.field(default="ee", metadata={
+        "help": "task points in phi: relative to the end effector (ee) or as given (world)", "choices": ("ee", "world")})
     min_scale: float = dataclasses.field(default=1e-3, metadata={"help": "lower bound on sigma (normalised units)"})
     forget_bias: float = dataclasses.field(default=1.0, metadata={"help": "initial forget-gate bias"})
 
@@ -62,6 +79,12 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.head: expected 'mdn' or 'mse', got {self.head!r}")
         if self.predict not in ("control", "state"):
             raise ValueError(f"ModelConfig.predict: expected 'control' or 'state', got {self.predict!r}")
+        if self.delta not in ("commanded", "measured"):
+            raise ValueError(f"ModelConfig.delta: expected 'commanded' or 'measured', got {self.delta!r}")
+        if self.phi_frame not in ("ee", "world"):
+            raise ValueError(f"ModelConfig.phi_frame: expected 'ee' or 'world', got {self.phi_frame!r}")
+        if self.phi_frame == "ee" and self.n_phi % 3:
+            raise ValueError(f"ModelConfig.phi_frame='ee': n_phi must hold xyz triples, got n_phi = {self.n_phi}")
         if not self.min_scale > 0:
             raise ValueError(f"ModelConfig.min_scale: expected > 0, got {self.min_scale!r}")
 
@@ -82,6 +105,19 @@ class ModelConfig:
         if self.head == "mse":
             return d
         return m + m * d + (m if self.covariance == "isotropic" else m * d)
+
+
+def task_input(phi, ee_pos, frame: str):
+    """phi as the state holds it: `frame="world"` returns phi; `frame="ee"` returns each xyz
+    triple p of phi [.., 3k] relative to the end effector ee_pos [.., 3], p - x_ee."""
+    if frame == "world":
+        return phi
+    if frame != "ee":
+        raise ValueError(f"frame: expected 'ee' or 'world', got {frame!r}")
+    xp = jnp if isinstance(phi, jax.Array) or isinstance(ee_pos, jax.Array) else __import__("numpy")
+    k = phi.shape[-1] // 3
+    rel = xp.reshape(phi, phi.shape[:-1] + (k, 3)) - ee_pos[..., None, :]
+    return xp.reshape(rel, phi.shape)
 
 
 @struct.dataclass

@@ -4,11 +4,13 @@
     params = policy_params(state.params, state.norm)        # from a TrainState / checkpoint
     traj, metrics = envs.rollout(env, policy, params, key, n_envs, horizon)
 
-Each step builds s_t = (qpos_t - qpos_{t-1}, last gripper command, phi_t, psi) from the
-observation dict (delta 0 at the first step, gripper command 0 = open before the first
-prediction), feeds it to the model, draws the next (delta q, gripper command) and sends the
-action [target_t, clip(gripper, 0, 1)]. The joint deltas in the state are the measured ones
-(closed loop), so the model sees where the arm actually went.
+Each step builds s_t from the observation dict in the model's state layout (`armdn.model`):
+delta q_t is the last commanded target increment (`delta="commanded"`) or the measured motion
+qpos_t - qpos_{t-1} (`"measured"`), 0 at the first step; the gripper entry is the last command
+(0 = open before the first prediction); phi_t is relative to the measured end effector
+(`phi_frame="ee"`) or as observed. It feeds s_t to the model, draws the next (delta q, gripper
+command) and sends the action [target_t, clip(gripper, 0, 1)]. The loop is closed through phi
+(and, with measured deltas, through the joint motion).
 
 The joint target: with `targets="integrate"` (default) target_t = target_{t-1} + delta q, starting
 from the measured q_0, so the commanded path advances by the predicted motion each step as the
@@ -44,12 +46,14 @@ class PolicyParams(NamedTuple):
 
 class PolicyCarry(NamedTuple):
     """Fields: lstm (Carry, [L, H] each), prev_qpos [n_dq], gripper [n_gripper] last command,
-    target [n_dq] last joint target sent (the measured q_0 before the first step)."""
+    target [n_dq] last joint target sent (the measured q_0 before the first step), delta [n_dq]
+    the last predicted joint increment (0 before the first step)."""
 
     lstm: M.Carry
     prev_qpos: jax.Array
     gripper: jax.Array
     target: jax.Array
+    delta: jax.Array
 
 
 def policy_params(params: M.Params, norm: M.Normalizer) -> PolicyParams:
@@ -57,9 +61,13 @@ def policy_params(params: M.Params, norm: M.Normalizer) -> PolicyParams:
     return PolicyParams(params, norm)
 
 
-def state_from_obs(obs: dict, prev_qpos: jax.Array, gripper: jax.Array) -> jax.Array:
-    """s_t [S] = (qpos - prev_qpos, gripper command, phi, psi) from a contract obs dict."""
-    return jnp.concatenate([obs["qpos"] - prev_qpos, gripper, obs["phi"], obs["psi"]]).astype(obs["qpos"].dtype)
+def state_from_obs(config: M.ModelConfig, obs: dict, carry: PolicyCarry) -> jax.Array:
+    """s_t [S] = (delta q, last gripper command, phi, psi) from a contract obs dict, in the layout
+    of `config` (delta: carry.delta if commanded, qpos - carry.prev_qpos if measured)."""
+    q = jnp.asarray(obs["qpos"])
+    dq = carry.delta if config.delta == "commanded" else q - carry.prev_qpos
+    phi = M.task_input(jnp.asarray(obs["phi"]), jnp.asarray(obs["ee_pos"]), config.phi_frame)
+    return jnp.concatenate([dq, carry.gripper, phi, obs["psi"]]).astype(q.dtype)
 
 
 def make_policy(config: M.ModelConfig, *, how: str = "sample", temperature: float = 1.0,
@@ -74,17 +82,18 @@ def make_policy(config: M.ModelConfig, *, how: str = "sample", temperature: floa
     def init(params: PolicyParams, obs: dict, key: jax.Array) -> PolicyCarry:
         del key
         q = jnp.asarray(obs["qpos"])
-        return PolicyCarry(M.init_carry(config, (), q.dtype), q, jnp.zeros((config.n_gripper,), q.dtype), q)
+        return PolicyCarry(M.init_carry(config, (), q.dtype), q, jnp.zeros((config.n_gripper,), q.dtype), q,
+                           jnp.zeros_like(q))
 
     def apply(params: PolicyParams, obs: dict, carry: PolicyCarry, key: jax.Array):
         q = jnp.asarray(obs["qpos"])
-        s = state_from_obs(obs, carry.prev_qpos, carry.gripper)
+        s = state_from_obs(config, obs, carry)
         lstm, out = M.step(params.model, carry.lstm, M.normalize(params.norm, s))
         pred = M.denormalize(params.norm, M.predict(params.model, out, key, how=how, temperature=temperature))
         dq = pred[:config.n_dq]
         grip = jnp.clip(pred[config.n_dq:config.n_dq + config.n_gripper], 0.0, 1.0)
         target = (carry.target if targets == "integrate" else q) + dq
         action = jnp.concatenate([target, grip]).astype(q.dtype)
-        return action, PolicyCarry(lstm, q, grip, target)
+        return action, PolicyCarry(lstm, q, grip, target, dq.astype(q.dtype))
 
     return Policy(init, apply)

@@ -94,32 +94,68 @@ class TrainResult(NamedTuple):
     metrics: dict[str, jax.Array]
 
 
-def states_from_arrays(qpos, gripper, phi, psi, lengths) -> np.ndarray:
-    """States [N, T, S] from demo arrays (contract layout): delta q_t = qpos_t - qpos_{t-1}
-    (0 at t = 0), gripper command [N, T] or [N, T, G], phi [N, T, n_phi], psi [N, n_psi]
-    broadcast over time. Padding (t >= length) repeats the last valid row, so its delta is 0."""
+def states_from_arrays(qpos, gripper, phi, psi, lengths, *, action=None, ee_pos=None,
+                       delta: str = "measured", phi_frame: str = "world") -> np.ndarray:
+    """States [N, T, S] from demo arrays (contract layout; `armdn.model` defines the layouts).
+
+    qpos [N, T, J], gripper command [N, T] or [N, T, G], phi [N, T, n_phi], psi [N, n_psi]
+    (broadcast over time), lengths [N]. `delta="measured"`: delta q_t = qpos_t - qpos_{t-1} (0
+    at t = 0) and gripper g_t. `delta="commanded"` (needs `action` [N, T, J + G], the joint
+    targets and gripper command sent at each step): delta q_t = c_{t-1} - c_{t-2} with
+    c_{-1} = c_{-2} = qpos_0, and gripper g_{t-1} with g_{-1} = 0. `phi_frame="ee"` (needs
+    `ee_pos` [N, T, 3]) makes phi's xyz triples relative to the end effector. Padding (t >=
+    length) repeats the last valid row, so its delta is 0 beyond the first padded step."""
     dims: dict[str, int] = {}
     check_array("qpos", qpos, ("N", "T", "J"), dims=dims)
     gripper = np.asarray(gripper)
     if gripper.ndim == 2:
         gripper = gripper[..., None]
-    check_array("gripper", gripper, ("N", "T", None), dims=dims)
+    check_array("gripper", gripper, ("N", "T", "G"), dims=dims)
     check_array("phi", phi, ("N", "T", None), dims=dims)
     check_array("psi", psi, ("N", None), dims=dims)
     check_array("lengths", lengths, ("N",), dtype="int", dims=dims, min_value=1, max_value=dims["T"])
-    qpos = np.asarray(qpos)
-    dq = np.concatenate([np.zeros_like(qpos[:, :1]), np.diff(qpos, axis=1)], axis=1)
+    qpos, phi = np.asarray(qpos), np.asarray(phi, np.asarray(qpos).dtype)
+    if delta == "measured":
+        dq = np.concatenate([np.zeros_like(qpos[:, :1]), np.diff(qpos, axis=1)], axis=1)
+        grip = gripper.astype(qpos.dtype)
+    elif delta == "commanded":
+        if action is None:
+            raise ValueError("action: delta='commanded' needs the demonstrations' actions [N, T, J + G]")
+        dims["A"] = dims["J"] + dims["G"]
+        check_array("action", action, ("N", "T", "A"), dims=dims)
+        action = np.asarray(action, qpos.dtype)
+        c = np.concatenate([qpos[:, :1], qpos[:, :1], action[:, :-1, :dims["J"]]], axis=1)  # c_{t-2}, t = 0..T
+        dq = c[:, 1:] - c[:, :-1]
+        grip = np.concatenate([np.zeros_like(action[:, :1, dims["J"]:]), action[:, :-1, dims["J"]:]], axis=1)
+    else:
+        raise ValueError(f"delta: expected 'commanded' or 'measured', got {delta!r}")
+    if phi_frame == "ee":
+        if ee_pos is None:
+            raise ValueError("ee_pos: phi_frame='ee' needs the end-effector positions [N, T, 3]")
+        check_array("ee_pos", ee_pos, ("N", "T", 3), dims=dims)
+        if phi.shape[-1] % 3:
+            raise ValueError(f"phi: phi_frame='ee' needs xyz triples, got {phi.shape[-1]} entries")
+        phi = M.task_input(phi, np.asarray(ee_pos, qpos.dtype), "ee")
+    elif phi_frame != "world":
+        raise ValueError(f"phi_frame: expected 'ee' or 'world', got {phi_frame!r}")
     psi = np.broadcast_to(np.asarray(psi)[:, None, :], qpos.shape[:2] + (np.shape(psi)[-1],))
-    return np.concatenate([dq, gripper.astype(qpos.dtype), np.asarray(phi, qpos.dtype), psi.astype(qpos.dtype)], axis=-1)
+    return np.concatenate([dq, grip, phi, psi.astype(qpos.dtype)], axis=-1)
 
 
-def data_from_demos(demos, dtype=np.float32) -> TrainData:
+def data_from_demos(demos, model: M.ModelConfig | None = None, dtype=np.float32) -> TrainData:
     """TrainData from an object with the contract's demo fields (`envs.data.Demos`, a dict or
-    an npz): qpos, gripper, phi, psi, lengths."""
+    an npz): qpos, gripper, phi, psi, lengths, and action / ee_pos where the state layout of
+    `model` (default `ModelConfig()`: commanded deltas, phi relative to the end effector) needs them."""
+    model = M.ModelConfig() if model is None else model
     get = (lambda k: demos[k]) if hasattr(demos, "keys") else (lambda k: getattr(demos, k))
+    needed = ("qpos", "gripper", "phi", "psi", "lengths") + (("action",) if model.delta == "commanded" else ()) \
+        + (("ee_pos",) if model.phi_frame == "ee" else ())
     if hasattr(demos, "keys"):
-        check_keys("demos", demos, ("qpos", "gripper", "phi", "psi", "lengths"))
-    states = states_from_arrays(*(np.asarray(get(k)) for k in ("qpos", "gripper", "phi", "psi", "lengths")))
+        check_keys("demos", demos, needed)
+    extra = {"action": np.asarray(get("action")) if "action" in needed else None,
+             "ee_pos": np.asarray(get("ee_pos")) if "ee_pos" in needed else None}
+    states = states_from_arrays(*(np.asarray(get(k)) for k in needed[:5]), **extra,
+                                delta=model.delta, phi_frame=model.phi_frame)
     return prepare_data(states.astype(dtype), np.asarray(get("lengths")).astype(np.int32))
 
 
@@ -191,13 +227,17 @@ def _global_norm(tree) -> jax.Array:
 
 
 def make_train_step(config: TrainConfig):
-    """train_step(state, batch_states [B, T, S] unnormalised, lengths [B], key) -> (state, metrics)."""
+    """train_step(state, batch_states [B, T, S] unnormalised, lengths [B], key, lr_scale=1) ->
+    (state, metrics). The update is multiplied by `lr_scale` (Adam's step is linear in the
+    learning rate, so the step size is config.learning_rate * lr_scale): a traced argument, so a
+    sweep can vmap over learning rates."""
     opt = make_optimizer(config)
 
-    def train_step(state: TrainState, states: jax.Array, lengths: jax.Array, key: jax.Array):
+    def train_step(state: TrainState, states: jax.Array, lengths: jax.Array, key: jax.Array, lr_scale=1.0):
         x = M.normalize(state.norm, states)
         loss, grads = jax.value_and_grad(batch_loss)(state.params, x, lengths, key, config.unroll)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
+        updates = jax.tree.map(lambda u: (u * lr_scale).astype(u.dtype), updates)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, "grad_norm": _global_norm(grads)}
         return TrainState(params, opt_state, state.step + 1, state.norm), metrics
@@ -211,14 +251,14 @@ def make_train_steps(config: TrainConfig, n_steps: int):
     train_step = make_train_step(config)
     n_steps = check_int("n_steps", n_steps, low=0)
 
-    def one(state: TrainState, data: TrainData, loop_key: jax.Array):
+    def one(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale):
         k = jax.random.fold_in(loop_key, state.step)
         k_idx, k_step = jax.random.split(k)
         idx = jax.random.randint(k_idx, (config.batch_size,), 0, data.states.shape[0])
-        return train_step(state, data.states[idx], data.lengths[idx], k_step)
+        return train_step(state, data.states[idx], data.lengths[idx], k_step, lr_scale)
 
-    def run(state: TrainState, data: TrainData, loop_key: jax.Array) -> TrainResult:
-        state, metrics = jax.lax.scan(lambda s, _: one(s, data, loop_key), state, None, length=n_steps)
+    def run(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale=1.0) -> TrainResult:
+        state, metrics = jax.lax.scan(lambda s, _: one(s, data, loop_key, lr_scale), state, None, length=n_steps)
         return TrainResult(state, metrics)
 
     return run
@@ -231,23 +271,25 @@ def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def make_train(config: TrainConfig):
-    """train(key, data) -> TrainResult: init and `config.n_steps` steps, all jittable, so
-    `jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)` is a seed sweep."""
+    """train(key, data, lr_scale=1) -> TrainResult: init and `config.n_steps` steps, all
+    jittable, so `jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)` is a seed sweep and
+    `in_axes=(0, None, 0)` sweeps seeds and learning rates (config.learning_rate * lr_scale) together."""
     run = make_train_steps(config, config.n_steps)
 
-    def train(key: jax.Array, data: TrainData) -> TrainResult:
+    def train(key: jax.Array, data: TrainData, lr_scale=1.0) -> TrainResult:
         check_array("data.states", data.states, (None, None, config.model.state_dim))
         k_init, k_loop = split_key(key)
-        return run(init_state(k_init, data, config), data, k_loop)
+        return run(init_state(k_init, data, config), data, k_loop, lr_scale)
 
     return train
 
 
-def resume(config: TrainConfig, state: TrainState, data: TrainData, key: jax.Array, n_steps: int) -> TrainResult:
-    """Continue a run of `make_train(config)(key, data)` from `state` (e.g. restored) for
-    `n_steps` more steps; the result equals the uninterrupted run's at the same step."""
+def resume(config: TrainConfig, state: TrainState, data: TrainData, key: jax.Array, n_steps: int,
+           lr_scale: float = 1.0) -> TrainResult:
+    """Continue a run of `make_train(config)(key, data, lr_scale)` from `state` (e.g. restored)
+    for `n_steps` more steps; the result equals the uninterrupted run's at the same step."""
     _, k_loop = split_key(key)
-    return jax.jit(make_train_steps(config, n_steps))(state, data, k_loop)
+    return jax.jit(make_train_steps(config, n_steps))(state, data, k_loop, lr_scale)
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -292,7 +292,9 @@ def generate(
     evaluated for t = 1 .. horizon, or None (phi of s0 held). psi is held from s0.
     Open loop (`robot_fn` None): q_{t+1} = target, and delta q comes from the model. Closed loop:
     `robot_fn(robot_state, target, gripper) -> (robot_state, q_measured)` and the next state's
-    delta q is q_measured - q_t, the measured robot motion.
+    delta q is q_measured - q_t, the measured robot motion. phi is fed as given: for a model with
+    `phi_frame="ee"` supply it relative to the end effector (a callable computing the forward
+    kinematics of q_t, e.g. `envs.sawyer.fk`, does this).
     """
     mcfg = params.config
     dims = {"S": mcfg.state_dim, "J": mcfg.n_dq}

@@ -17,6 +17,10 @@ SUBCOMMANDS = {
     "quickstart": ("experiments.quickstart", "the main job: the whole pipeline on a CPU laptop, with a results table"),
     "demos": ("experiments.demos", "scripted-expert demonstrations of a scene -> dataset (.npz), with progress"),
     "hsmm-skills": ("experiments.hsmm_skills_demo", "learn two 2-D TP-HSMM skills, sequence them at new task parameters, plot"),
+    "train": ("experiments.train", "train one armdn variant on one scene's demonstrations, several seeds in one vmap"),
+    "eval": ("experiments.evaluate", "closed-loop evaluation of a train run folder: success with 95% intervals, plots"),
+    "sweep": ("experiments.sweep", "the armdn paper table: variants x scenes x seeds (x learning rates), trained in one vmap, evaluated closed loop"),
+    "plot": ("experiments.plot", "(re)draw the plots of a sweep or eval run folder"),
     "bench": ("experiments.benchmarks", "run the benchmarks: one JSON each and a Markdown table"),
 }
 

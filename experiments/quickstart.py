@@ -54,7 +54,8 @@ def stage_demos(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     from experiments import demos as demos_cmd
 
     cfg = demos_cmd.Config(task="reach", n=config.n_demos, out=str(run_dir / "reach_demos.npz"), seed=config.seed,
-                           backend=config.backend, batch=min(64, config.n_demos), plot=0)
+                           backend=config.backend, batch=min(64, config.n_demos), plot=0,
+                           goal_change_prob=1.0)
     demos, summary = demos_cmd.generate(cfg)
     from envs import data
 
@@ -66,16 +67,13 @@ def stage_demos(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 
 def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
-    """Auto-conditioned LSTM-MDN (u = v = 5) trained on the demonstrations."""
-    from armdn import model as M
+    """Auto-conditioned LSTM-MDN (u = 5, v = 10) trained on the demonstrations."""
     from armdn import train as T
-    from armdn.unroll import UnrollConfig
+    from experiments.armdn_paper import Hyper, train_config
 
-    data = T.data_from_demos(ctx["demos"])
     n_phi = int(np.asarray(ctx["demos"].phi).shape[-1])
-    tcfg = T.TrainConfig(model=M.ModelConfig(n_phi=n_phi, hidden=config.hidden, n_components=5),
-                         unroll=UnrollConfig(u=5, v=5), batch_size=16, n_steps=config.train_steps,
-                         learning_rate=3e-3)
+    tcfg = train_config("ac_lstm_mdn", n_phi, Hyper(hidden=config.hidden, n_steps=config.train_steps))
+    data = T.data_from_demos(ctx["demos"], tcfg.model)
     result = jax.jit(T.make_train(tcfg))(jax.random.key(config.seed), data)
     loss = np.asarray(result.metrics["loss"])
     ckpt = T.save_checkpoint(run_dir / "armdn_checkpoint", result.state, tcfg)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,8 +21,9 @@ def _data(n=6, t_max=24, seed=0):
     return T.data_from_demos(synthetic.make_demos(n, t_max, seed=seed))
 
 
-def _config(n_steps=40, head="mdn", v=3, n_layers=3, **kw):
-    return T.TrainConfig(model=M.ModelConfig(n_layers=n_layers, hidden=16, n_components=3, head=head),
+def _config(n_steps=40, head="mdn", v=3, n_layers=3, model=None, **kw):
+    model = M.ModelConfig(n_layers=n_layers, hidden=16, n_components=3, head=head) if model is None else model
+    return T.TrainConfig(model=model,
                          unroll=U.UnrollConfig(u=3, v=v), batch_size=6, n_steps=n_steps, learning_rate=5e-3, **kw)
 
 
@@ -140,8 +143,59 @@ def test_bad_data_raises_before_jit():
         T.TrainConfig(batch_size=0)
 
 
-def test_policy_adapter_follows_model():
+def test_states_from_arrays_commanded_and_ee_frame():
+    d = synthetic.make_demos(3, 10)
+    s = T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], action=d["action"],
+                             ee_pos=d["ee_pos"], delta="commanded", phi_frame="ee")
+    assert s.shape == (3, 10, 14)
+    a, q0 = d["action"], d["qpos"][:, 0]
+    for t in range(10):  # delta q_t = c_{t-1} - c_{t-2}, c_{-1} = c_{-2} = q_0; gripper g_{t-1}, g_{-1} = 0
+        c1 = a[:, t - 1, :7] if t >= 1 else q0
+        c2 = a[:, t - 2, :7] if t >= 2 else q0
+        np.testing.assert_allclose(s[:, t, :7], c1 - c2, rtol=1e-6, atol=1e-7)
+        np.testing.assert_array_equal(s[:, t, 7], a[:, t - 1, 7] if t >= 1 else 0.0)
+    np.testing.assert_allclose(s[:, :, 8:11], d["phi"] - d["ee_pos"], rtol=1e-6)
+    # data_from_demos follows the model config's layout
+    np.testing.assert_allclose(np.asarray(T.data_from_demos(d, M.ModelConfig()).states), s, rtol=1e-6)
+    world = T.data_from_demos(d, M.ModelConfig(delta="measured", phi_frame="world")).states
+    np.testing.assert_allclose(np.asarray(world), T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"]))
+    with pytest.raises(ValueError, match="action"):
+        T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], delta="commanded")
+    with pytest.raises(ValueError, match="ee_pos"):
+        T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], phi_frame="ee")
+    with pytest.raises(ValueError, match="delta"):
+        M.ModelConfig(delta="velocity")
+    with pytest.raises(ValueError, match="n_phi"):
+        M.ModelConfig(n_phi=4)
+
+
+def test_policy_adapter_commanded_layout():
+    """Default layout: the state holds the last predicted increment and phi - ee_pos; targets integrate."""
     cfg = _config()
+    assert cfg.model.delta == "commanded" and cfg.model.phi_frame == "ee"
+    params = M.init(jax.random.key(0), cfg.model)
+    norm = T.fit_normalizer(T.data_from_demos(synthetic.make_demos(6, 24), cfg.model))
+    pp = P.policy_params(params, norm)
+    pol = P.make_policy(cfg.model, how="mean")
+    obs = {"qpos": jnp.arange(7.0) * 0.1, "qvel": jnp.zeros(7), "gripper": jnp.ones(1), "ee_pos": jnp.array([0.1, 0.2, 0.3]),
+           "phi": jnp.array([0.2, -0.1, 0.3]), "psi": jnp.array([1.0, 0.0, 0.0])}
+    one = jax.jit(lambda s, c: M.step(params, c, M.normalize(norm, s)))
+    pred_of = lambda out: M.denormalize(norm, M.predict(params, out, how="mean"))
+    carry = pol.init(pp, obs, jax.random.key(0))
+    action, carry = pol.apply(pp, obs, carry, jax.random.key(1))
+    s0 = jnp.concatenate([jnp.zeros(8), obs["phi"] - obs["ee_pos"], obs["psi"]])
+    lstm, out = one(s0, M.init_carry(cfg.model))
+    p0 = pred_of(out)
+    np.testing.assert_allclose(np.asarray(action[:7]), np.asarray(obs["qpos"] + p0[:7]), rtol=1e-5, atol=1e-6)
+    obs2 = dict(obs, qpos=obs["qpos"] + 0.05, ee_pos=obs["ee_pos"] + 0.01)  # the measured motion is not in the state
+    action2, _ = pol.apply(pp, obs2, carry, jax.random.key(2))
+    s1 = jnp.concatenate([p0[:7], jnp.clip(p0[7:8], 0, 1), obs2["phi"] - obs2["ee_pos"], obs["psi"]])
+    p1 = pred_of(one(s1, lstm)[1])
+    np.testing.assert_allclose(np.asarray(action2[:7]), np.asarray(action[:7] + p1[:7]), rtol=1e-5, atol=1e-5)
+
+
+def test_policy_adapter_follows_model():
+    cfg = _config(model=M.ModelConfig(hidden=16, n_components=3, delta="measured", phi_frame="world"))
     data = _data()
     params = M.init(jax.random.key(0), cfg.model)
     norm = T.fit_normalizer(data)
@@ -176,3 +230,20 @@ def test_policy_adapter_follows_model():
     c = jax.vmap(pol.init, in_axes=(None, 0, 0))(pp, batched, jax.random.split(jax.random.key(0), 2))
     a, _ = jax.vmap(pol.apply, in_axes=(None, 0, 0, 0))(pp, batched, c, jax.random.split(jax.random.key(1), 2))
     np.testing.assert_allclose(np.asarray(a[0]), np.asarray(action), rtol=1e-5, atol=1e-6)
+
+
+def test_lr_scale_equals_scaled_learning_rate_and_vmaps():
+    """Adam's step is linear in the learning rate: lr_scale s == learning_rate * s; a vmapped
+    sweep over (seed, lr_scale) equals the separate runs."""
+    data = _data()
+    base, doubled = _config(n_steps=5), _config(n_steps=5)
+    doubled = dataclasses.replace(doubled, learning_rate=2 * base.learning_rate)
+    key = jax.random.key(3)
+    a = jax.jit(T.make_train(base))(key, data, 2.0)
+    b = jax.jit(T.make_train(doubled))(key, data)
+    assert_trees_close(a.state.params, b.state.params, rtol=1e-4, atol=1e-6)
+    keys = jnp.stack([jax.random.key(3), jax.random.key(4)])
+    swept = jax.jit(jax.vmap(T.make_train(base), in_axes=(0, None, 0)))(keys, data, jnp.array([2.0, 0.5]))
+    c = jax.jit(T.make_train(base))(jax.random.key(4), data, 0.5)
+    assert_trees_close(jax.tree.map(lambda x: x[0], swept.state.params), a.state.params, rtol=1e-4, atol=1e-6)
+    assert_trees_close(jax.tree.map(lambda x: x[1], swept.state.params), c.state.params, rtol=1e-4, atol=1e-6)

@@ -1,0 +1,204 @@
+"""The armdn paper experiment (Zhang et al. 2019) in the MJX Sawyer scenes: the pieces.
+
+The four variants of the paper's comparison differ in the head and the training schedule:
+
+    variant        head   schedule
+    lstm           mse    teacher forcing (v = 0)
+    ac_lstm        mse    auto-conditioning (u ground-truth steps, v self-fed steps)
+    lstm_mdn       mdn    teacher forcing
+    ac_lstm_mdn    mdn    auto-conditioning (the paper's model)
+
+`train_seeds` trains one variant on one scene's demonstrations for several seeds as one
+`jax.jit(jax.vmap(train))`, sharded over the local devices (`experiments.sharding.run_sweep`).
+`evaluate` rolls each seed's policy out closed loop in fresh randomised episodes (goal or
+target changes mid-episode, horizons longer than every demonstration) and returns per-episode
+success and final distance; `success_summary` gives rates with 95% Wilson intervals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from armdn import model as M
+from armdn import train as T
+from armdn.policy import make_policy, policy_params
+from armdn.unroll import UnrollConfig
+
+VARIANTS: dict[str, tuple[str, bool]] = {  # name -> (head, auto-conditioned)
+    "lstm": ("mse", False),
+    "ac_lstm": ("mse", True),
+    "lstm_mdn": ("mdn", False),
+    "ac_lstm_mdn": ("mdn", True),
+}
+SCENES = ("reach", "pick_place", "stack")
+# evaluation horizons (control steps), each longer than every demonstration of the scene
+EVAL_HORIZON = {"reach": 160, "pick_place": 360, "stack": 360}
+
+
+@dataclasses.dataclass(frozen=True)
+class Hyper:
+    """Hyperparameters shared by the variants (the paper's comparison holds them fixed)."""
+
+    hidden: int = dataclasses.field(default=64, metadata={"help": "LSTM hidden units per layer (3 layers)"})
+    n_components: int = dataclasses.field(default=5, metadata={"help": "mixture components m (mdn heads)"})
+    u: int = dataclasses.field(default=5, metadata={"help": "auto-conditioning: ground-truth steps per period"})
+    v: int = dataclasses.field(default=10, metadata={"help": "auto-conditioning: self-fed steps per period"})
+    n_steps: int = dataclasses.field(default=1500, metadata={"help": "optimiser steps"})
+    batch_size: int = dataclasses.field(default=16, metadata={"help": "sequences per minibatch"})
+    learning_rate: float = dataclasses.field(default=3e-3, metadata={"help": "Adam learning rate"})
+
+
+def train_config(variant: str, n_phi: int, hyper: Hyper = Hyper()) -> T.TrainConfig:
+    """The TrainConfig of one variant (module docstring) for a scene with n_phi task inputs."""
+    if variant not in VARIANTS:
+        raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {variant!r}")
+    head, ac = VARIANTS[variant]
+    model = M.ModelConfig(n_phi=n_phi, hidden=hyper.hidden, n_components=hyper.n_components, head=head)
+    return T.TrainConfig(model=model, unroll=UnrollConfig(u=hyper.u, v=hyper.v if ac else 0),
+                         batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate)
+
+
+def load_demos(scene: str, path: str = "", n_demos: int = 50, *, backend: str = "auto"):
+    """(Demos, n): the first n_demos of the dataset at `path` (envs.data format), or fresh
+    successful expert demonstrations when `path` is empty (goal / target changes always on,
+    except in stack, which has none)."""
+    from envs import data
+
+    if scene not in SCENES:
+        raise ValueError(f"scene: expected one of {SCENES}, got {scene!r}")
+    if path:
+        demos = data.load(path)
+        if str(demos.task) != scene:
+            raise ValueError(f"{path}: holds demonstrations of {str(demos.task)!r}, not {scene!r}")
+    else:
+        from experiments import demos as D
+
+        cfg = D.Config(task=scene, n=n_demos, seed=0, backend=backend, plot=0, only_success=True,
+                       goal_change_prob=1.0 if scene != "stack" else -1.0, out="unused.npz")
+        demos, _ = D.generate(cfg)
+    n = min(n_demos, len(np.asarray(demos.lengths)))
+    per_demo = data.PER_STEP + ("lengths", "psi", "grasp_mode", "frames_A", "frames_b", "success")
+    return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in per_demo}), n
+
+
+def seed_keys(seeds: Sequence[int]) -> jax.Array:
+    """One training key per seed: key(seed)."""
+    return jnp.stack([jax.random.key(int(s)) for s in seeds])
+
+
+def train_seeds(config: T.TrainConfig, data: T.TrainData, seeds: Sequence[int]) -> T.TrainResult:
+    """Train `config` once per seed as one vmapped, jitted program sharded over the devices.
+
+    Returns the TrainResult with a leading seed axis on every leaf (numpy)."""
+    from experiments.sharding import run_sweep
+
+    if len(seeds) < 1:
+        raise ValueError("seeds: expected at least one seed")
+    return run_sweep(T.make_train(config), seed_keys(seeds), data, in_axes=(0, None))
+
+
+def seed_state(states: T.TrainState, i: int) -> T.TrainState:
+    """The i-th seed's TrainState from a seed-stacked one."""
+    return jax.tree.map(lambda x: jnp.asarray(x[i]), states)
+
+
+class EvalResult(NamedTuple):
+    """Closed-loop evaluation of S seeds on E episodes (the same episodes for every seed).
+
+    Fields:
+      success: [S, E] bool, the scene's success test at the last step.
+      final_dist: [S, E] metres, end effector to goal (reach) or block to target / to the
+        top of the bottom block (pick_place, stack) at the last step.
+      horizon: control steps per episode.
+    """
+
+    success: np.ndarray
+    final_dist: np.ndarray
+    horizon: int
+
+
+def final_distance(scene: str, final_obs: dict, goal: np.ndarray) -> np.ndarray:
+    """[E] metres at the end of the episode (EvalResult.final_dist)."""
+    if scene == "reach":
+        return np.linalg.norm(np.asarray(final_obs["ee_pos"]) - goal, axis=-1)
+    phi = np.asarray(final_obs["phi"])  # block xyz + target xyz (pick_place) / bottom block xyz (stack)
+    target = phi[:, 3:6] + (np.array([0.0, 0.0, 0.05]) if scene == "stack" else 0.0)
+    return np.linalg.norm(phi[:, :3] - target, axis=-1)
+
+
+def make_env(scene: str, *, backend: str = "auto", batch: int = 256, horizon: int | None = None):
+    """The evaluation env: goal changes always on (reach: goal; pick_place: target after the grasp)."""
+    import envs
+
+    if scene not in SCENES:
+        raise ValueError(f"scene: expected one of {SCENES}, got {scene!r}")
+    horizon = EVAL_HORIZON[scene] if horizon is None else horizon
+    over = {"goal_change_prob": 1.0} if scene in ("reach", "pick_place") else {}
+    return envs.make(scene, impl=backend, horizon=horizon, max_batch=batch, **over)
+
+
+def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes: int, *, seed: int = 1000,
+             backend: str = "auto", batch: int = 256, horizon: int | None = None, how: str = "mean",
+             progress: Callable[[int], None] | None = None, keep: int = 0) -> tuple[EvalResult, dict]:
+    """Roll every seed's policy out on the same `n_episodes` episodes, in chunks of `batch`.
+
+    Episodes are `envs.rollout` episodes of key(seed) chunk by chunk (chunk c uses
+    fold_in(key(seed), c)), so every seed and method sees the same resets and schedules.
+    `keep` > 0 returns the first `keep` trajectories of seed 0 (for plots) in the second output.
+    """
+    import envs
+
+    if n_episodes < 1 or batch < 1:
+        raise ValueError(f"n_episodes, batch: expected >= 1, got {n_episodes}, {batch}")
+    n_seeds = int(jax.tree.leaves(states.step)[0].shape[0])
+    batch = min(batch, n_episodes)
+    env = make_env(scene, backend=backend, batch=batch, horizon=horizon)
+    policy = make_policy(config.model, how=how)
+    n_chunks = math.ceil(n_episodes / batch)
+    succ = np.zeros((n_seeds, n_chunks * batch), bool)
+    dist = np.zeros((n_seeds, n_chunks * batch))
+    kept: dict[str, Any] = {}
+    for s in range(n_seeds):
+        st = seed_state(states, s)
+        params = policy_params(st.params, st.norm)
+        for c in range(n_chunks):
+            traj, m = envs.rollout(env, policy, params, jax.random.fold_in(jax.random.key(seed), c), batch,
+                                   env.config.horizon)
+            sl = slice(c * batch, (c + 1) * batch)
+            succ[s, sl] = np.asarray(m["success"])
+            dist[s, sl] = final_distance(scene, traj.final_obs, np.asarray(traj.goal[:, -1]))
+            if s == 0 and c == 0 and keep:
+                kept = {"ee_pos": np.asarray(traj.obs["ee_pos"][:keep]), "goal": np.asarray(traj.goal[:keep]),
+                        "phi": np.asarray(traj.obs["phi"][:keep]), "qpos": np.asarray(traj.obs["qpos"][:keep]),
+                        "gripper": np.asarray(traj.action[:keep, :, 7])}
+            if progress is not None:
+                progress(batch)
+    return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon), kept
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion k / n."""
+    if n < 1:
+        raise ValueError("n: expected >= 1 trials")
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def success_summary(success: np.ndarray) -> dict[str, Any]:
+    """Pooled success rate over seeds and episodes with its 95% Wilson interval, and per seed."""
+    success = np.asarray(success, bool)
+    if success.ndim == 1:
+        success = success[None]
+    k, n = int(success.sum()), int(success.size)
+    lo, hi = wilson_interval(k, n)
+    return {"rate": k / n, "ci95": [lo, hi], "n_episodes": n, "per_seed": success.mean(axis=1).tolist()}

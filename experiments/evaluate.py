@@ -1,0 +1,94 @@
+"""`python -m experiments eval --run DIR`: closed-loop evaluation of a `train` run folder.
+
+    python -m experiments eval --run runs/train-reach-ac_lstm_mdn-<stamp> --episodes 1000
+
+Restores every seed's checkpoint, rolls each policy out on the same randomised episodes
+(goal / target changes mid-episode, a horizon longer than every demonstration; batched and
+jitted, in chunks of --batch), and writes eval.json (success per seed and pooled, with the 95%
+Wilson interval; median final distance), examples.npz and adaptation.png into the run folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+
+from experiments import armdn_paper as A
+from experiments.runs import write_json_atomic
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    run: str = dataclasses.field(default="", metadata={"help": "a run folder written by `train`"})
+    episodes: int = dataclasses.field(default=1000, metadata={"help": "evaluation episodes (the same for every seed)"})
+    batch: int = dataclasses.field(default=250, metadata={"help": "episodes simulated together"})
+    seed: int = dataclasses.field(default=1000, metadata={"help": "seed of the evaluation episodes"})
+    horizon: int = dataclasses.field(default=0, metadata={"help": "control steps (0: the scene's evaluation horizon)"})
+    how: str = dataclasses.field(default="mean", metadata={"help": "prediction used", "choices": ("mean", "mode", "sample")})
+    backend: str = dataclasses.field(default="auto", metadata={
+        "help": "MJX backend: auto (warp on CPU, jax on GPU), jax or warp", "choices": ("auto", "jax", "warp")})
+
+    def __post_init__(self):
+        if not self.run or not (Path(self.run) / "checkpoints").is_dir():
+            raise ValueError(f"run: expected a `train` run folder with checkpoints/, got {self.run!r}")
+        if self.episodes < 1 or self.batch < 1 or self.horizon < 0:
+            raise ValueError(f"episodes, batch: expected >= 1, horizon >= 0, got {self.episodes}, {self.batch}, {self.horizon}")
+
+
+def restore_seeds(run_dir: Path):
+    """(TrainConfig, seed-stacked TrainState) from run_dir/checkpoints/seed_<i>."""
+    import jax
+
+    from armdn import train as T
+
+    paths = sorted((run_dir / "checkpoints").glob("seed_*"), key=lambda p: int(p.name.split("_")[1]))
+    if not paths:
+        raise ValueError(f"{run_dir}/checkpoints: no seed_<i> checkpoints")
+    restored = [T.restore_checkpoint(p) for p in paths]
+    configs = {c for _, c in restored}
+    if len(configs) != 1:
+        raise ValueError(f"{run_dir}: the checkpoints hold different configs")
+    states = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *[s for s, _ in restored])
+    return configs.pop(), states
+
+
+def run(config: Config) -> dict[str, Any]:
+    from experiments.plot import plot_adaptation
+
+    console = Console()
+    run_dir = Path(config.run)
+    train_cfg = json.loads((run_dir / "config.json").read_text())
+    train_metrics = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}
+    scene = train_cfg["scene"]
+    tcfg, states = restore_seeds(run_dir)
+    n_seeds = int(np.asarray(states.step).shape[0])
+    t0 = time.perf_counter()
+    with Progress(console=console) as progress:
+        task = progress.add_task(f"{scene}: {n_seeds} seeds x {config.episodes} episodes", total=n_seeds * config.episodes)
+        ev, kept = A.evaluate(tcfg, states, scene, config.episodes, seed=config.seed, backend=config.backend,
+                              batch=config.batch, horizon=config.horizon or None, how=config.how, keep=4,
+                              progress=lambda k: progress.advance(task, k))
+    wall = time.perf_counter() - t0
+    summary = {"scene": scene, "variant": train_cfg["variant"], "horizon": ev.horizon,
+               "longest_demo": train_metrics.get("longest_demo"), "episodes_per_seed": config.episodes,
+               "success": A.success_summary(ev.success),
+               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "eval_s": wall, "config": dataclasses.asdict(config)}
+    write_json_atomic(run_dir / "eval.json", summary)
+    np.savez_compressed(run_dir / "examples.npz", horizon=ev.horizon, **kept)
+    png = plot_adaptation(kept["ee_pos"], kept["goal"], run_dir / "adaptation.png",
+                          title=f"{scene} {train_cfg['variant']}: gripper path, goal changed mid-episode",
+                          longest_demo=summary["longest_demo"])
+    s = summary["success"]
+    console.print(f"{scene} {train_cfg['variant']}: success {100 * s['rate']:.1f}% [{100 * s['ci95'][0]:.1f}, "
+                  f"{100 * s['ci95'][1]:.1f}] over {s['n_episodes']} episodes ({n_seeds} seeds), per seed "
+                  f"{np.round(100 * np.array(s['per_seed']), 1).tolist()}; median final distance "
+                  f"{summary['final_dist_cm_median']:.1f} cm; {wall:.0f} s")
+    console.print(f"wrote {run_dir / 'eval.json'} and {png}")
+    return summary

@@ -1,0 +1,100 @@
+"""`python -m experiments plot --run DIR`: (re)draw the plots of a sweep or eval run folder.
+
+- success.png: success per scene and variant with 95% Wilson intervals (sweep folders).
+- adaptation_<scene>_<variant>.png: the seed's Fig. 3: the gripper path generated closed loop,
+  the goal (or target) before and after the mid-episode change, and the path planned directly
+  for the new goal from where the gripper was when the goal changed (the expert's minimum-jerk
+  straight segment), in a top view (x, y) and a side view (x, z), for a few episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    run: str = dataclasses.field(default="", metadata={"help": "a run folder written by sweep or eval"})
+
+    def __post_init__(self):
+        if not self.run or not Path(self.run).is_dir():
+            raise ValueError(f"run: expected an existing run folder, got {self.run!r}")
+
+
+def change_step(goal: np.ndarray) -> int:
+    """First step at which the goal [T, 3] differs from its initial value (T if it never does)."""
+    moved = np.any(np.abs(goal - goal[:1]) > 1e-6, axis=-1)
+    return int(np.argmax(moved)) if moved.any() else len(goal)
+
+
+def plot_adaptation(ee_pos: np.ndarray, goal: np.ndarray, path: str | Path, *, title: str = "",
+                    longest_demo: int | None = None) -> Path:
+    """ee_pos, goal: [E, T, 3] (a few episodes). Writes the Fig. 3-style plot described above."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ee_pos, goal = np.asarray(ee_pos), np.asarray(goal)
+    if ee_pos.ndim != 3 or ee_pos.shape != goal.shape or ee_pos.shape[-1] != 3:
+        raise ValueError(f"ee_pos, goal: expected equal shapes [E, T, 3], got {ee_pos.shape}, {goal.shape}")
+    E = ee_pos.shape[0]
+    fig, axes = plt.subplots(2, E, figsize=(3.0 * E, 5.6), squeeze=False)
+    for e in range(E):
+        t_c = change_step(goal[e])
+        for row, (i, j, lab) in enumerate(((0, 1, "y"), (0, 2, "z"))):
+            ax = axes[row, e]
+            p = ee_pos[e]
+            ax.plot(p[:t_c + 1, i], p[:t_c + 1, j], color="0.4", lw=1.2, label="before the change")
+            ax.plot(p[t_c:, i], p[t_c:, j], color="tab:green", lw=1.6, label="adapted (armdn)")
+            ax.plot(*goal[e, 0, [i, j]], "o", color="tab:blue", ms=7, label="old goal")
+            if t_c < len(p):
+                g1 = goal[e, -1]
+                ax.plot(*g1[[i, j]], "o", color="tab:red", ms=7, label="new goal")
+                ax.plot([p[t_c, i], g1[i]], [p[t_c, j], g1[j]], "--", color="tab:blue", lw=1,
+                        label="planned directly for the new goal")
+            ax.plot(*p[0, [i, j]], "k^", ms=5)
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel(f"{lab} (m)")
+            ax.set_aspect("equal", adjustable="datalim")
+            if row == 0:
+                ax.set_title(f"episode {e}: change at step {t_c}, {len(p)} steps", fontsize=8)
+    axes[0, 0].legend(fontsize=6, loc="best")
+    extra = f" (longest demonstration: {longest_demo} steps)" if longest_demo else ""
+    fig.suptitle((title or "adaptation after a goal change") + extra, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def run(config: Config) -> dict[str, Any]:
+    from experiments import sweep as S
+
+    run_dir = Path(config.run)
+    written = []
+    results = json.loads((run_dir / "results.json").read_text()) if (run_dir / "results.json").exists() else None
+    if results is not None and results.get("cells"):
+        written.append(S.plot_success(results, run_dir / "success.png"))
+    for ex in sorted(run_dir.glob("examples*.npz")):
+        with np.load(ex) as f:
+            if "ee_pos" not in f:
+                continue
+            name = ex.stem.replace("examples", "adaptation")
+            cell = ex.stem.removeprefix("examples_").replace("_", " ", 1) if ex.stem != "examples" else ""
+            longest = None
+            if results is not None:
+                longest = next((c["longest_demo"] for c in results["cells"]
+                                if ex.stem == f"examples_{c['scene']}_{c['variant']}"), None)
+            written.append(plot_adaptation(f["ee_pos"], f["goal"], run_dir / f"{name}.png",
+                                           title=f"{cell}: gripper path, goal changed mid-episode", longest_demo=longest))
+    if not written:
+        raise ValueError(f"{run_dir}: no results.json or examples*.npz to plot")
+    for p in written:
+        print(f"wrote {p}")
+    return {"plots": [str(p) for p in written]}

@@ -1,0 +1,104 @@
+"""`python -m experiments train`: train one armdn variant on one scene's demonstrations, several seeds.
+
+    python -m experiments train --scene reach --variant ac_lstm_mdn --demos reach.npz --seeds 3
+
+All seeds train as one `jax.jit(jax.vmap(train))` (sharded over the local devices). Writes a
+run folder with config.json, checkpoints/seed_<i> (orbax: parameters, optimiser state, step,
+normalisation statistics, config), metrics.json (final losses, timing) and loss.png; evaluate
+it with `python -m experiments eval --run <folder>`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+
+from experiments import armdn_paper as A
+from experiments.runs import make_run_dir, write_json_atomic
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    scene: str = dataclasses.field(default="reach", metadata={"help": "scene", "choices": A.SCENES})
+    variant: str = dataclasses.field(default="ac_lstm_mdn", metadata={"help": "model variant", "choices": tuple(A.VARIANTS)})
+    demos: str = dataclasses.field(default="", metadata={
+        "help": "dataset (.npz, envs.data format; empty: generate N_DEMOS with the expert)"})
+    n_demos: int = dataclasses.field(default=50, metadata={"help": "demonstrations used (at most 50)"})
+    seeds: int = dataclasses.field(default=3, metadata={"help": "training seeds 0 .. SEEDS-1"})
+    hidden: int = dataclasses.field(default=A.Hyper.hidden, metadata={"help": "LSTM hidden units per layer"})
+    n_components: int = dataclasses.field(default=A.Hyper.n_components, metadata={"help": "mixture components"})
+    u: int = dataclasses.field(default=A.Hyper.u, metadata={"help": "auto-conditioning ground-truth steps"})
+    v: int = dataclasses.field(default=A.Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
+    n_steps: int = dataclasses.field(default=A.Hyper.n_steps, metadata={"help": "optimiser steps"})
+    learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
+    backend: str = dataclasses.field(default="auto", metadata={
+        "help": "MJX backend for generated demos", "choices": ("auto", "jax", "warp")})
+    out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})
+
+    def __post_init__(self):
+        if self.scene not in A.SCENES:
+            raise ValueError(f"scene: expected one of {A.SCENES}, got {self.scene!r}")
+        if self.variant not in A.VARIANTS:
+            raise ValueError(f"variant: expected one of {tuple(A.VARIANTS)}, got {self.variant!r}")
+        if not 1 <= self.n_demos <= 50:
+            raise ValueError(f"n_demos: expected 1 .. 50, got {self.n_demos}")
+        if self.seeds < 1:
+            raise ValueError(f"seeds: expected >= 1, got {self.seeds}")
+        if self.demos and not Path(self.demos).is_file():
+            raise ValueError(f"demos: no such file {self.demos!r}")
+
+    def hyper(self) -> A.Hyper:
+        return A.Hyper(hidden=self.hidden, n_components=self.n_components, u=self.u, v=self.v,
+                       n_steps=self.n_steps, learning_rate=self.learning_rate)
+
+
+def plot_loss(loss: np.ndarray, path: Path, title: str) -> Path:
+    """Training loss per seed (moving average over 25 steps)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    k = min(25, loss.shape[1])
+    for i, l in enumerate(loss):
+        ax.plot(np.convolve(l, np.ones(k) / k, mode="valid"), label=f"seed {i}", lw=1)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (NLL or MSE, normalised units)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def run(config: Config) -> dict[str, Any]:
+    from armdn import train as T
+
+    console = Console()
+    run_dir = make_run_dir(config.out, f"train-{config.scene}-{config.variant}")
+    write_json_atomic(run_dir / "config.json", config)
+    demos, n = A.load_demos(config.scene, config.demos, config.n_demos, backend=config.backend)
+    tcfg = A.train_config(config.variant, int(np.asarray(demos.phi).shape[-1]), config.hyper())
+    data = T.data_from_demos(demos, tcfg.model)
+    with console.status(f"training {config.seeds} seeds of {config.variant} on {n} {config.scene} demonstrations ..."):
+        t0 = time.perf_counter()
+        result = A.train_seeds(tcfg, data, list(range(config.seeds)))
+        wall = time.perf_counter() - t0
+    for i in range(config.seeds):
+        T.save_checkpoint(run_dir / "checkpoints" / f"seed_{i}", A.seed_state(result.state, i), tcfg)
+    loss = np.asarray(result.metrics["loss"])
+    metrics = {"scene": config.scene, "variant": config.variant, "n_demos": n,
+               "longest_demo": int(np.asarray(demos.lengths).max()), "train_s": wall,
+               "loss_first": loss[:, :50].mean(axis=1).tolist(), "loss_last": loss[:, -50:].mean(axis=1).tolist()}
+    write_json_atomic(run_dir / "metrics.json", metrics)
+    png = plot_loss(loss, run_dir / "loss.png", f"{config.variant} on {config.scene} ({n} demos)")
+    console.print(f"trained {config.seeds} seeds in {wall:.0f} s; final loss {np.round(metrics['loss_last'], 3).tolist()}")
+    console.print(f"run folder: {run_dir} (loss plot {png}); evaluate: python -m experiments eval --run {run_dir}")
+    return metrics

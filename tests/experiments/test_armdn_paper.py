@@ -1,0 +1,109 @@
+"""The armdn paper experiment: variants, intervals, and the train / eval / sweep / plot commands."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+import scipy.stats
+
+from armdn import train as T
+from experiments import armdn_paper as A
+from experiments import evaluate as E
+from experiments import plot as PL
+from experiments import sweep as S
+from experiments import train as TR
+from tests.helpers import assert_trees_close
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (512, 1000), (999, 1002)])
+def test_wilson_interval_matches_scipy(k, n):
+    ci = scipy.stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    np.testing.assert_allclose(A.wilson_interval(k, n), (ci.low, ci.high), rtol=1e-6, atol=1e-9)
+    s = A.success_summary(np.arange(n) < k)
+    assert s["rate"] == k / n and s["n_episodes"] == n
+
+
+def test_variants_differ_in_head_and_schedule_only():
+    hyper = A.Hyper(v=7)
+    cfgs = {v: A.train_config(v, 6, hyper) for v in A.VARIANTS}
+    assert {v: (c.model.head, c.unroll.v) for v, c in cfgs.items()} == {
+        "lstm": ("mse", 0), "ac_lstm": ("mse", 7), "lstm_mdn": ("mdn", 0), "ac_lstm_mdn": ("mdn", 7)}
+    assert len({(c.model.hidden, c.n_steps, c.learning_rate, c.model.n_phi) for c in cfgs.values()}) == 1
+    with pytest.raises(ValueError, match="variant"):
+        A.train_config("gru", 3)
+
+
+def test_final_distance_per_scene():
+    obs = {"ee_pos": np.array([[0.0, 0.0, 0.0]]), "phi": np.array([[0.1, 0.0, 0.3, 0.1, 0.0, 0.25]])}
+    np.testing.assert_allclose(A.final_distance("reach", obs, np.array([[0.3, 0.4, 0.0]])), [0.5])
+    np.testing.assert_allclose(A.final_distance("pick_place", obs, None), [0.05])
+    np.testing.assert_allclose(A.final_distance("stack", obs, None), [0.0], atol=1e-12)  # on top of the bottom block
+
+
+def test_change_step():
+    g = np.zeros((10, 3))
+    assert PL.change_step(g) == 10
+    g[4:] = 1.0
+    assert PL.change_step(g) == 4
+
+
+def test_configs_reject_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="scenes"):
+        S.Config(scenes=("fly",))
+    with pytest.raises(ValueError, match="n_demos"):
+        S.Config(n_demos=51)
+    with pytest.raises(ValueError, match="lr_scales"):
+        S.Config(lr_scales=(0.0,))
+    with pytest.raises(ValueError, match="demos"):
+        TR.Config(demos=str(tmp_path / "missing.npz"))
+    with pytest.raises(ValueError, match="run"):
+        E.Config(run=str(tmp_path))
+    with pytest.raises(ValueError, match="run"):
+        PL.Config(run=str(tmp_path / "nope"))
+
+
+@pytest.fixture(scope="module")
+def reach_demos(tmp_path_factory):
+    from envs import data
+    from experiments import demos as D
+
+    d = tmp_path_factory.mktemp("demos")
+    demos, _ = D.generate(D.Config(task="reach", n=4, batch=4, plot=0, goal_change_prob=1.0, out=str(d / "reach.npz")))
+    data.save(d / "reach.npz", demos)
+    return d
+
+
+@pytest.mark.slow
+def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_demos, tmp_path):
+    cfg = S.Config(scenes=("reach",), variants=("ac_lstm_mdn",), seeds=2, lr_scales=(1.0, 0.5), demos_dir=str(reach_demos),
+                   n_demos=4, hidden=8, n_components=2, n_steps=4, episodes=3, eval_batch=3, out=str(tmp_path))
+    res = S.run(cfg)
+    (run_dir,) = tmp_path.glob("sweep-*")
+    assert [c["lr_scale"] for c in res["cells"]] == [1.0, 0.5]
+    assert all(c["success"]["n_episodes"] == 6 and c["horizon"] > c["longest_demo"] for c in res["cells"])
+    assert json.loads((run_dir / "results.json").read_text())["cells"] == json.loads(json.dumps(res["cells"]))
+    # sweep point 3 = (seed 1, lr x0.5): equal to training that point on its own
+    demos, _ = A.load_demos("reach", str(reach_demos / "reach.npz"), 4)
+    tcfg = A.train_config("ac_lstm_mdn", 3, cfg.hyper())
+    direct = jax.jit(T.make_train(tcfg))(jax.random.key(1), T.data_from_demos(demos, tcfg.model), 0.5)
+    saved, saved_cfg = T.restore_checkpoint(run_dir / "checkpoints" / "reach_ac_lstm_mdn_3")
+    assert saved_cfg == tcfg
+    assert_trees_close(saved.params, direct.state.params, rtol=1e-4, atol=1e-6)
+    plots = PL.run(PL.Config(run=str(run_dir)))["plots"]
+    assert any(p.endswith("success.png") for p in plots) and any("adaptation_reach" in p for p in plots)
+
+
+@pytest.mark.slow
+def test_train_then_eval_commands(reach_demos, tmp_path):
+    m = TR.run(TR.Config(scene="reach", variant="lstm", demos=str(reach_demos / "reach.npz"), n_demos=3, seeds=2,
+                         hidden=8, n_steps=3, out=str(tmp_path)))
+    (run_dir,) = tmp_path.glob("train-reach-lstm-*")
+    assert m["n_demos"] == 3 and len(m["loss_last"]) == 2
+    tcfg, states = E.restore_seeds(run_dir)
+    assert tcfg.model.head == "mse" and np.asarray(states.step).tolist() == [3, 3]
+    summary = E.run(E.Config(run=str(run_dir), episodes=2, batch=2, horizon=12))
+    assert summary["success"]["n_episodes"] == 4 and summary["horizon"] == 12
+    with np.load(run_dir / "examples.npz") as f:
+        assert f["ee_pos"].shape == (2, 12, 3)
+    assert (run_dir / "adaptation.png").stat().st_size > 0
