@@ -303,7 +303,11 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
     """Inverse of `config_to_dict`; unknown keys are an error."""
     try:
         d = dict(d)
-        return TrainConfig(model=M.ModelConfig(**d.pop("model")), unroll=UnrollConfig(**d.pop("unroll")), **d)
+        model = dict(d.pop("model"))
+        # checkpoints written before the state-layout fields existed used measured deltas, world-frame phi
+        model.setdefault("delta", "measured")
+        model.setdefault("phi_frame", "world")
+        return TrainConfig(model=M.ModelConfig(**model), unroll=UnrollConfig(**d.pop("unroll")), **d)
     except (TypeError, KeyError) as e:
         raise ValueError(f"checkpoint config: not a TrainConfig ({e})") from None
 

@@ -146,8 +146,11 @@ def make_env(scene: str, *, backend: str = "auto", batch: int = 256, horizon: in
 
 def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes: int, *, seed: int = 1000,
              backend: str = "auto", batch: int = 256, horizon: int | None = None, how: str = "mean",
-             progress: Callable[[int], None] | None = None, keep: int = 0) -> tuple[EvalResult, dict]:
+             progress: Callable[[int], None] | None = None, keep: int = 0, mesh=None) -> tuple[EvalResult, dict]:
     """Roll every seed's policy out on the same `n_episodes` episodes, in chunks of `batch`.
+
+    With several devices (or a given `mesh` with a 'sweep' axis) each chunk's episodes are
+    sharded over the devices (`rollout_chunk`); the episodes and results are the same as on one.
 
     Episodes are `envs.rollout` episodes of key(seed) chunk by chunk (chunk c uses
     fold_in(key(seed), c)), so every seed and method sees the same resets and schedules.
@@ -161,6 +164,11 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
     batch = min(batch, n_episodes)
     env = make_env(scene, backend=backend, batch=batch, horizon=horizon)
     policy = make_policy(config.model, how=how)
+    mesh = None if mesh is None and jax.device_count() == 1 else mesh
+    if mesh is None and jax.device_count() > 1:
+        from experiments.sharding import sweep_mesh
+
+        mesh = sweep_mesh()
     n_chunks = math.ceil(n_episodes / batch)
     succ = np.zeros((n_seeds, n_chunks * batch), bool)
     dist = np.zeros((n_seeds, n_chunks * batch))
@@ -169,10 +177,9 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
         st = seed_state(states, s)
         params = policy_params(st.params, st.norm)
         for c in range(n_chunks):
-            traj, m = envs.rollout(env, policy, params, jax.random.fold_in(jax.random.key(seed), c), batch,
-                                   env.config.horizon)
+            traj = rollout_chunk(env, policy, params, jax.random.fold_in(jax.random.key(seed), c), batch, mesh)
             sl = slice(c * batch, (c + 1) * batch)
-            succ[s, sl] = np.asarray(m["success"])
+            succ[s, sl] = np.asarray(traj.success[:, -1])
             dist[s, sl] = final_distance(scene, traj.final_obs, np.asarray(traj.goal[:, -1]))
             if s == 0 and c == 0 and keep:
                 kept = {"ee_pos": np.asarray(traj.obs["ee_pos"][:keep]), "goal": np.asarray(traj.goal[:keep]),
@@ -181,6 +188,22 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
             if progress is not None:
                 progress(batch)
     return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon), kept
+
+
+def rollout_chunk(env, policy, params, key: jax.Array, n: int, mesh=None):
+    """The `n` episodes of `envs.rollout(env, policy, params, key, n)` (episode i starts from
+    split(key, n)[i]); with a mesh, the episodes are sharded over its 'sweep' axis
+    (`experiments.sharding.run_sweep`, params replicated) and gathered as numpy arrays."""
+    import envs
+    from envs.core import episode
+
+    if mesh is None:
+        return envs.rollout(env, policy, params, key, n, env.config.horizon)[0]
+    from experiments.sharding import run_sweep
+
+    horizon = env.config.horizon
+    return run_sweep(lambda p, k: episode(env, policy, p, k, horizon), params, jax.random.split(key, n),
+                     in_axes=(None, 0), mesh=mesh)
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:

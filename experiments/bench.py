@@ -134,7 +134,7 @@ def markdown_table(records: Sequence[dict[str, Any]]) -> str:
             rows.append(f"| {r['name']} | {sizes} | {r['device']['device_kind']} | skipped: {r['skipped']} | | | |")
             continue
         comp = "-" if r.get("compile_s") is None else f"{r['compile_s']:.2f}"
-        ratio = next((f"{v:.1f}x" for k, v in r.items() if k.startswith("speedup")), "")
+        ratio = next((f"{v:.1f}x" for k, v in r.items() if k.startswith(("speedup", "fraction"))), "")
         rows.append(f"| {r['name']} | {sizes} | {r['device']['device_kind']} | {comp} | "
                     f"{1e3 * r['median_s']:.3f} | {1e3 * r['iqr_s']:.3f} | {ratio} |")
     return "\n".join(rows)

@@ -20,6 +20,7 @@ BENCHMARKS = {
     "hsmm_kernels": "experiments.bench_hsmm",
     "envs": "experiments.bench_envs",
     "armdn_train_step": "experiments.bench_armdn",
+    "closed_loop": "experiments.bench_closed_loop",
 }
 
 

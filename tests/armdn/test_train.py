@@ -247,3 +247,11 @@ def test_lr_scale_equals_scaled_learning_rate_and_vmaps():
     c = jax.jit(T.make_train(base))(jax.random.key(4), data, 0.5)
     assert_trees_close(jax.tree.map(lambda x: x[0], swept.state.params), a.state.params, rtol=1e-4, atol=1e-6)
     assert_trees_close(jax.tree.map(lambda x: x[1], swept.state.params), c.state.params, rtol=1e-4, atol=1e-6)
+
+
+def test_old_checkpoint_configs_keep_their_state_layout():
+    d = T.config_to_dict(_config())
+    del d["model"]["delta"], d["model"]["phi_frame"]
+    cfg = T.config_from_dict(d)
+    assert (cfg.model.delta, cfg.model.phi_frame) == ("measured", "world")
+    assert T.config_from_dict(T.config_to_dict(_config())) == _config()

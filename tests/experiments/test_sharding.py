@@ -67,3 +67,37 @@ def test_single_device_sweep_and_bad_axes():
         run_sweep(f, keys, 2.0, in_axes=(0, 1))
     with pytest.raises(ValueError, match="one common leading"):
         run_sweep(lambda a, b: a + b, np.zeros(3), np.zeros(4), in_axes=(0, 0))
+
+
+EVAL_SCRIPT = textwrap.dedent(
+    """
+    import json, jax, numpy as np
+    import envs
+    from armdn import model as M
+    from armdn.policy import make_policy, policy_params
+    from experiments import armdn_paper as A
+    from experiments.sharding import sweep_mesh
+
+    env = envs.make("reach", impl="jax", horizon=3, goal_change_prob=1.0)
+    cfg = A.train_config("ac_lstm_mdn", 3, A.Hyper(hidden=8, n_components=2)).model
+    params = policy_params(M.init(jax.random.key(0), cfg), M.identity_normalizer(cfg))
+    pol = make_policy(cfg, how="sample")
+    key = jax.random.key(5)
+    sharded = A.rollout_chunk(env, pol, params, key, 6, sweep_mesh())     # 6 episodes over 8 devices
+    plain = A.rollout_chunk(env, pol, params, key, 6, None)               # envs.rollout on one device
+    diff = max(float(np.max(np.abs(np.asarray(a, float) - np.asarray(b, float))))
+               for a, b in zip(jax.tree.leaves(sharded), jax.tree.leaves(plain)))
+    print(json.dumps({"n_devices": jax.device_count(), "shape": list(np.shape(sharded.action)), "max_diff": diff}))
+    """
+)
+
+
+@pytest.mark.slow
+def test_sharded_evaluation_rollouts_equal_one_device_rollouts():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out = subprocess.run([sys.executable, "-c", EVAL_SCRIPT], env=env, cwd=root, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["n_devices"] == 8 and res["shape"] == [6, 3, 8]
+    assert res["max_diff"] < 1e-4
