@@ -83,6 +83,14 @@ def log_prob(mixture: Mixture, x: jax.Array) -> jax.Array:
     return jax.nn.logsumexp(jax.nn.log_softmax(mixture.logits, axis=-1) + component_log_prob(mixture, x), axis=-1)
 
 
+def mean_variance(mixture: Mixture) -> jax.Array:
+    """sum_i alpha_i sigma_i^2 (diagonal kernels: averaged over the D dimensions): [..]."""
+    var = jnp.exp(2 * _clipped_log_scales(mixture))
+    if is_diagonal(mixture):
+        var = jnp.mean(var, axis=-1)
+    return jnp.sum(weights(mixture) * var, axis=-1)
+
+
 def weights(mixture: Mixture) -> jax.Array:
     """alpha = softmax(logits): [.., M]."""
     return jax.nn.softmax(mixture.logits, axis=-1)

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from armdn import mdn
 from armdn import model as M
 from armdn.unroll import UnrollConfig, train_unroll
 from hsmm.validate import check_array, check_int, check_keys
@@ -44,10 +45,15 @@ class TrainConfig:
     learning_rate: float = dataclasses.field(default=1e-3, metadata={"help": "Adam learning rate"})
     clip_norm: float = dataclasses.field(default=1.0, metadata={"help": "global gradient-norm clip"})
     min_std: float = dataclasses.field(default=1e-3, metadata={"help": "floor on normalisation std"})
+    nll_beta: float = dataclasses.field(default=0.0, metadata={
+        "help": "beta-NLL (MDN heads): weight each pair's NLL by stop_gradient(sum_i alpha_i sigma_i^2)^beta; "
+                "0 is the plain NLL e_MDN, 1 gives the mean the gradient of the squared error"})
 
     def __post_init__(self):
         check_int("TrainConfig.batch_size", self.batch_size, low=1)
         check_int("TrainConfig.n_steps", self.n_steps, low=0)
+        if not 0.0 <= self.nll_beta <= 1.0:
+            raise ValueError(f"TrainConfig.nll_beta: expected in [0, 1], got {self.nll_beta!r}")
         for name in ("learning_rate", "clip_norm", "min_std"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)!r}")
@@ -192,20 +198,29 @@ def fit_normalizer(data: TrainData, min_std: float = 1e-3) -> M.Normalizer:
     return M.Normalizer(mean, std)
 
 
-def sequence_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig):
+def sequence_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
+                  nll_beta: float = 0.0):
     """(sum of per-pair losses, number of valid pairs) over normalised sequences [.., T, S]
-    with lengths [..]: pairs (x_t -> s*_{t+1}) for t + 1 < length."""
+    with lengths [..]: pairs (x_t -> s*_{t+1}) for t + 1 < length.
+
+    `nll_beta` > 0 (MDN head) weights each pair's NLL by sg(sum_i alpha_i sigma_i^2)^beta
+    (beta-NLL, Seitzer et al. 2022): plain NLL lets the model down-weight hard transitions (those
+    right after a goal change) by predicting a large sigma there; beta = 1 gives each mean the
+    squared-error gradient, weighted by its responsibility."""
     D = params.config.out_dim
     un = train_unroll(params, states, key, config)
     out = M.head(params, un.features[..., :-1, :])
     per = M.step_loss(params, out, states[..., 1:, :D])  # [.., T-1]
+    if nll_beta and params.config.head == "mdn":
+        per = per * jax.lax.stop_gradient(mdn.mean_variance(out) ** nll_beta)
     w = (jnp.arange(1, states.shape[-2]) < lengths[..., None]).astype(per.dtype)
     return jnp.sum(per * w), jnp.sum(w)
 
 
-def batch_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig) -> jax.Array:
+def batch_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
+               nll_beta: float = 0.0) -> jax.Array:
     """Mean loss over the valid pairs of a normalised batch [B, T, S] (one batched unroll)."""
-    tot, cnt = sequence_loss(params, states, lengths, key, config)
+    tot, cnt = sequence_loss(params, states, lengths, key, config, nll_beta)
     return tot / jnp.maximum(cnt, 1.0)
 
 
@@ -235,7 +250,8 @@ def make_train_step(config: TrainConfig):
 
     def train_step(state: TrainState, states: jax.Array, lengths: jax.Array, key: jax.Array, lr_scale=1.0):
         x = M.normalize(state.norm, states)
-        loss, grads = jax.value_and_grad(batch_loss)(state.params, x, lengths, key, config.unroll)
+        loss, grads = jax.value_and_grad(batch_loss)(state.params, x, lengths, key, config.unroll,
+                                                       config.nll_beta)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
         updates = jax.tree.map(lambda u: (u * lr_scale).astype(u.dtype), updates)
         params = optax.apply_updates(state.params, updates)

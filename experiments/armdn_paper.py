@@ -53,6 +53,7 @@ class Hyper:
     n_steps: int = dataclasses.field(default=1500, metadata={"help": "optimiser steps"})
     batch_size: int = dataclasses.field(default=16, metadata={"help": "sequences per minibatch"})
     learning_rate: float = dataclasses.field(default=3e-3, metadata={"help": "Adam learning rate"})
+    nll_beta: float = dataclasses.field(default=0.0, metadata={"help": "beta-NLL weight exponent (MDN heads; 0: plain NLL)"})
 
 
 def train_config(variant: str, n_phi: int, hyper: Hyper = Hyper()) -> T.TrainConfig:
@@ -62,7 +63,8 @@ def train_config(variant: str, n_phi: int, hyper: Hyper = Hyper()) -> T.TrainCon
     head, ac = VARIANTS[variant]
     model = M.ModelConfig(n_phi=n_phi, hidden=hyper.hidden, n_components=hyper.n_components, head=head)
     return T.TrainConfig(model=model, unroll=UnrollConfig(u=hyper.u, v=hyper.v if ac else 0),
-                         batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate)
+                         batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
+                         nll_beta=hyper.nll_beta)
 
 
 def load_demos(scene: str, path: str = "", n_demos: int = 50, *, backend: str = "auto"):

@@ -45,6 +45,8 @@ class Config:
     v: int = dataclasses.field(default=A.Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
     n_steps: int = dataclasses.field(default=A.Hyper.n_steps, metadata={"help": "optimiser steps"})
     learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
+    nll_beta: float = dataclasses.field(default=A.Hyper.nll_beta, metadata={
+        "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
     eval_batch: int = dataclasses.field(default=334, metadata={"help": "episodes simulated together"})
     eval_seed: int = dataclasses.field(default=1000, metadata={"help": "seed of the evaluation episodes"})
@@ -71,7 +73,7 @@ class Config:
 
     def hyper(self) -> A.Hyper:
         return A.Hyper(hidden=self.hidden, n_components=self.n_components, u=self.u, v=self.v,
-                       n_steps=self.n_steps, learning_rate=self.learning_rate)
+                       n_steps=self.n_steps, learning_rate=self.learning_rate, nll_beta=self.nll_beta)
 
 
 def load_demos(scene: str, config: Config, console: Console):

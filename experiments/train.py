@@ -36,6 +36,8 @@ class Config:
     v: int = dataclasses.field(default=A.Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
     n_steps: int = dataclasses.field(default=A.Hyper.n_steps, metadata={"help": "optimiser steps"})
     learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
+    nll_beta: float = dataclasses.field(default=A.Hyper.nll_beta, metadata={
+        "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend for generated demos", "choices": ("auto", "jax", "warp")})
     out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})
@@ -54,7 +56,7 @@ class Config:
 
     def hyper(self) -> A.Hyper:
         return A.Hyper(hidden=self.hidden, n_components=self.n_components, u=self.u, v=self.v,
-                       n_steps=self.n_steps, learning_rate=self.learning_rate)
+                       n_steps=self.n_steps, learning_rate=self.learning_rate, nll_beta=self.nll_beta)
 
 
 def plot_loss(loss: np.ndarray, path: Path, title: str) -> Path:

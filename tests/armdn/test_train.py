@@ -255,3 +255,31 @@ def test_old_checkpoint_configs_keep_their_state_layout():
     cfg = T.config_from_dict(d)
     assert (cfg.model.delta, cfg.model.phi_frame) == ("measured", "world")
     assert T.config_from_dict(T.config_to_dict(_config())) == _config()
+
+
+def test_beta_nll_weights_each_pair_by_the_predicted_variance():
+    """beta-NLL: loss = sum_t w_t NLL_t sg(sum_i alpha_i sigma_i^2)^beta; beta = 0 is the plain NLL;
+    for one isotropic component and beta = 1 the gradient on the mean is the squared error's."""
+    from armdn import mdn
+
+    cfg = _config(v=0)
+    data = _data()
+    params = M.init(jax.random.key(0), cfg.model)
+    x = M.normalize(T.fit_normalizer(data), data.states)
+    key = jax.random.key(1)
+    un = U.train_unroll(params, x, key, cfg.unroll)
+    out = M.head(params, un.features[..., :-1, :])
+    nll = -mdn.log_prob(out, x[..., 1:, :8])
+    alpha = np.asarray(jax.nn.softmax(out.logits, axis=-1))
+    var = np.sum(alpha * np.exp(2 * np.asarray(out.log_scales)), axis=-1)
+    np.testing.assert_allclose(np.asarray(mdn.mean_variance(out)), var, rtol=1e-5)
+    w = (np.arange(1, x.shape[1]) < np.asarray(data.lengths)[:, None])
+    for beta in (0.0, 0.5, 1.0):
+        tot, cnt = T.sequence_loss(params, x, data.lengths, key, cfg.unroll, beta)
+        np.testing.assert_allclose(float(tot), float(np.sum(w * np.asarray(nll) * var ** beta)), rtol=1e-4)
+    mix = mdn.Mixture(jnp.zeros((1,)), jnp.array([[0.3, -0.2]]), jnp.log(jnp.array([0.05])))
+    target = jnp.array([0.1, 0.4])
+    g = jax.grad(lambda mu: -mdn.log_prob(mix._replace(means=mu), target) * jax.lax.stop_gradient(mdn.mean_variance(mix)))(mix.means)
+    np.testing.assert_allclose(np.asarray(g[0]), np.asarray(mix.means[0] - target), rtol=1e-5)
+    with pytest.raises(ValueError, match="nll_beta"):
+        T.TrainConfig(nll_beta=2.0)
