@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -552,14 +551,10 @@ def evaluate(env, model: SceneModel | None, reset_keys, method: str = "plan", *,
 
 
 def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion k / n."""
-    if n <= 0:
-        return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / den
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, c - h), min(1.0, c + h))
+    """95% Wilson score interval of k / n (`experiments.armdn_paper.wilson_interval`); (0, 1) for n = 0."""
+    from experiments.armdn_paper import wilson_interval
+
+    return (0.0, 1.0) if n <= 0 else wilson_interval(k, n, z)
 
 
 def summarize(ev: Evaluation) -> dict[str, Any]:
