@@ -267,10 +267,10 @@ class Env:
                      done=jnp.asarray(done), metrics=metrics, info=info)
 
     def _reset_task(self, key: jax.Array):
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__}: a scene subclass implements _reset_task(key)")
 
     def _task(self, data: mjx.Data, info: dict[str, Any]):
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__}: a scene subclass implements _task(data, info)")
 
 
 def world_frame() -> tuple[jax.Array, jax.Array]:
