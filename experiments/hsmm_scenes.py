@@ -19,8 +19,9 @@ et al.) in the Sawyer scenes, with `experiments/hsmm_skills_demo.py`'s structure
 3. Sequencing: `hsmm.cascade` (KL transitions, pair normalisation), the modified Viterbi
    (`hsmm.plan`) from the robot's start xi_0 = (p_home, 0, 0) to a goal with the gripper open
    and the wrist turned (g = 0, s = 1, last state an end state of release) at the episode's
-   object / target poses, LQT (`hsmm.lqt.track`) for a smooth path, the grasp mode read off
-   the planned reach states, the expert's grasp orientation for that mode
+   object / target poses, once per grasp mode over the states that mode's data explains
+   (`allowed`; a state whose data is at least 25% of a mode belongs to it) and the more probable
+   plan kept, LQT (`hsmm.lqt.track`) for a smooth path, the expert's grasp orientation for that mode
    (`envs.expert.grasp_rotation`, slerped from R_0 by s), IK (`envs.sawyer.ik_path`), and an
    open-loop replay of the joint targets + gripper commands by step index.
 4. Baseline: the same skills executed independently (`hsmm.independent`: each skill's
@@ -55,6 +56,7 @@ SCENES = ("pick_place", "stack")
 SKILL_NAMES = ("reach", "grasp", "transport", "place", "release")
 D_DATA = 5  # (x, y, z, gripper, rotation progress)
 ABOVE, SIDE = 0, 1
+MODE_SHARE = 0.25  # a state belongs to a grasp mode when at least this share of its data has that mode
 
 
 @dataclasses.dataclass(frozen=True)
@@ -312,17 +314,23 @@ def _plan_one(skills, side_fraction, casc, frames_A, frames_b, q0, block_pos, bl
     ee0, rot0 = sawyer.fk(kin, q0)
     start = jnp.concatenate([ee0, jnp.zeros(2, ee0.dtype)])
     tf = _task_frames(frame_names, frames_A, frames_b)
+    # side-grasp share of each super-state (cascade indices; the failure state 0.5)
+    frac = jnp.concatenate([*side_fraction, jnp.full((1,), 0.5, ee0.dtype)]).astype(ee0.dtype)
     if method == "plan":
+        # one plan per grasp mode over the states that mode's data explains, the more probable kept:
+        # a free plan may grasp from above and retreat sideways (or the reverse)
         goal = jnp.concatenate([ee0, jnp.array([0.0, 1.0], ee0.dtype)])
-        pl = sequence.plan(casc, tf, start, goal, horizon, goal_dims=(3, 4), end_in_final=True)
+        above, side = (sequence.plan(casc, tf, start, goal, horizon, goal_dims=(3, 4), end_in_final=True,
+                                     allowed=ok) for ok in (frac <= 1 - MODE_SHARE, frac >= MODE_SHARE))
+        mode = (side.log_prob > above.log_prob).astype(jnp.int32)
+        pl = jax.tree.map(lambda a, b: jnp.where(mode == SIDE, b, a), above, side)
     else:
         pl = sequence.independent(skills, tf, start, list(horizons))
+        # grasp mode: the side-grasp share of the reproduced reach states
+        score = jnp.sum(jnp.where(pl.skill == 0, frac[jnp.clip(pl.states, 0, frac.shape[0] - 1)] - 0.5, 0.0))
+        mode = (score > 0).astype(jnp.int32)
     x0 = jnp.concatenate([start, jnp.zeros(D_DATA, start.dtype)])
     y = lqt.track(pl.means, pl.covs, x0, order=2, dt=dt, r=lqt_r).y
-    # grasp mode: the side-grasp share of the planned reach states (cascade indices; failure state 0.5)
-    frac = jnp.concatenate([*side_fraction, jnp.full((1,), 0.5, y.dtype)]).astype(y.dtype)
-    score = jnp.sum(jnp.where(pl.skill == 0, frac[jnp.clip(pl.states, 0, frac.shape[0] - 1)] - 0.5, 0.0))
-    mode = (score > 0).astype(jnp.int32)
     # the executed path over the env horizon: the plan, then its last point held
     idx = jnp.minimum(jnp.arange(env_horizon), y.shape[0] - 1)
     yh = y[idx]

@@ -32,7 +32,7 @@ from hsmm import gaussian as G
 from hsmm import tpgmm
 from hsmm.inference import HSMMParams, duration_logpmf, forward, viterbi
 from hsmm.learn import Skill, hsmm_params
-from hsmm.validate import check_array, check_int, check_positive
+from hsmm.validate import check_array, check_int, check_positive, is_concrete
 
 TaskFrames = Mapping[str, tuple]  # frame name -> (A [d, d], b [d])
 
@@ -232,10 +232,14 @@ def _obs_log_lik(x, world: G.Gaussian, dims):
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "goal_dims", "end_in_final", "offsets", "final_states"))
-def _plan_kernel(params, world, skill_of_state, start, goal, *, horizon, goal_dims, end_in_final, offsets,
+def _plan_kernel(params, world, skill_of_state, start, goal, allowed, *, horizon, goal_dims, end_in_final, offsets,
                  final_states):
     K = params.log_init.shape[0]
     d = start.shape[0]
+    # states outside `allowed` can neither start the plan nor be entered (rows stay unnormalised:
+    # the result is the best path of the full model among those that avoid them)
+    params = params._replace(log_init=jnp.where(allowed, params.log_init, -jnp.inf),
+                             log_trans=jnp.where(allowed[None, :], params.log_trans, -jnp.inf))
     ll = jnp.zeros((horizon, K), start.dtype)
     real = skill_of_state >= 0  # the failure state explains no observation
     ll = ll.at[0].set(jnp.where(real, _obs_log_lik(start, world, tuple(range(d))), -jnp.inf))
@@ -251,7 +255,7 @@ def _plan_kernel(params, world, skill_of_state, start, goal, *, horizon, goal_di
 
 
 def plan(casc: Cascade, task_frames: TaskFrames, start, goal, horizon: int, *, goal_dims: Sequence[int] | None = None,
-         end_in_final: bool = True) -> Plan:
+         end_in_final: bool = True, allowed=None) -> Plan:
     """Jointly most probable state sequence from `start` to `goal` (modified Viterbi, Sec. III).
 
     Only xi_0 = start and xi_{T-1} = goal are observed: b~_j(xi_t) = N(xi_t | mu_j, Sigma_j) at
@@ -266,6 +270,10 @@ def plan(casc: Cascade, task_frames: TaskFrames, start, goal, horizon: int, *, g
       horizon: T, number of steps of the plan.
       goal_dims: observed coordinates of the goal (default all), e.g. (0, 1) for a position-only goal.
       end_in_final: the last segment must be an end state of the last skill (the task is done).
+      allowed: optional [K] bool, the super-states the plan may visit (default all), e.g. the
+        states of one grasp mode: the result is the most probable segmentation of the full model
+        among those that visit only allowed states (a_ij and pi_j of the others set to 0, rows
+        not renormalised), so log_probs of plans over different `allowed` sets compare.
     Returns:
       Plan; log_prob is -inf if the goal cannot be reached within the horizon.
     """
@@ -279,8 +287,14 @@ def plan(casc: Cascade, task_frames: TaskFrames, start, goal, horizon: int, *, g
     dims = tuple(range(d)) if goal_dims is None else tuple(int(i) for i in goal_dims)
     if not dims or min(dims) < 0 or max(dims) >= d or len(set(dims)) != len(dims):
         raise ValueError(f"goal_dims: expected distinct indices in [0, {d}), got {goal_dims!r}")
+    K = casc.params.log_init.shape[0]
+    if allowed is None:
+        allowed = jnp.ones(K, bool)
+    check_array("allowed", allowed, (K,), dtype="bool")
+    if is_concrete(allowed) and not np.any(np.asarray(allowed)):
+        raise ValueError("allowed: no state is allowed")
     return _plan_kernel(casc.params, world, casc.skill_of_state, jnp.asarray(start, world.mean.dtype),
-                        jnp.asarray(goal, world.mean.dtype), horizon=T, goal_dims=dims,
+                        jnp.asarray(goal, world.mean.dtype), jnp.asarray(allowed, bool), horizon=T, goal_dims=dims,
                         end_in_final=bool(end_in_final), offsets=casc.offsets, final_states=casc.final_states)
 
 

@@ -1,14 +1,16 @@
-"""Study: the auto-conditioned LSTM-MDN's closed-loop reach success vs mixture size, covariance, beta-NLL.
+"""Study: the auto-conditioned LSTM-MDN's closed-loop reach success vs its MDN head and feedback.
 
-    python -m experiments.studies.mdn_head DEMOS.npz 1:isotropic:0.001:0 5:diagonal:0.001:0 5:isotropic:0.001:1
+    python -m experiments.studies.mdn_head DEMOS.npz --seeds 3 1:isotropic:0.001:0 5:isotropic:0.1:1:sample
 
-Each spec is m:covariance:min_scale:nll_beta. One training seed (0), the sweep's other
-hyperparameters (experiments.armdn_paper.Hyper), 256 reach episodes with a goal change (the
-sweep's evaluation episodes, batch 256), prediction = mixture mean. Prints one line per spec.
+Each spec is m:covariance:min_scale:nll_beta[:feedback] (feedback: the prediction fed back on
+the self-fed training steps, mean (default) or sample). Training seeds 0..S-1 as one vmapped
+program, the sweep's other hyperparameters (experiments.armdn_paper.Hyper), 256 reach episodes
+with a goal change (the sweep's evaluation episodes, batch 256), prediction = mixture mean.
+Prints one line per spec: pooled success, per-seed success, median final distance.
 """
 
+import argparse
 import dataclasses
-import sys
 import time
 
 import numpy as np
@@ -17,19 +19,32 @@ from armdn import train as T
 from experiments import armdn_paper as A
 
 
-def main(path: str, specs: list[str]) -> None:
+def spec_config(spec: str) -> T.TrainConfig:
+    """The ac_lstm_mdn TrainConfig of one spec m:covariance:min_scale:nll_beta[:feedback]."""
+    m, cov, min_scale, beta, *rest = spec.split(":")
+    tcfg = A.train_config("ac_lstm_mdn", 3, A.Hyper(n_components=int(m)))
+    return dataclasses.replace(tcfg, nll_beta=float(beta),
+                               model=dataclasses.replace(tcfg.model, covariance=cov, min_scale=float(min_scale)),
+                               unroll=dataclasses.replace(tcfg.unroll, feedback=rest[0] if rest else "mean"))
+
+
+def main(path: str, specs: list[str], n_seeds: int = 1) -> None:
     demos, _ = A.load_demos("reach", path, 50)
     for spec in specs:
-        m, cov, min_scale, beta = spec.split(":")
-        tcfg = A.train_config("ac_lstm_mdn", 3, A.Hyper(n_components=int(m)))
-        tcfg = dataclasses.replace(tcfg, nll_beta=float(beta),
-                                   model=dataclasses.replace(tcfg.model, covariance=cov, min_scale=float(min_scale)))
+        tcfg = spec_config(spec)
         t0 = time.time()
-        res = A.train_seeds(tcfg, T.data_from_demos(demos, tcfg.model), [0])
+        res = A.train_seeds(tcfg, T.data_from_demos(demos, tcfg.model), list(range(n_seeds)))
+        t_train = time.time() - t0
         ev, _ = A.evaluate(tcfg, res.state, "reach", 256, batch=256, how="mean")
-        print(f"{spec}: success {ev.success.mean():.3f}, median final distance {100 * np.median(ev.final_dist):.2f} cm "
-              f"(train {time.time() - t0:.0f} s)", flush=True)
+        per_seed = np.round(100 * ev.success.mean(axis=1), 1).tolist()
+        print(f"{spec}: success {ev.success.mean():.3f} (per seed % {per_seed}), median final distance "
+              f"{100 * np.median(ev.final_dist):.2f} cm (train {t_train:.0f} s, {n_seeds} seeds)", flush=True)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2:])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("demos")
+    p.add_argument("specs", nargs="+")
+    p.add_argument("--seeds", type=int, default=1)
+    a = p.parse_args()
+    main(a.demos, a.specs, a.seeds)

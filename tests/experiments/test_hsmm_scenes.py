@@ -55,6 +55,16 @@ def test_plan_grasps_at_the_block_and_releases_at_the_target(tiny):
         np.testing.assert_allclose(np.asarray(plan.ik_pos[i, t_close]), at_grasp, atol=1e-4)
 
 
+def test_plan_stays_in_its_grasp_mode(tiny):
+    """Every state the plan visits belongs to the plan's grasp mode (its data is >= 25% that mode)."""
+    model, plan = tiny["model"], tiny["plan"]
+    frac = np.concatenate([*map(np.asarray, model.side_fraction), [0.5]])  # the failure state last
+    for states, mode in zip(np.asarray(plan.states), np.asarray(plan.mode)):
+        share = frac[np.maximum(states, 0)]
+        share = share if mode == H.SIDE else 1 - share
+        assert np.all(share >= H.MODE_SHARE), (mode, share.min())
+
+
 def test_executed_plan_puts_the_block_near_the_target(tiny):
     env, keys, ep = tiny["env"], tiny["keys"], tiny["episodes"]
     init = tiny["init"]

@@ -98,9 +98,11 @@ def _task():
             "goal": (jnp.asarray(rot(-1.0), jnp.float32), jnp.array([2.0, -1.0]))}
 
 
-def _brute_force_plan(P, pi, logdur, ll0, llT, T, D):
-    """max over all segmentations of 0..T-1 of log P with observations only at 0 and T-1."""
+def _brute_force_plan(P, pi, logdur, ll0, llT, T, D, allowed=None):
+    """max over all segmentations of 0..T-1 (visiting only `allowed` states) of log P with
+    observations only at 0 and T-1."""
     K = len(pi)
+    allowed = np.ones(K, bool) if allowed is None else allowed
     best = -np.inf
 
     def rec(t, k, acc):  # a segment of k starts at t
@@ -115,11 +117,11 @@ def _brute_force_plan(P, pi, logdur, ll0, llT, T, D):
                 best = max(best, a)
             else:
                 for h in range(K):
-                    if np.isfinite(P[k, h]):
+                    if np.isfinite(P[k, h]) and allowed[h]:
                         rec(t + d, h, a + P[k, h])
 
     for k in range(K):
-        if np.isfinite(pi[k]):
+        if np.isfinite(pi[k]) and allowed[k]:
             rec(0, k, pi[k])
     return best
 
@@ -153,6 +155,34 @@ def _check_plan_brute_force(dtype):
     s = np.asarray(plan.skill)
     assert s[0] == 0 and s[-1] == 1 and np.all(np.diff(s) >= 0)
     np.testing.assert_allclose(plan.means, np.asarray(world.mean)[np.asarray(plan.states)], rtol=1e-6)
+
+
+def test_plan_restricted_to_allowed_states_is_the_brute_force_optimum():
+    """`allowed` removes states: the best path of the full model among those avoiding them."""
+    A, B = _two_skills(D=3)
+    casc = sequence.cascade([A, B], 0.5)
+    task = _task()
+    world = sequence.cascade_gaussians(casc, task)
+    start, goal, T = np.asarray(world.mean[0]) + 0.1, np.asarray(world.mean[5]) - 0.1, 8
+    from scipy.stats import multivariate_normal as mvn
+    K = casc.params.log_init.shape[0]
+    ll0 = np.array([mvn(world.mean[k], world.cov[k]).logpdf(start) if k < K - 1 else -np.inf for k in range(K)])
+    llT = np.full(K, -np.inf)
+    llT[5] = mvn(world.mean[5], world.cov[5]).logpdf(goal)
+    free = sequence.plan(casc, task, start, goal, T)
+    visited = np.unique(np.asarray(free.states))
+    banned = next(k for k in visited if k not in (0, 5) and k < K - 1)  # a state of the free optimum
+    allowed = np.ones(K, bool)
+    allowed[banned] = False
+    out = sequence.plan(casc, task, start, goal, T, allowed=allowed)
+    ref = _brute_force_plan(*(np.asarray(x, np.float64) for x in (casc.params.log_trans, casc.params.log_init,
+                                                                   casc.params.log_dur)), ll0, llT, T, 3, allowed)
+    np.testing.assert_allclose(float(out.log_prob), ref, rtol=1e-4)
+    assert banned not in np.asarray(out.states) and float(out.log_prob) <= float(free.log_prob)
+    with pytest.raises(ValueError, match="allowed"):
+        sequence.plan(casc, task, start, goal, T, allowed=np.ones(K - 1, bool))
+    with pytest.raises(ValueError, match="allowed"):
+        sequence.plan(casc, task, start, goal, T, allowed=np.zeros(K, bool))
 
 
 def test_reproduce_follows_durations():
