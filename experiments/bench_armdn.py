@@ -51,7 +51,8 @@ class Config:
 
 def model_config(sz: dict[str, int]) -> M.ModelConfig:
     """S = 8 + n_phi + 3 = 16 (n_phi 5), the whole state predicted (D = S), as the torch peer."""
-    return M.ModelConfig(n_phi=sz["S"] - 11, n_layers=sz["L"], hidden=sz["H"], n_components=sz["M"], predict="state")
+    return M.ModelConfig(n_phi=sz["S"] - 11, n_layers=sz["L"], hidden=sz["H"], n_components=sz["M"], predict="state",
+                         phi_frame="world")
 
 
 def step_flops(sz: dict[str, int], auto_conditioning: bool) -> float:

@@ -46,3 +46,12 @@ def test_time_fn_reports_compile_apart_and_statistics(tmp_path):
 def test_time_fn_rejects_zero_runs():
     with pytest.raises(ValueError, match="n_runs"):
         bench.time_fn("x", lambda: 0, n_runs=0, jit=False)
+
+
+def test_armdn_bench_sizes_build_valid_models():
+    """Every suite's sizes give a ModelConfig whose state has the suite's S entries, all predicted."""
+    from experiments import bench_armdn
+
+    for name, sz in bench_armdn.SUITES.items():
+        cfg = bench_armdn.model_config(sz)
+        assert cfg.state_dim == sz["S"] and cfg.out_dim == sz["S"], name
