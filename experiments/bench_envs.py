@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from experiments.bench import markdown_table, time_fn, write_json
+from experiments.bench import markdown_table, skipped, time_fn, write_json
 
 SCENES = ("reach", "pick_place", "stack")
 
@@ -107,8 +107,8 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
             try:
                 rec = bench_mjx(scene, impl, batch, n_steps, n_runs=3 if suite != "smoke" else 2)
             except Exception as e:  # e.g. Warp without a usable device: record it, go on
-                records.append({"name": f"{scene} mjx-{impl}", "scene": scene, "backend": f"mjx-{impl}",
-                                "sizes": {"batch": batch, "n_steps": n_steps}, "error": repr(e)[:500]})
+                records.append(dict(skipped(f"{scene} mjx-{impl}", repr(e)[:300], {"batch": batch, "n_steps": n_steps}),
+                                    scene=scene, backend=f"mjx-{impl}"))
                 print(f"{scene} mjx-{impl} batch {batch}: failed: {e!r}"[:300], flush=True)
                 continue
             rec["speedup_vs_c_mujoco"] = rec["env_steps_per_s"] / base["env_steps_per_s"]
@@ -118,7 +118,7 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
                   f"(compile {rec['compile_s']:.1f} s, x{rec['speedup_vs_c_mujoco']:.2f} vs C; "
                   f"{time.perf_counter() - t0:.0f} s)", flush=True)
     path = write_json(f"envs_{suite}", records, out_dir)
-    print(markdown_table([r for r in records if "error" not in r]))
+    print(markdown_table(records))
     print(f"wrote {path}")
     return records
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import traceback
 from pathlib import Path
 
@@ -29,6 +30,45 @@ class Config:
     suite: str = dataclasses.field(default="cpu", metadata={"help": "which sizes to run", "choices": ("cpu", "gpu", "all")})
     out: str = dataclasses.field(default=str(bench.RESULTS_DIR), metadata={"help": "folder for the JSON files and BENCHMARKS.md"})
     only: tuple[str, ...] = dataclasses.field(default=(), metadata={"help": f"run only these benchmarks, of {sorted(BENCHMARKS)}"})
+    table_only: bool = dataclasses.field(default=False, metadata={
+        "help": "run nothing: write BENCHMARKS-<suite>.md from the <name>_<suite>.json files already in --out "
+                "(e.g. JSON brought back from a GPU machine)"})
+
+
+def write_table(out: Path, suite: str, records: list[dict], device: dict) -> Path:
+    """Write `<out>/BENCHMARKS-<suite>.md`: the device line and one table of every record."""
+    path = out / f"BENCHMARKS-{suite}.md"
+    path.write_text(f"# Benchmarks ({suite} suite)\n\nDevice: {device['device_kind']} ({device['backend']}, "
+                    f"{device['device_count']} device(s)), jax {device['jax']}.\n\n{bench.markdown_table(records)}\n")
+    return path
+
+
+def table_from_json(out: Path, suite: str, names: list[str]) -> Path:
+    """BENCHMARKS-<suite>.md from the saved `<name>_<suite>.json` files (ceilings: `ceilings_<backend>.json`)."""
+    if suite == "all":
+        raise ValueError("table_only: name one suite (cpu or gpu), not all")
+    records, devices = [], []
+    for name in names:
+        path = out / f"{name}_{suite}.json"
+        if not path.exists():
+            records.append(bench.skipped(f"{name} ({suite})", f"no {path.name} saved"))
+            continue
+        try:
+            doc = json.loads(path.read_text())
+            for r in doc["records"]:
+                r.setdefault("device", doc["device"])
+                if "error" in r:  # older files recorded a failed case as "error"
+                    r["skipped"] = r.pop("error")
+                records.append(r)
+            devices.append(doc["device"])
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise ValueError(f"{path}: not a benchmark JSON ({type(e).__name__}: {e})") from None
+    if not devices:
+        raise ValueError(f"table_only: no {suite} benchmark JSON in {out}")
+    kinds = {d["device_kind"] for d in devices}
+    if len(kinds) > 1:
+        raise ValueError(f"{out}: the {suite} JSON files come from different devices {sorted(kinds)}")
+    return write_table(out, suite, records, devices[0])
 
 
 def run(config: Config) -> list[dict]:
@@ -36,10 +76,14 @@ def run(config: Config) -> list[dict]:
     if unknown:
         raise ValueError(f"only: unknown benchmark(s) {sorted(unknown)}; choose from {sorted(BENCHMARKS)}")
     out = Path(config.out)
+    names = [n for n in BENCHMARKS if not config.only or n in config.only]
+    if config.table_only:
+        path = table_from_json(out, config.suite, names)
+        print(f"wrote {path}")
+        return []
     out.mkdir(parents=True, exist_ok=True)
     suites = ("cpu", "gpu") if config.suite == "all" else (config.suite,)
     records: list[dict] = []
-    names = [n for n in BENCHMARKS if not config.only or n in config.only]
     for i, name in enumerate(names):
         for suite in suites:
             print(f"[{i + 1}/{len(names)}] {name} ({suite} suite) ...", flush=True)
@@ -51,10 +95,6 @@ def run(config: Config) -> list[dict]:
                 got = [bench.skipped(f"{name} ({suite})", f"{type(e).__name__}: {e}")]
             records.extend(got)
             print(bench.markdown_table(got), flush=True)
-    table = bench.markdown_table(records)
-    device = bench.device_info()
-    (out / f"BENCHMARKS-{config.suite}.md").write_text(
-        f"# Benchmarks ({config.suite} suite)\n\nDevice: {device['device_kind']} ({device['backend']}, "
-        f"{device['device_count']} device(s)), jax {device['jax']}.\n\n{table}\n")
-    print(f"wrote {out / f'BENCHMARKS-{config.suite}.md'}")
+    path = write_table(out, config.suite, records, bench.device_info())
+    print(f"wrote {path}")
     return records

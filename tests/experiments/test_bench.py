@@ -55,3 +55,21 @@ def test_armdn_bench_sizes_build_valid_models():
     for name, sz in bench_armdn.SUITES.items():
         cfg = bench_armdn.model_config(sz)
         assert cfg.state_dim == sz["S"] and cfg.out_dim == sz["S"], name
+
+
+def test_table_from_saved_json(tmp_path):
+    """BENCHMARKS-<suite>.md from JSON brought back from another machine: every record, failures as skipped."""
+    from experiments import benchmarks
+
+    rec = {"name": "k", "compile_s": 1.0, "median_s": 2e-3, "iqr_s": 1e-4, "sizes": {"B": 4}, "fraction_of_raw": 0.61}
+    bench.write_json("envs_gpu", [rec, {"name": "w", "sizes": {}, "error": "no warp"}], out_dir=tmp_path)
+    path = benchmarks.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
+    text = path.read_text()
+    assert path.name == "BENCHMARKS-gpu.md"
+    assert "| k | B=4 |" in text and "2.000" in text and "61% of raw" in text
+    assert "skipped: no warp" in text and "skipped: no hsmm_kernels_gpu.json" in text
+    (tmp_path / "hsmm_kernels_gpu.json").write_text("{not json")
+    with pytest.raises(ValueError, match="hsmm_kernels_gpu.json"):
+        benchmarks.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
+    with pytest.raises(ValueError, match="no cpu benchmark JSON"):
+        benchmarks.table_from_json(tmp_path, "cpu", ["envs"])
