@@ -54,6 +54,8 @@ class Hyper:
     batch_size: int = dataclasses.field(default=16, metadata={"help": "sequences per minibatch"})
     learning_rate: float = dataclasses.field(default=3e-3, metadata={"help": "Adam learning rate"})
     nll_beta: float = dataclasses.field(default=0.0, metadata={"help": "beta-NLL weight exponent (MDN heads; 0: plain NLL)"})
+    min_scale: float = dataclasses.field(default=0.1, metadata={
+        "help": "lower bound on the MDN sigmas (normalised units; caps the NLL's precision weight 1/sigma^2)"})
 
 
 def train_config(variant: str, n_phi: int, hyper: Hyper = Hyper()) -> T.TrainConfig:
@@ -61,7 +63,8 @@ def train_config(variant: str, n_phi: int, hyper: Hyper = Hyper()) -> T.TrainCon
     if variant not in VARIANTS:
         raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {variant!r}")
     head, ac = VARIANTS[variant]
-    model = M.ModelConfig(n_phi=n_phi, hidden=hyper.hidden, n_components=hyper.n_components, head=head)
+    model = M.ModelConfig(n_phi=n_phi, hidden=hyper.hidden, n_components=hyper.n_components, head=head,
+                          min_scale=hyper.min_scale)
     return T.TrainConfig(model=model, unroll=UnrollConfig(u=hyper.u, v=hyper.v if ac else 0),
                          batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
                          nll_beta=hyper.nll_beta)

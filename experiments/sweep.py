@@ -47,6 +47,8 @@ class Config:
     learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
     nll_beta: float = dataclasses.field(default=A.Hyper.nll_beta, metadata={
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
+    min_scale: float = dataclasses.field(default=A.Hyper.min_scale, metadata={
+        "help": "lower bound on the MDN sigmas (normalised units)"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
     eval_batch: int = dataclasses.field(default=334, metadata={"help": "episodes simulated together"})
     eval_seed: int = dataclasses.field(default=1000, metadata={"help": "seed of the evaluation episodes"})
@@ -73,7 +75,8 @@ class Config:
 
     def hyper(self) -> A.Hyper:
         return A.Hyper(hidden=self.hidden, n_components=self.n_components, u=self.u, v=self.v,
-                       n_steps=self.n_steps, learning_rate=self.learning_rate, nll_beta=self.nll_beta)
+                       n_steps=self.n_steps, learning_rate=self.learning_rate, nll_beta=self.nll_beta,
+                       min_scale=self.min_scale)
 
 
 def load_demos(scene: str, config: Config, console: Console):

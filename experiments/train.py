@@ -38,6 +38,8 @@ class Config:
     learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
     nll_beta: float = dataclasses.field(default=A.Hyper.nll_beta, metadata={
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
+    min_scale: float = dataclasses.field(default=A.Hyper.min_scale, metadata={
+        "help": "lower bound on the MDN sigmas (normalised units)"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend for generated demos", "choices": ("auto", "jax", "warp")})
     out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})
@@ -56,7 +58,8 @@ class Config:
 
     def hyper(self) -> A.Hyper:
         return A.Hyper(hidden=self.hidden, n_components=self.n_components, u=self.u, v=self.v,
-                       n_steps=self.n_steps, learning_rate=self.learning_rate, nll_beta=self.nll_beta)
+                       n_steps=self.n_steps, learning_rate=self.learning_rate, nll_beta=self.nll_beta,
+                       min_scale=self.min_scale)
 
 
 def plot_loss(loss: np.ndarray, path: Path, title: str) -> Path:

@@ -22,9 +22,8 @@ from experiments import armdn_paper as A
 def spec_config(spec: str) -> T.TrainConfig:
     """The ac_lstm_mdn TrainConfig of one spec m:covariance:min_scale:nll_beta[:feedback]."""
     m, cov, min_scale, beta, *rest = spec.split(":")
-    tcfg = A.train_config("ac_lstm_mdn", 3, A.Hyper(n_components=int(m)))
-    return dataclasses.replace(tcfg, nll_beta=float(beta),
-                               model=dataclasses.replace(tcfg.model, covariance=cov, min_scale=float(min_scale)),
+    tcfg = A.train_config("ac_lstm_mdn", 3, A.Hyper(n_components=int(m), min_scale=float(min_scale), nll_beta=float(beta)))
+    return dataclasses.replace(tcfg, model=dataclasses.replace(tcfg.model, covariance=cov),
                                unroll=dataclasses.replace(tcfg.unroll, feedback=rest[0] if rest else "mean"))
 
 
