@@ -9,6 +9,9 @@
 4. Smooths one generated joint trajectory with the trajectory optimiser.
 5. Learns two TP-HSMM skills (hsmm) from 2-D demonstrations, sequences them with the KL-based
    cascade and the modified Viterbi at new task parameters, retrieves the path by LQT.
+6. The same in the MJX pick-and-place scene (`experiments.hsmm_scenes`' settings, fewer episodes):
+   expert demonstrations, the five skills learned separately, sequenced and executed through
+   IK at unseen block and target poses; success rate and the block's final distance to the target.
 
 Prints a results table and the paths of the plots; writes config.json, metrics.json and the
 plots to a new run folder.
@@ -40,11 +43,15 @@ class Config:
     hidden: int = dataclasses.field(default=64, metadata={"help": "LSTM hidden units per layer (3 layers)"})
     n_eval: int = dataclasses.field(default=64, metadata={"help": "evaluation episodes"})
     eval_horizon: int = dataclasses.field(default=160, metadata={"help": "evaluation steps (demos: 120)"})
+    hsmm_demos: int = dataclasses.field(default=50, metadata={"help": "pick_place demonstrations for the hsmm skills"})
+    hsmm_eval: int = dataclasses.field(default=32, metadata={"help": "unseen pick_place episodes for the hsmm plan"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend: auto (warp on CPU, jax on GPU), jax or warp", "choices": ("auto", "jax", "warp")})
 
     def __post_init__(self):
-        for name in ("n_demos", "train_steps", "hidden", "n_eval", "eval_horizon"):
+        if not 1 <= self.hsmm_demos <= 50:
+            raise ValueError(f"hsmm_demos: expected 1..50, got {self.hsmm_demos}")
+        for name in ("n_demos", "train_steps", "hidden", "n_eval", "eval_horizon", "hsmm_eval"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
 
@@ -129,12 +136,30 @@ def stage_hsmm(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     return {**out, "plot": str(run_dir / "hsmm_sequencing.png")}
 
 
+def stage_hsmm_scene(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
+    """TP-HSMM skills of pick_place from expert demos, sequenced and executed at unseen poses."""
+    from experiments import hsmm_scenes as H
+
+    demos = H.load_demos("pick_place", "", config.hsmm_demos, seed=config.seed)
+    model = H.learn_skills("pick_place", demos, H.Config.n_states, n_iter=H.Config.n_iter, n_init=H.Config.n_init,
+                           key=jax.random.key(config.seed))
+    batch = min(32, config.hsmm_eval)
+    env = H.make_env("pick_place", batch, config.backend)
+    keys = jax.random.split(jax.random.key(config.seed + 1), config.hsmm_eval)  # not the demos' seed
+    ev = H.evaluate(env, model, keys, "plan", batch=batch)
+    init = H.initial_conditions(env, keys[:4])
+    png = H.plot_paths(run_dir / "hsmm_pick_place_paths.png", "pick_place", init, {"plan": ev}, 4)
+    return {"demos": config.hsmm_demos, "episodes": config.hsmm_eval, "success_rate": float(np.mean(ev.success)),
+            "final_dist_mm_median": float(1e3 * np.median(ev.final_dist)), "plot": str(png)}
+
+
 STAGES: list[tuple[str, Callable[[Config, Path, dict], dict[str, Any]]]] = [
     ("reach demonstrations (expert)", stage_demos),
     ("armdn training", stage_train),
     ("armdn closed-loop evaluation", stage_eval),
     ("trajectory smoothing", stage_smooth),
     ("hsmm skill sequencing (2-D)", stage_hsmm),
+    ("hsmm pick-and-place (MJX)", stage_hsmm_scene),
 ]
 
 
