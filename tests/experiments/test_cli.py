@@ -28,3 +28,11 @@ def test_flags_map_onto_a_frozen_config():
 def test_bad_flag_value_is_a_usage_error():
     with pytest.raises(SystemExit):
         build_parser().parse_args(["quickstart", "--seed", "three"])
+
+
+@pytest.mark.parametrize("field,value", [("hsmm_demos", 0), ("hsmm_demos", 51), ("hsmm_eval", 0), ("n_eval", 0)])
+def test_quickstart_rejects_impossible_sizes(field, value):
+    from experiments import quickstart
+
+    with pytest.raises(ValueError, match=field):
+        quickstart.Config(**{field: value})
