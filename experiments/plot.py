@@ -86,11 +86,11 @@ def run(config: Config) -> dict[str, Any]:
             if "ee_pos" not in f:
                 continue
             name = ex.stem.replace("examples", "adaptation")
-            cell = ex.stem.removeprefix("examples_").replace("_", " ", 1) if ex.stem != "examples" else ""
-            longest = None
+            cell, longest = ex.stem.removeprefix("examples_") if ex.stem != "examples" else "", None
             if results is not None:
-                longest = next((c["longest_demo"] for c in results["cells"]
-                                if ex.stem == f"examples_{c['scene']}_{c['variant']}"), None)
+                match = next((c for c in results["cells"] if ex.stem == f"examples_{c['scene']}_{c['variant']}"), None)
+                if match is not None:  # "<scene> <variant>" (both names hold underscores)
+                    cell, longest = f"{match['scene']} {match['variant']}", match["longest_demo"]
             written.append(plot_adaptation(f["ee_pos"], f["goal"], run_dir / f"{name}.png",
                                            title=f"{cell}: gripper path, goal changed mid-episode", longest_demo=longest))
     if not written:
