@@ -148,6 +148,7 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
                 f"{r['policy']} {r['env_steps_per_s']:.0f}/s" + (f" ({100 * r['fraction_of_raw']:.0f}% of raw)"
                                                                    if "fraction_of_raw" in r else "")
                 for r in recs) + f" [{time.perf_counter() - t0:.0f} s]", flush=True)
+            write_json(f"closed_loop_{suite}", records, out_dir)  # a run cut short keeps what it measured
     path = write_json(f"closed_loop_{suite}", records, out_dir)
     print(markdown_table(records))
     print(f"wrote {path}")

@@ -38,6 +38,10 @@ REFERENCE_MS = {(200, 10, 40): {"posterior": 1.75, "viterbi": 3.2},
                 (1000, 20, 100): {"posterior": 41.0, "viterbi": 28.0}}
 GPU_SIZE = (500, 20, 100)
 GPU_BATCHES = {"forward": (1, 256, 4096), "viterbi": (1, 256, 4096), "posterior": (1, 256, 1024)}
+# The layout study: the forward and Viterbi kernels with each message layout and scan unroll.
+LAYOUTS = ("shifted", "ring")
+GPU_UNROLLS = (1, 2, 8)
+CPU_UNROLLS = (1, 2)
 
 
 def make_problem(T: int, K: int, D: int, seed: int = 0, dtype=np.float32):
@@ -140,19 +144,25 @@ def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
                 rec["cython_eigen_reference_ms"] = ref_ms
                 rec["speedup_vs_cython_eigen"] = 1e-3 * ref_ms / rec["median_s"]
             records.append(rec)
+        for name, label, layout, u in _layout_cases(CPU_UNROLLS):
+            fn = _kernel(name, layout, u)
+            rec = _time(f"{label} jit", jax.jit(lambda p, x, fn=fn: fn(p, x)), jp, jl,
+                        n_runs=n_runs if not big else n_runs // 2, n_warmup=3, sizes=sizes, layout=layout, unroll=u)
+            records.append(bench.add_ratio(rec, base[name], key="speedup_vs_numpy_explicit"))
         # the public call as users make it: validation of concrete inputs, then the jitted kernel
         records.append(_time("forward public call (validation + kernel)", hsmm.forward, params, log_lik,
                                      jit=False, n_runs=n_runs, n_warmup=3, sizes=sizes))
     return records
 
 
-def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4) -> dict[str, float]:
+def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4,
+            layout: str = "shifted") -> dict[str, float]:
     """Operations and bytes of one batch, counted from the recursions (per step and sequence).
 
     A log-sum-exp over n entries costs ~4n flops (add, max, subtract, sum) and n exponentials;
     the shift-and-add of the [D, K] messages 2DK flops. Bytes: the inputs and outputs (floor),
     and with the [D, K] carry read and written once per step (what a scan without on-chip
-    carries moves).
+    carries moves; the ring layout reads it and writes one [K] row).
     """
     DK, KK = D * K, K * K
     if name == "forward":  # alpha and occupancy lse over [D, K], next starts over [K, K], rescale
@@ -172,7 +182,8 @@ def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4) -> 
         "flops": float(B * T * flops),
         "transcendentals": float(B * T * trans),
         "bytes_floor": float(B * io * dtype_bytes),
-        "bytes_with_carry": float(B * (io + T * carry_io) * dtype_bytes),
+        "bytes_with_carry": float(B * (io + T * (carry_io if layout == "shifted" or name == "posterior"
+                                                  else DK + K)) * dtype_bytes),
     }
 
 
@@ -198,42 +209,67 @@ def measure_ceilings(n: int = 1 << 27) -> dict[str, float]:
             "flops_per_s": 2 * 64 * m / f["median_s"]}
 
 
+def _kernel(name: str, layout: str | None = None, unroll: int | None = None):
+    """The public kernel, or (with a layout) the jitted forward / Viterbi kernel of that layout."""
+    if layout is None:
+        return {"forward": hsmm.forward, "posterior": hsmm.posterior, "viterbi": hsmm.viterbi}[name]
+    from hsmm import inference
+
+    k = {"forward": inference._forward_kernel, "viterbi": inference._viterbi_kernel}[name]
+    return lambda p, x, m=None, n=None: k(p, x, jnp.ones(x.shape[0], bool) if m is None else m,
+                                          x.shape[0] if n is None else n, censored=False, layout=layout, unroll=unroll)
+
+
+def _layout_cases(unrolls: Sequence[int]):
+    """(name, label, layout, unroll) of the layout study."""
+    return [(name, f"{name} {layout} layout, unroll {u}", layout, u)
+            for name in ("forward", "viterbi") for layout in LAYOUTS for u in unrolls]
+
+
 def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
             batches_by_kernel: dict[str, tuple[int, ...]] | None = None,
-            ceiling_n: int = 1 << 27) -> list[dict[str, Any]]:
-    """Batched throughput of the kernels (on whatever device JAX runs; small sizes run on CPUs)."""
+            ceiling_n: int = 1 << 27, layout_batches: Sequence[int] = (4096,),
+            unrolls: Sequence[int] = GPU_UNROLLS, on_record=None) -> list[dict[str, Any]]:
+    """Batched throughput of the kernels (on whatever device JAX runs; small sizes run on CPUs),
+    then the layout study at `layout_batches`. `on_record(records)` is called after each case."""
     T, K, D = size
     params, _ = make_problem(T, K, D)
     jp = jax.tree_util.tree_map(jnp.asarray, params)
     ceilings = measure_ceilings(ceiling_n)
-    records = []
+    records: list[dict[str, Any]] = []
     rng = np.random.default_rng(1)
-    for name, batches in (batches_by_kernel or GPU_BATCHES).items():
-        fn = {"forward": hsmm.forward, "posterior": hsmm.posterior, "viterbi": hsmm.viterbi}[name]
-        batched = jax.jit(jax.vmap(lambda x, m, n: fn(jp, x, m, n), in_axes=(0, 0, 0)))
-        for B in batches:
-            lls = np.stack([make_problem(T, K, D, seed=int(s))[1] for s in rng.integers(0, 1 << 30, size=min(B, 8))])
-            lls = jnp.asarray(np.resize(lls, (B, T, K)))
-            masks = jnp.ones((B, T), bool)
-            lengths = jnp.full((B,), T, jnp.int32)
-            sizes = dict(T=T, K=K, D=D, B=B)
-            try:
-                rec = _time(f"{name} vmap", batched, lls, masks, lengths, n_runs=n_runs, n_warmup=2,
-                                    sizes=sizes)
-            except Exception as e:  # e.g. out of device memory: record it, go on
-                records.append({"name": f"{name} vmap", "sizes": sizes, "error": f"{type(e).__name__}: {e}"[:300],
-                                "device": bench.device_info(), "median_s": float("nan"), "iqr_s": float("nan"),
-                                "compile_s": None})
-                continue
-            counts = _counts(name, T, K, D, B)
-            floor = max(counts["flops"] / ceilings["flops_per_s"], counts["transcendentals"] / ceilings["exp_per_s"],
-                        counts["bytes_floor"] / ceilings["bytes_per_s"])
-            floor_carry = max(floor, counts["bytes_with_carry"] / ceilings["bytes_per_s"])
-            rec.update(counts)
-            rec.update(ceilings=ceilings, sequences_per_s=B / rec["median_s"], floor_s=floor,
-                       floor_with_carry_s=floor_carry, fraction_of_floor=floor / rec["median_s"],
-                       goal_s=0.05 if B == 4096 else None)
-            records.append(rec)
+    from hsmm import inference
+
+    cases = [(name, f"{name} vmap", None, None, B)
+             for name, batches in (batches_by_kernel or GPU_BATCHES).items() for B in batches]
+    cases += [(name, label, layout, u, B) for name, label, layout, u in _layout_cases(unrolls) for B in layout_batches]
+    for name, label, layout, unroll, B in cases:
+        fn = _kernel(name, layout, unroll)
+        batched = jax.jit(jax.vmap(lambda x, m, n, fn=fn: fn(jp, x, m, n), in_axes=(0, 0, 0)))
+        lls = np.stack([make_problem(T, K, D, seed=int(s))[1] for s in rng.integers(0, 1 << 30, size=min(B, 8))])
+        lls = jnp.asarray(np.resize(lls, (B, T, K)))
+        masks = jnp.ones((B, T), bool)
+        lengths = jnp.full((B,), T, jnp.int32)
+        sizes = dict(T=T, K=K, D=D, B=B)
+        try:
+            rec = _time(label, batched, lls, masks, lengths, n_runs=n_runs, n_warmup=2, sizes=sizes)
+        except Exception as e:  # e.g. out of device memory: record it, go on
+            records.append({"name": label, "sizes": sizes, "error": f"{type(e).__name__}: {e}"[:300],
+                            "device": bench.device_info(), "median_s": float("nan"), "iqr_s": float("nan"),
+                            "compile_s": None})
+            continue
+        layout_used = layout or (inference._LAYOUT if name != "posterior" else "shifted")
+        counts = _counts(name, T, K, D, B, layout=layout_used)
+        floor = max(counts["flops"] / ceilings["flops_per_s"], counts["transcendentals"] / ceilings["exp_per_s"],
+                    counts["bytes_floor"] / ceilings["bytes_per_s"])
+        floor_carry = max(floor, counts["bytes_with_carry"] / ceilings["bytes_per_s"])
+        rec.update(counts)
+        rec.update(ceilings=ceilings, sequences_per_s=B / rec["median_s"], floor_s=floor, layout=layout_used,
+                   unroll=unroll, floor_with_carry_s=floor_carry, fraction_of_floor=floor / rec["median_s"],
+                   goal_s=0.05 if B == 4096 and name != "posterior" else None)
+        records.append(rec)
+        if on_record is not None:
+            on_record(records)
     return records
 
 
@@ -244,8 +280,10 @@ def run(suite: str = "cpu", out_dir: str | None = None) -> list[dict[str, Any]]:
     timings depend on what else runs on the 2 cores)."""
     if suite not in ("cpu", "gpu"):
         raise ValueError(f"suite: expected 'cpu' or 'gpu', got {suite!r}")
-    records = run_cpu() if suite == "cpu" else run_gpu()
-    path = bench.write_json(f"hsmm_kernels_{suite}", records, out_dir)
+    # the JSON is rewritten after each GPU case, so a run cut short keeps what it measured
+    save = lambda recs: bench.write_json(f"hsmm_kernels_{suite}", recs, out_dir)
+    records = run_cpu() if suite == "cpu" else run_gpu(on_record=save)
+    path = save(records)
     print(bench.markdown_table([r for r in records if "error" not in r]))
     for r in records:
         extra = {k: round(v, 1) for k, v in r.items() if k.startswith("speedup_vs_") or k == "sequences_per_s"}

@@ -27,8 +27,12 @@ How the recursions run (one `lax.scan` step per time step, O(K (D + K)) work eac
   the forward's c_t, so posteriors never subtract large logs.
 * Viterbi. The same forward recursion with max in place of sum, keeping delta_t(k) (the best
   segmentation of 0..t whose last segment is k and ends at t) and the start messages ([T, K]
-  each); a reverse scan backtracks, recomputing for each chosen segment its best duration
-  (from the start messages and a window sum of the last D log-likelihoods) and predecessor.
+  each); a loop over segments (not steps) backtracks from the end, recomputing for each
+  chosen segment its best duration (from the start messages and a window sum of the last D
+  log-likelihoods) and predecessor.
+* Layouts. The forward and Viterbi recursions run with the messages either shifted by one
+  slot per step (`_shifted_scan`) or in a ring buffer written one row per step (`_ring_scan`);
+  `_LAYOUT` picks one, both are tested, and `experiments/bench_hsmm.py` times both.
 
 -inf is handled without NaN (never -inf - -inf, guarded log-sum-exp), also in gradients: the
 kernels are differentiable in the parameters and in `log_lik`.
@@ -37,7 +41,7 @@ kernels are differentiable in the parameters and in `log_lik`.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -53,6 +57,9 @@ NORMALISATION_TOL = 1e-3
 # Partial unroll of the forward and Viterbi time scans (fewer loop iterations, compile size
 # independent of T); the posterior's scans, which stack [D, K] messages, run faster without.
 _UNROLL = 2
+# How the forward and Viterbi kernels lay out the in-progress segment messages ("ring" or
+# "shifted", see `_ring_scan` and `_shifted_scan`); the posterior always shifts (it keeps them).
+_LAYOUT = "shifted"
 
 
 class HSMMParams(NamedTuple):
@@ -208,52 +215,131 @@ def _exclusive_cumsum(c: Array) -> Array:
 
 
 # ----------------------------------------------------------------------------------------------
-# forward
+# the segment recursion, in two layouts of the in-progress messages
 
-def _forward_scan(p: _Prepared, *, occupancy: bool, keep_messages: bool):
-    """Scaled forward recursion. Returns per-step (alpha, occ, c, M) with true = scaled + o_t."""
+Reduce = Callable[[Array, int], Array]  # log-sum-exp (forward) or max (Viterbi) along an axis
+
+
+class _Scan(NamedTuple):
+    """Per-step outputs of a segment scan; a scaled value's true log is it plus o_t = sum_{u<t} c_u.
+
+    red: [T, n, K] reduce_d M_t(k, d) + weights[i, d, k] (alpha for i = 0 with weights log p).
+    start: [T, K] log start_t (start_0 = pi, start_t = reduce_h red_{t-1}[0, h] + log a_hk).
+    c: [T] the rescaling after step t (max_k of the next start).
+    M: [T, D, K] the messages (only with keep_messages).
+    """
+
+    red: Array
+    start: Array
+    c: Array
+    M: Array | None
+
+
+def _shifted_scan(p: _Prepared, weights: Array, reduce: Reduce, keep_messages: bool = False,
+                  unroll: int | None = None) -> _Scan:
+    """Segment recursion with the [D, K] messages shifted by one duration slot per step.
+
+    M_t = shift(M_{t-1}) with start_t in slot 0, plus log b(xi_t) - c_{t-1} in every slot (the
+    carry is rescaled lazily: the previous step's c enters this step's shift-and-add, so the
+    messages are read and written once per step).
+    """
     D, K = p.log_dur.shape
     dtype = p.log_dur.dtype
-    both = jnp.stack([p.log_dur, p.log_surv])  # [2, D, K]
 
-    # The carry is rescaled lazily: the previous step's c enters this step's shift-and-add, so
-    # the [D, K] messages are read and written once per step.
     def step(carry, ll_t):
         M, start, c_prev = carry
         M = _shift_in(start, M) + (ll_t - c_prev)[None, :]
-        out = {}
-        if occupancy:
-            ao = _lse(M[None] + both, axis=1)
-            alpha = ao[0]
-            out["occ"] = ao[1]
-        else:
-            alpha = _lse(M + p.log_dur, axis=0)
-        nxt = _lse(alpha[:, None] + p.log_trans, axis=0)
+        red = reduce(M[None] + weights, 1)
+        nxt = reduce(red[0][:, None] + p.log_trans, 0)
         # any c gives the same result (it cancels exactly), so no gradient flows through it
         c = lax.stop_gradient(_finite_or_zero(jnp.max(nxt)))
-        out["alpha"] = alpha
-        out["c"] = c
-        if keep_messages:
-            out["M"] = M
-        return (M, nxt, c), out
+        return (M, nxt, c), (red, start - c_prev, c, M if keep_messages else None)
 
     M0 = jnp.full((D, K), -jnp.inf, dtype)
-    _, out = lax.scan(step, (M0, p.log_init, jnp.zeros((), dtype)), p.ll, unroll=1 if keep_messages else _UNROLL)
-    return out
+    _, out = lax.scan(step, (M0, p.log_init, jnp.zeros((), dtype)), p.ll,
+                      unroll=unroll or (1 if keep_messages else _UNROLL))
+    return _Scan(*out)
 
 
-@functools.partial(jax.jit, static_argnames=("censored",))
-def _forward_kernel(params, log_lik, mask, length, censored: bool) -> ForwardResult:
+def _ring_scan(p: _Prepared, weights: Array, reduce: Reduce, unroll: int | None = None) -> _Scan:
+    """Segment recursion with the messages in a ring buffer: one [K] row written per step.
+
+    M_t(k, d) = W(k, slot(t - d + 1)) + A_t(k): slot s mod D keeps log start_s(k) - A_{s-1}(k)
+    and A_t(k) = sum_{u=r..t} (log b_k(xi_u) - c_{u-1}) accumulates since the last rebase at r.
+    Every P <= D steps (one outer scan step) the buffer is rebased (W += A, A = 0), so A sums
+    at most P log-likelihoods and float32 keeps the precision of the shifted layout. A -inf
+    log-likelihood of k at t ends every segment of k covering t: tau(k) = t, slots that started
+    at s <= tau(k) are masked, and A(k) restarts at 0 (no -inf enters A or W).
+    """
+    D, K = p.log_dur.shape
+    T = p.ll.shape[0]
+    dtype = p.ll.dtype
+    n_chunks = -(-T // D)
+    P = -(-T // n_chunks)  # chunk length <= D, padding < n_chunks steps
+    ll = jnp.concatenate([p.ll, jnp.zeros((n_chunks * P - T, K), dtype)]).reshape(n_chunks, P, K)
+    ts = jnp.arange(n_chunks * P, dtype=jnp.int32).reshape(n_chunks, P)
+    # slot j at step t holds the start s_j = t - ((t - j) mod D), of duration d = t - s_j + 1:
+    # its weight is weights[d - 1] = window[j + D - 1 - t mod D] of the reversed, doubled weights
+    rev = weights[:, ::-1]
+    window = jnp.concatenate([rev, rev], axis=1)  # [n, 2D, K]
+    slots = jnp.arange(D, dtype=jnp.int32)
+
+    def step(carry, xs):
+        W, A, start, c_prev, tau = carry
+        t, ll_t = xs
+        r = t % D
+        W = lax.dynamic_update_slice(W, (start - A)[None], (r, jnp.int32(0)))
+        dead = ll_t == -jnp.inf
+        A = jnp.where(dead, jnp.zeros_like(A), A + ll_t - c_prev)
+        tau = jnp.where(dead, t, tau)
+        s = t - (t - slots) % D
+        M = jnp.where(s[:, None] <= tau[None, :], -jnp.inf, W + A[None])
+        w = lax.dynamic_slice_in_dim(window, jnp.int32(D - 1) - r, D, axis=1)
+        red = reduce(M[None] + w, 1)
+        nxt = reduce(red[0][:, None] + p.log_trans, 0)
+        c = lax.stop_gradient(_finite_or_zero(jnp.max(nxt)))
+        return (W, A, nxt, c, tau), (red, start - c_prev, c)
+
+    def chunk(carry, xs):
+        W, A, start, c_prev, tau = carry
+        return lax.scan(step, (W + A[None], jnp.zeros_like(A), start, c_prev, tau), xs, unroll=unroll or 1)
+
+    init = (jnp.full((D, K), -jnp.inf, dtype), jnp.zeros((K,), dtype), p.log_init, jnp.zeros((), dtype),
+            jnp.full((K,), -1, jnp.int32))
+    _, out = lax.scan(chunk, init, (ts, ll))
+    flat = lambda x: x.reshape((n_chunks * P,) + x.shape[2:])[:T]
+    return _Scan(*(flat(x) for x in out), None)
+
+
+def _segment_scan(p: _Prepared, weights: Array, reduce: Reduce, layout: str, unroll: int | None) -> _Scan:
+    if layout == "ring":
+        return _ring_scan(p, weights, reduce, unroll)
+    if layout == "shifted":
+        return _shifted_scan(p, weights, reduce, unroll=unroll)
+    raise ValueError(f"layout: expected 'ring' or 'shifted', got {layout!r}")
+
+
+def _max(x: Array, axis: int) -> Array:
+    return jnp.max(x, axis=axis)
+
+
+# ----------------------------------------------------------------------------------------------
+# forward
+
+@functools.partial(jax.jit, static_argnames=("censored", "layout", "unroll"))
+def _forward_kernel(params, log_lik, mask, length, censored: bool, layout: str,
+                    unroll: int | None = None) -> ForwardResult:
     p = _prepare(params, log_lik, mask, length)
-    out = _forward_scan(p, occupancy=True, keep_messages=False)
-    o = _exclusive_cumsum(out["c"])
+    red, _, c, _ = _segment_scan(p, jnp.stack([p.log_dur, p.log_surv]), _lse, layout, unroll)
+    alpha, occ = red[:, 0], red[:, 1]
+    o = _exclusive_cumsum(c)
     last = p.length - 1
-    final = out["occ"][last] if censored else out["alpha"][last]
+    final = occ[last] if censored else alpha[last]
     log_likelihood = _lse(final, axis=0) + o[last]
     rows = p.valid[:, None]
     return ForwardResult(
-        log_alpha=jnp.where(rows, out["alpha"] + o[:, None], -jnp.inf),
-        log_occupancy=jnp.where(rows, out["occ"] + o[:, None], -jnp.inf),
+        log_alpha=jnp.where(rows, alpha + o[:, None], -jnp.inf),
+        log_occupancy=jnp.where(rows, occ + o[:, None], -jnp.inf),
         log_likelihood=log_likelihood,
     )
 
@@ -267,8 +353,8 @@ def _posterior_kernel(params, log_lik, mask, length, censored: bool) -> Posterio
     T, K = p.ll.shape
     D = p.log_dur.shape[0]
     dtype = p.ll.dtype
-    fw = _forward_scan(p, occupancy=False, keep_messages=True)
-    alpha, c, Ms = fw["alpha"], fw["c"], fw["M"]  # [T, K], [T], [T, D, K]
+    fw = _shifted_scan(p, p.log_dur[None], _lse, keep_messages=True)
+    alpha, c, Ms = fw.red[:, 0], fw.c, fw.M  # [T, K], [T], [T, D, K]
     o = _exclusive_cumsum(c)
     last = p.length - 1
     M_last = Ms[last]
@@ -321,8 +407,9 @@ def _posterior_kernel(params, log_lik, mask, length, censored: bool) -> Posterio
 # ----------------------------------------------------------------------------------------------
 # Viterbi
 
-@functools.partial(jax.jit, static_argnames=("censored",))
-def _viterbi_kernel(params, log_lik, mask, length, censored: bool) -> ViterbiResult:
+@functools.partial(jax.jit, static_argnames=("censored", "layout", "unroll"))
+def _viterbi_kernel(params, log_lik, mask, length, censored: bool, layout: str,
+                    unroll: int | None = None) -> ViterbiResult:
     p = _prepare(params, log_lik, mask, length)
     T, K = p.ll.shape
     D = p.log_dur.shape[0]
@@ -331,20 +418,11 @@ def _viterbi_kernel(params, log_lik, mask, length, censored: bool) -> ViterbiRes
     ts = jnp.arange(T, dtype=jnp.int32)
 
     # Forward max-product; only maxima are kept (argmax reductions are costly in the loop):
-    # the backtracking recomputes the best duration and predecessor of the few chosen segments.
-    def step(carry, xs):
-        M, start, c_prev = carry  # rescaled lazily, as in the forward
-        t, ll_t = xs
-        M = _shift_in(start, M) + (ll_t - c_prev)[None, :]
-        dur = jnp.where(t == last, p.log_surv, p.log_dur) if censored else p.log_dur
-        delta = jnp.max(M + dur, axis=0)
-        nxt = jnp.max(delta[:, None] + p.log_trans, axis=0)
-        c = _finite_or_zero(jnp.max(nxt))
-        return (M, nxt, c), (start - c_prev, delta, c)
-
-    M0 = jnp.full((D, K), -jnp.inf, dtype)
-    _, (starts, delta, c) = lax.scan(step, (M0, p.log_init, jnp.zeros((), dtype)), (ts, p.ll), unroll=_UNROLL)
-    # starts[t]: log start_t (scaled by o_t); delta[t]: best segmentation of 0..t ending at t.
+    # the backtracking recomputes the best duration and predecessor of the chosen segments only.
+    weights = jnp.stack([p.log_dur, p.log_surv]) if censored else p.log_dur[None]
+    red, starts, c, _ = _segment_scan(p, weights, _max, layout, unroll)
+    # delta[t]: the best segmentation of 0..t ending at t (censored: its last segment survives)
+    delta = jnp.where((ts == last)[:, None], red[:, -1], red[:, 0])
     o = _exclusive_cumsum(c)
     final = delta[last]
     log_prob = jnp.max(final) + o[last]
@@ -364,19 +442,16 @@ def _viterbi_kernel(params, log_lik, mask, length, censored: bool) -> ViterbiRes
         dur = jnp.where(t == last, dur_s[k], dur_p[k]) if censored else dur_p[k]
         return jnp.argmax(st + ll_sum - c_sum + dur).astype(jnp.int32)  # = d - 1
 
-    def back(carry, xs):
-        k, s = carry
-        t, delta_t = xs
-        new_seg = (t == last) | ((t < s) & (t < last))
-        # best predecessor of the segment of k that starts at s = t + 1
-        pred = jnp.argmax(delta_t + p.log_trans[:, jnp.maximum(k, 0)]).astype(jnp.int32)
-        k = jnp.where(t == last, k_end, jnp.where(new_seg, pred, k))
-        d_idx = best_duration(t, jnp.maximum(k, 0))
-        s = jnp.where(new_seg, t - d_idx, s).astype(jnp.int32)  # segment start = t - (d - 1)
-        return (k, s), jnp.where(t <= last, k, -1)
+    def back(carry):
+        """One segment, from its end t back: its best duration and state, then the predecessor."""
+        t, k, states = carry
+        s = t - best_duration(t, k)  # segment start = t - (d - 1)
+        states = jnp.where((ts >= s) & (ts <= t), k, states)
+        pred = jnp.argmax(delta[jnp.maximum(s - 1, 0)] + p.log_trans[:, k]).astype(jnp.int32)
+        return s - 1, pred, states
 
-    init = (jnp.int32(-1), jnp.int32(T))
-    _, states = lax.scan(back, init, (ts, delta), reverse=True, unroll=_UNROLL)
+    # a loop over segments, not steps (under vmap it runs until every sequence is done)
+    _, _, states = lax.while_loop(lambda c: c[0] >= 0, back, (last, k_end, jnp.full((T,), -1, jnp.int32)))
     return ViterbiResult(states=states.astype(jnp.int32), log_prob=log_prob)
 
 
@@ -477,7 +552,7 @@ def forward(params: HSMMParams, log_lik: Array, mask: Array | None = None,
         NaN or +inf at observed steps of log_lik.
     """
     params, mask, length = _validate(params, log_lik, mask, length)
-    return _forward_kernel(params, log_lik, mask, length, censored=bool(censored))
+    return _forward_kernel(params, log_lik, mask, length, censored=bool(censored), layout=_LAYOUT)
 
 
 def viterbi(params: HSMMParams, log_lik: Array, mask: Array | None = None,
@@ -490,7 +565,7 @@ def viterbi(params: HSMMParams, log_lik: Array, mask: Array | None = None,
     Arguments as in `forward`; returns ViterbiResult(states [T] int32, log_prob []).
     """
     params, mask, length = _validate(params, log_lik, mask, length)
-    return _viterbi_kernel(params, log_lik, mask, length, censored=bool(censored))
+    return _viterbi_kernel(params, log_lik, mask, length, censored=bool(censored), layout=_LAYOUT)
 
 
 def posterior(params: HSMMParams, log_lik: Array, mask: Array | None = None,

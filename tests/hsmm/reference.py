@@ -192,13 +192,20 @@ def _setup(params, log_lik, mask, length):
     T, K = np.asarray(log_lik).shape
     L = T if length is None else int(length)
     ll = _used_lik(log_lik, mask, L)
-    C = np.concatenate([np.zeros((1, K)), np.cumsum(ll, axis=0)])  # C[t] = sum_{u<t} ll[u]
-    return log_init, _clean(log_trans), log_dur, log_survival(log_dur), C, T, K, L
+    dead = ll == -np.inf
+    C = np.concatenate([np.zeros((1, K)), np.cumsum(np.where(dead, 0.0, ll), axis=0)])  # sum_{u<t} ll[u]
+    N = np.concatenate([np.zeros((1, K)), np.cumsum(dead, axis=0)])  # #(-inf) before t
+
+    def seg(a, b):
+        """[K] sum_{u=a..b-1} ll[u] (-inf where any term is -inf)."""
+        return np.where(N[b] > N[a], -np.inf, C[b] - C[a])
+
+    return log_init, _clean(log_trans), log_dur, log_survival(log_dur), seg, T, K, L
 
 
 def forward_ref(params, log_lik, mask=None, length=None, censored=False):
     """alpha, occupancy, start and log-likelihood by the definition of the spec."""
-    log_init, A, logp, logS, C, T, K, L = _setup(params, log_lik, mask, length)
+    log_init, A, logp, logS, seg, T, K, L = _setup(params, log_lik, mask, length)
     D = logp.shape[1]
     start = np.full((T, K), NEG)
     alpha = np.full((T, K), NEG)
@@ -208,9 +215,9 @@ def forward_ref(params, log_lik, mask=None, length=None, censored=False):
         ta, to = [], []
         for d in range(1, min(D, t + 1) + 1):
             s = t - d + 1
-            seg = start[s] + C[t + 1] - C[s]
-            ta.append(seg + logp[:, d - 1])
-            to.append(seg + logS[:, d - 1])
+            m = start[s] + seg(s, t + 1)
+            ta.append(m + logp[:, d - 1])
+            to.append(m + logS[:, d - 1])
         alpha[t] = _lse(np.array(ta), axis=0)
         occ[t] = _lse(np.array(to), axis=0)
         if t + 1 < L:
@@ -221,7 +228,7 @@ def forward_ref(params, log_lik, mask=None, length=None, censored=False):
 
 def posterior_ref(params, log_lik, mask=None, length=None, censored=False):
     """Forward-backward over explicit segments (start s, duration d, end e = s + d - 1)."""
-    log_init, A, logp, logS, C, T, K, L = _setup(params, log_lik, mask, length)
+    log_init, A, logp, logS, seg, T, K, L = _setup(params, log_lik, mask, length)
     D = logp.shape[1]
     fw = forward_ref(params, log_lik, mask, length, censored)
     start, alpha, Z = fw["start"], fw["log_alpha"], fw["log_likelihood"]
@@ -233,7 +240,7 @@ def posterior_ref(params, log_lik, mask=None, length=None, censored=False):
     bstart = np.full((T, K), NEG)
     beta[L - 1] = 0.0
     for s in reversed(range(L)):
-        terms = [dur_factor(d, s + d - 1) + C[s + d] - C[s] + beta[s + d - 1]
+        terms = [dur_factor(d, s + d - 1) + seg(s, s + d) + beta[s + d - 1]
                  for d in range(1, min(D, L - s) + 1)]
         bstart[s] = _lse(np.array(terms), axis=0)
         if s >= 1:
@@ -244,10 +251,10 @@ def posterior_ref(params, log_lik, mask=None, length=None, censored=False):
     for s in range(L):
         for d in range(1, min(D, L - s) + 1):
             e = s + d - 1
-            xi = start[s] + dur_factor(d, e) + C[e + 1] - C[s] + beta[e] - Z
+            xi = start[s] + dur_factor(d, e) + seg(s, e + 1) + beta[e] - Z
             gamma[s:e + 1] = np.logaddexp(gamma[s:e + 1], xi[None, :])
             if censored and e == L - 1:
-                spread = start[s] + C[e + 1] - C[s] - Z  # times p_k(d') for d' >= d
+                spread = start[s] + seg(s, e + 1) - Z  # times p_k(d') for d' >= d
                 dur[:, d - 1:] = np.logaddexp(dur[:, d - 1:], spread[:, None] + logp[:, d - 1:])
             else:
                 dur[:, d - 1] = np.logaddexp(dur[:, d - 1], xi)
@@ -261,7 +268,7 @@ def posterior_ref(params, log_lik, mask=None, length=None, censored=False):
 
 def viterbi_ref(params, log_lik, mask=None, length=None, censored=False):
     """Max-product over explicit segments, with backpointers (d, predecessor) and backtracking."""
-    log_init, A, logp, logS, C, T, K, L = _setup(params, log_lik, mask, length)
+    log_init, A, logp, logS, seg, T, K, L = _setup(params, log_lik, mask, length)
     D = logp.shape[1]
     vstart = np.full((T, K), NEG)
     vstart[0] = log_init
@@ -273,7 +280,7 @@ def viterbi_ref(params, log_lik, mask=None, length=None, censored=False):
         cand = np.full((D, K), NEG)
         for d in range(1, min(D, t + 1) + 1):
             s = t - d + 1
-            cand[d - 1] = vstart[s] + C[t + 1] - C[s] + dur[:, d - 1]
+            cand[d - 1] = vstart[s] + seg(s, t + 1) + dur[:, d - 1]
         bestd[t] = np.argmax(cand, axis=0) + 1
         delta[t] = cand.max(axis=0)
         if t + 1 < L:

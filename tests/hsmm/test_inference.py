@@ -18,6 +18,13 @@ FORWARD_FIELDS = ("log_alpha", "log_occupancy", "log_likelihood")
 POSTERIOR_FIELDS = ("log_gamma", "log_trans_counts", "log_dur_counts", "log_init_counts", "log_likelihood")
 
 
+@pytest.fixture(autouse=True, params=["shifted", "ring"])
+def layout(request, monkeypatch):
+    """Every test runs with both message layouts of the forward and Viterbi kernels."""
+    monkeypatch.setattr(hsmm.inference, "_LAYOUT", request.param)
+    return request.param
+
+
 def _params(rng, K, D, dtype=np.float64, zeros=True):
     return HSMMParams(*(np.asarray(p, dtype) for p in ref.random_params(rng, K, D, zeros=zeros)))
 
@@ -176,6 +183,29 @@ def test_minus_inf_emissions_at_observed_steps(x64):
     assert_trees_close({f: getattr(po, f) for f in POSTERIOR_FIELDS}, {f: bf[f] for f in POSTERIOR_FIELDS},
                        rtol=1e-9, atol=1e-9)
     assert np.asarray(po.log_gamma)[2, 1] == -np.inf
+    fw = hsmm.forward(params, ll)
+    assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: bf[f] for f in FORWARD_FIELDS},
+                       rtol=1e-9, atol=1e-9)
+    mask = np.ones(T, bool)
+    _check_viterbi(params, ll, mask, T, False, hsmm.viterbi(params, ll), bf["viterbi_log_prob"], 1e-9)
+
+
+def test_minus_inf_emissions_medium_size(x64):
+    """-inf emissions scattered over T = 200 (segments of D = 40 cut short, in several chunks of
+    the ring layout): forward and Viterbi agree with the explicit recursion."""
+    rng = np.random.default_rng(12)
+    T, K, D = 200, 10, 40
+    params = _params(rng, K, D)
+    ll = rng.normal(size=(T, K)) * 3
+    ll[rng.random((T, K)) < 0.05] = -np.inf
+    mask = np.ones(T, bool)
+    fr = ref.forward_ref(params, ll, mask, T, False)
+    vr = ref.viterbi_ref(params, ll, mask, T, False)
+    fw = hsmm.forward(params, ll)
+    assert np.isfinite(fr["log_likelihood"])
+    assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: fr[f] for f in FORWARD_FIELDS},
+                       rtol=1e-8, atol=1e-8)
+    _check_viterbi(params, ll, mask, T, False, hsmm.viterbi(params, ll), vr["log_prob"], 1e-9)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -457,7 +487,12 @@ def test_benchmark_baselines_and_batched_suite_run():
     np.testing.assert_allclose(alpha, fr["log_alpha"], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(occ, fr["log_occupancy"], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(loglik, fr["log_likelihood"], rtol=1e-12)
-    records = bench_hsmm.run_gpu(n_runs=2, size=(16, 3, 4), batches_by_kernel={"viterbi": (3,)}, ceiling_n=1 << 12)
-    assert [r["sizes"]["B"] for r in records] == [3]
+    saved = []
+    records = bench_hsmm.run_gpu(n_runs=2, size=(16, 3, 4), batches_by_kernel={"viterbi": (3,)}, ceiling_n=1 << 12,
+                                 layout_batches=(2,), unrolls=(1,), on_record=lambda r: saved.append(len(r)))
+    assert [r["sizes"]["B"] for r in records] == [3, 2, 2, 2, 2]
+    assert [r["name"] for r in records[1:]] == [f"{k} {lay} layout, unroll 1" for k in ("forward", "viterbi")
+                                                for lay in ("shifted", "ring")]
+    assert saved == [1, 2, 3, 4, 5]
     for r in records:
         assert "error" not in r and r["sequences_per_s"] > 0 and r["flops"] > 0 and r["bytes_floor"] > 0
