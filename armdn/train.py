@@ -373,6 +373,10 @@ def restore_checkpoint(path: str | os.PathLike) -> tuple[TrainState, TrainConfig
             raise ValueError(f"checkpoint {path}: unknown version {meta.get('version') if isinstance(meta, dict) else meta!r}")
         config = config_from_dict(meta["config"])
         template = _template(config, jnp.dtype(meta.get("dtype", "float32")))
+        # restore onto this process's default device, whichever devices the writer had (a
+        # checkpoint trained on a CPU evaluates on a GPU and back)
+        here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        template = jax.tree_util.tree_map(lambda t: jax.ShapeDtypeStruct(t.shape, t.dtype, sharding=here), template)
         flat_t, leaves_t, treedef = _flat(template)
         flat = ckptr.restore(path, ocp.args.Composite(state=ocp.args.StandardRestore(flat_t)))["state"]
     keys = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(template)[0]]

@@ -8,12 +8,14 @@
 
 from __future__ import annotations
 
+import ctypes.util
 import dataclasses
 import os
 
-# Headless machines: let mujoco.Renderer use EGL unless the user chose a GL backend (this must
-# happen before mujoco is first imported; envs/render.py explains the choices).
-if not os.environ.get("DISPLAY"):
+# Headless machines with an EGL library: let mujoco.Renderer use EGL unless the user chose a GL
+# backend (this must happen before mujoco is first imported; envs/render.py explains the
+# choices). Without libEGL, MUJOCO_GL=egl would make `import mujoco` itself fail.
+if not os.environ.get("DISPLAY") and ctypes.util.find_library("EGL"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 from envs.core import TASKS, Env, EnvConfig, Policy, State, Trajectory, default_impl, rollout

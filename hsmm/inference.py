@@ -32,7 +32,8 @@ How the recursions run (one `lax.scan` step per time step, O(K (D + K)) work eac
   log-likelihoods) and predecessor.
 * Layouts. The forward and Viterbi recursions run with the messages either shifted by one
   slot per step (`_shifted_scan`) or in a ring buffer written one row per step (`_ring_scan`);
-  `_LAYOUT` picks one, both are tested, and `experiments/bench_hsmm.py` times both.
+  `_LAYOUT` picks one ("auto": shifted on CPUs, the ring on GPUs), both are tested, and
+  `experiments/bench_hsmm.py` times both.
 
 -inf is handled without NaN (never -inf - -inf, guarded log-sum-exp), also in gradients: the
 kernels are differentiable in the parameters and in `log_lik`.
@@ -57,9 +58,9 @@ NORMALISATION_TOL = 1e-3
 # Partial unroll of the forward and Viterbi time scans (fewer loop iterations, compile size
 # independent of T); the posterior's scans, which stack [D, K] messages, run faster without.
 _UNROLL = 2
-# How the forward and Viterbi kernels lay out the in-progress segment messages ("ring" or
-# "shifted", see `_ring_scan` and `_shifted_scan`); the posterior always shifts (it keeps them).
-_LAYOUT = "shifted"
+# How the forward and Viterbi kernels lay out the in-progress segment messages ("ring",
+# "shifted" or "auto", see `_segment_scan`); the posterior always shifts (it keeps them).
+_LAYOUT = "auto"
 
 
 class HSMMParams(NamedTuple):
@@ -302,7 +303,7 @@ def _ring_scan(p: _Prepared, weights: Array, reduce: Reduce, unroll: int | None 
 
     def chunk(carry, xs):
         W, A, start, c_prev, tau = carry
-        return lax.scan(step, (W + A[None], jnp.zeros_like(A), start, c_prev, tau), xs, unroll=unroll or 1)
+        return lax.scan(step, (W + A[None], jnp.zeros_like(A), start, c_prev, tau), xs, unroll=unroll or _UNROLL)
 
     init = (jnp.full((D, K), -jnp.inf, dtype), jnp.zeros((K,), dtype), p.log_init, jnp.zeros((), dtype),
             jnp.full((K,), -1, jnp.int32))
@@ -312,11 +313,18 @@ def _ring_scan(p: _Prepared, weights: Array, reduce: Reduce, unroll: int | None 
 
 
 def _segment_scan(p: _Prepared, weights: Array, reduce: Reduce, layout: str, unroll: int | None) -> _Scan:
+    """The recursion in the given layout; "auto" is shifted on CPUs and the ring elsewhere (it
+    moves fewer bytes, which is what a GPU's time goes to; on a CPU the shift is cheaper:
+    `experiments/results/bench/hsmm_kernels_{cpu,gpu}.json`), chosen when the kernel is lowered."""
+    ring = lambda p, w: _ring_scan(p, w, reduce, unroll)  # noqa: E731
+    shifted = lambda p, w: _shifted_scan(p, w, reduce, unroll=unroll)  # noqa: E731
     if layout == "ring":
-        return _ring_scan(p, weights, reduce, unroll)
+        return ring(p, weights)
     if layout == "shifted":
-        return _shifted_scan(p, weights, reduce, unroll=unroll)
-    raise ValueError(f"layout: expected 'ring' or 'shifted', got {layout!r}")
+        return shifted(p, weights)
+    if layout == "auto":
+        return lax.platform_dependent(p, weights, cpu=shifted, default=ring)
+    raise ValueError(f"layout: expected 'auto', 'ring' or 'shifted', got {layout!r}")
 
 
 def _max(x: Array, axis: int) -> Array:

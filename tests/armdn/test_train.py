@@ -114,6 +114,31 @@ def test_checkpoint_save_restore_resume(tmp_path):
         T.restore_checkpoint(tmp_path / "nothing")
 
 
+def test_checkpoint_restores_on_other_devices(tmp_path):
+    """A checkpoint written by a process whose state lived on its second device (of 2) restores
+    in this one-device process (as one trained on a CPU restores on a GPU) to the same values."""
+    import os
+    import subprocess
+    import sys
+
+    script = f"""
+import jax, numpy as np
+from tests.armdn import test_train as tt
+from armdn import train as T
+cfg = tt._config(n_steps=3, v=0, n_layers=1)
+state = jax.jit(T.make_train(cfg))(jax.random.key(3), tt._data()).state
+state = jax.device_put(state, jax.devices()[1])
+T.save_checkpoint({str(tmp_path / "ckpt")!r}, state, cfg)
+np.save({str(tmp_path / "w_in.npy")!r}, np.asarray(state.params.w_in))
+"""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    subprocess.run([sys.executable, "-c", script], env=env, cwd=root, check=True, timeout=600)
+    state, _ = T.restore_checkpoint(tmp_path / "ckpt")
+    assert state.params.w_in.devices() == {jax.devices()[0]}
+    np.testing.assert_array_equal(np.asarray(state.params.w_in), np.load(tmp_path / "w_in.npy"))
+
+
 def test_bad_data_raises_before_jit():
     d = synthetic.make_demos(3, 10)
     with pytest.raises(ValueError, match="lengths"):

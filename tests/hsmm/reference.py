@@ -200,6 +200,9 @@ def _setup(params, log_lik, mask, length):
         """[K] sum_{u=a..b-1} ll[u] (-inf where any term is -inf)."""
         return np.where(N[b] > N[a], -np.inf, C[b] - C[a])
 
+    if not dead.any():  # the plain prefix-sum difference (as fast as the recursion can be)
+        seg = lambda a, b: C[b] - C[a]  # noqa: E731
+
     return log_init, _clean(log_trans), log_dur, log_survival(log_dur), seg, T, K, L
 
 

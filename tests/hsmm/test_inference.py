@@ -496,3 +496,27 @@ def test_benchmark_baselines_and_batched_suite_run():
     assert saved == [1, 2, 3, 4, 5]
     for r in records:
         assert "error" not in r and r["sequences_per_s"] > 0 and r["flops"] > 0 and r["bytes_floor"] > 0
+
+
+def test_auto_layout_matches_both_layouts(x64):
+    """The default layout ("auto", chosen per platform when lowered) gives the results of both
+    explicit layouts, also under vmap and in gradients."""
+    from hsmm import inference
+
+    rng = np.random.default_rng(31)
+    T, K, D = 30, 4, 6
+    params = _params(rng, K, D)
+    lls = rng.normal(size=(3, T, K))
+    lengths = np.array([30, 17, 9], np.int32)
+    masks = np.ones((3, T), bool)
+    out = {}
+    for layout in ("auto", "shifted", "ring"):
+        fw = jax.vmap(lambda x, m, n, lay=layout: inference._forward_kernel(params, x, m, n, False, lay))(
+            lls, masks, lengths)
+        vi = jax.vmap(lambda x, m, n, lay=layout: inference._viterbi_kernel(params, x, m, n, False, lay))(
+            lls, masks, lengths)
+        g = jax.grad(lambda x, lay=layout: inference._forward_kernel(params, x, masks[0], 30, True, lay).log_likelihood)(
+            lls[0])
+        out[layout] = (fw, vi, g)
+    for layout in ("shifted", "ring"):
+        assert_trees_close(out["auto"], out[layout], rtol=1e-10, atol=1e-10)
