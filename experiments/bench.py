@@ -136,6 +136,9 @@ def markdown_table(records: Sequence[dict[str, Any]]) -> str:
         comp = "-" if r.get("compile_s") is None else f"{r['compile_s']:.2f}"
         ratio = next((f"{v:.1f}x" if k.startswith("speedup") else f"{100 * v:.0f}% of {k.removeprefix('fraction_of_')}"
                       for k, v in r.items() if k.startswith(("speedup", "fraction")) and v is not None), "")
-        rows.append(f"| {r['name']} | {sizes} | {r['device']['device_kind']} | {comp} | "
+        name = r["name"]
+        if r.get("layout") and r["layout"] not in name:  # e.g. the HSMM kernels' message layout
+            name = f"{name} ({r['layout']} layout)"
+        rows.append(f"| {name} | {sizes} | {r['device']['device_kind']} | {comp} | "
                     f"{1e3 * r['median_s']:.3f} | {1e3 * r['iqr_s']:.3f} | {ratio} |")
     return "\n".join(rows)
