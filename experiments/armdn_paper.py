@@ -58,6 +58,11 @@ class Hyper:
         "help": "lower bound on the MDN sigmas (normalised units; caps the NLL's precision weight 1/sigma^2)"})
 
 
+def hyper_of(config: Any) -> Hyper:
+    """The Hyper of a command's config: its fields of the same names, the defaults elsewhere."""
+    return Hyper(**{f.name: getattr(config, f.name) for f in dataclasses.fields(Hyper) if hasattr(config, f.name)})
+
+
 def train_config(variant: str, n_phi: int, hyper: Hyper = Hyper()) -> T.TrainConfig:
     """The TrainConfig of one variant (module docstring) for a scene with n_phi task inputs."""
     if variant not in VARIANTS:

@@ -260,7 +260,7 @@ def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
             continue
         layout_used = layout or (inference._LAYOUT if name != "posterior" else "shifted")
         if layout_used == "auto":  # what `_segment_scan` picks on this platform
-            layout_used = "shifted" if jax.default_backend() == "cpu" else "ring"
+            layout_used = inference._auto_layout(jax.default_backend())
         counts = _counts(name, T, K, D, B, layout=layout_used)
         floor = max(counts["flops"] / ceilings["flops_per_s"], counts["transcendentals"] / ceilings["exp_per_s"],
                     counts["bytes_floor"] / ceilings["bytes_per_s"])

@@ -74,9 +74,7 @@ class Config:
             raise ValueError(f"lr_scales: expected > 0, got {self.lr_scales}")
 
     def hyper(self) -> A.Hyper:
-        return A.Hyper(hidden=self.hidden, n_components=self.n_components, u=self.u, v=self.v,
-                       n_steps=self.n_steps, learning_rate=self.learning_rate, nll_beta=self.nll_beta,
-                       min_scale=self.min_scale)
+        return A.hyper_of(self)
 
 
 def load_demos(scene: str, config: Config, console: Console):

@@ -57,9 +57,7 @@ class Config:
             raise ValueError(f"demos: no such file {self.demos!r}")
 
     def hyper(self) -> A.Hyper:
-        return A.Hyper(hidden=self.hidden, n_components=self.n_components, u=self.u, v=self.v,
-                       n_steps=self.n_steps, learning_rate=self.learning_rate, nll_beta=self.nll_beta,
-                       min_scale=self.min_scale)
+        return A.hyper_of(self)
 
 
 def plot_loss(loss: np.ndarray, path: Path, title: str) -> Path:

@@ -312,19 +312,22 @@ def _ring_scan(p: _Prepared, weights: Array, reduce: Reduce, unroll: int | None 
     return _Scan(*(flat(x) for x in out), None)
 
 
+def _auto_layout(platform: str) -> str:
+    """The layout "auto" takes on a platform ("cpu", "cuda", ...)."""
+    return "shifted" if platform == "cpu" else "ring"
+
+
 def _segment_scan(p: _Prepared, weights: Array, reduce: Reduce, layout: str, unroll: int | None) -> _Scan:
     """The recursion in the given layout; "auto" is shifted on CPUs and the ring elsewhere (it
     moves fewer bytes, which is what a GPU's time goes to; on a CPU the shift is cheaper:
     `experiments/results/bench/hsmm_kernels_{cpu,gpu}.json`), chosen when the kernel is lowered."""
-    ring = lambda p, w: _ring_scan(p, w, reduce, unroll)  # noqa: E731
-    shifted = lambda p, w: _shifted_scan(p, w, reduce, unroll=unroll)  # noqa: E731
-    if layout == "ring":
-        return ring(p, weights)
-    if layout == "shifted":
-        return shifted(p, weights)
+    scans = {"ring": lambda p, w: _ring_scan(p, w, reduce, unroll),
+             "shifted": lambda p, w: _shifted_scan(p, w, reduce, unroll=unroll)}
     if layout == "auto":
-        return lax.platform_dependent(p, weights, cpu=shifted, default=ring)
-    raise ValueError(f"layout: expected 'auto', 'ring' or 'shifted', got {layout!r}")
+        return lax.platform_dependent(p, weights, cpu=scans[_auto_layout("cpu")], default=scans[_auto_layout("gpu")])
+    if layout not in scans:
+        raise ValueError(f"layout: expected 'auto', 'ring' or 'shifted', got {layout!r}")
+    return scans[layout](p, weights)
 
 
 def _max(x: Array, axis: int) -> Array:
