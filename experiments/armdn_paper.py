@@ -127,11 +127,13 @@ class EvalResult(NamedTuple):
       final_dist: [S, E] metres, end effector to goal (reach) or block to target / to the
         top of the bottom block (pick_place, stack) at the last step.
       horizon: control steps per episode.
+      stages: {stage: [S, E] bool} and "xy_err" [S, E] m (`task_stages`); empty for reach.
     """
 
     success: np.ndarray
     final_dist: np.ndarray
     horizon: int
+    stages: dict[str, np.ndarray] = {}
 
 
 def final_distance(scene: str, final_obs: dict, goal: np.ndarray) -> np.ndarray:
@@ -139,8 +141,51 @@ def final_distance(scene: str, final_obs: dict, goal: np.ndarray) -> np.ndarray:
     if scene == "reach":
         return np.linalg.norm(np.asarray(final_obs["ee_pos"]) - goal, axis=-1)
     phi = np.asarray(final_obs["phi"])  # block xyz + target xyz (pick_place) / bottom block xyz (stack)
-    target = phi[:, 3:6] + (np.array([0.0, 0.0, 0.05]) if scene == "stack" else 0.0)
+    target = phi[:, 3:6] + (np.array([0.0, 0.0, BLOCK_HEIGHT]) if scene == "stack" else 0.0)
     return np.linalg.norm(phi[:, :3] - target, axis=-1)
+
+
+STAGES = ("grasped", "carried", "placed", "released", "success")
+LIFT = 0.02  # a block counts as grasped once lifted this far off its start height (m)
+PLACE_TOL = {"pick_place": 0.03, "stack": 0.015}  # the scenes' success tolerances (m)
+BLOCK_HEIGHT = 0.05  # envs.sawyer.BLOCK_HALF * 2 (m)
+
+
+def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.ndarray) -> dict[str, np.ndarray]:
+    """Where each manipulation episode got to: {stage: [E] bool}, each stage implying the ones before.
+
+    phi [E, T, 6] (block xyz, target xyz (pick_place) / bottom block xyz (stack), the last step
+    included), opening [E] the final finger opening, success [E] the scene's test. With b the
+    block, g the goal (the target, or the bottom block raised one block height) and tol the
+    scene's tolerance (3 cm, 3D / 1.5 cm, xy):
+      grasped:  max_t b_z(t) - b_z(0) > 2 cm;
+      carried:  grasped and some step has the lifted block (> 1 cm up) within tol of g in xy;
+      placed:   carried and the final block within tol of g (pick_place: 3D; stack: xy, and
+                |b_z - g_z| < 1 cm);
+      released: placed and the final opening > 0.7;
+      success:  released and the scene's success test (which also asks for rest).
+    Also "xy_err" [E] (m): the final xy distance of block to goal.
+    """
+    if scene not in PLACE_TOL:
+        raise ValueError(f"scene: task stages are defined for {tuple(PLACE_TOL)}, got {scene!r}")
+    phi = np.asarray(phi, np.float64)
+    if phi.ndim != 3 or phi.shape[-1] != 6 or phi.shape[1] < 1:
+        raise ValueError(f"phi: expected [E, T, 6] with T >= 1, got shape {phi.shape}")
+    tol = PLACE_TOL[scene]
+    block = phi[..., :3]
+    goal = phi[..., 3:6] + (np.array([0.0, 0.0, BLOCK_HEIGHT]) if scene == "stack" else 0.0)
+    rise = block[..., 2] - block[:, :1, 2]
+    xy = np.linalg.norm(block[..., :2] - goal[..., :2], axis=-1)
+    grasped = rise.max(axis=1) > LIFT
+    carried = grasped & np.any((rise > 0.01) & (xy < tol), axis=1)
+    if scene == "stack":
+        at_goal = (xy[:, -1] < tol) & (np.abs(block[:, -1, 2] - goal[:, -1, 2]) < 0.01)
+    else:
+        at_goal = np.linalg.norm(block[:, -1] - goal[:, -1], axis=-1) < tol
+    placed = carried & at_goal
+    released = placed & (np.asarray(opening) > 0.7)
+    return {"grasped": grasped, "carried": carried, "placed": placed, "released": released,
+            "success": released & np.asarray(success, bool), "xy_err": xy[:, -1]}
 
 
 def make_env(scene: str, *, backend: str = "auto", batch: int = 256, horizon: int | None = None):
@@ -183,6 +228,7 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
     succ = np.zeros((n_seeds, n_chunks * batch), bool)
     dist = np.zeros((n_seeds, n_chunks * batch))
     kept: dict[str, Any] = {}
+    stages: dict[str, np.ndarray] = {}
     for s in range(n_seeds):
         st = seed_state(states, s)
         params = policy_params(st.params, st.norm)
@@ -191,13 +237,39 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
             sl = slice(c * batch, (c + 1) * batch)
             succ[s, sl] = np.asarray(traj.success[:, -1])
             dist[s, sl] = final_distance(scene, traj.final_obs, np.asarray(traj.goal[:, -1]))
+            if scene in PLACE_TOL:
+                phi = np.concatenate([np.asarray(traj.obs["phi"]), np.asarray(traj.final_obs["phi"])[:, None]], 1)
+                for k, v in task_stages(scene, phi, np.asarray(traj.final_obs["gripper"])[:, 0],
+                                        succ[s, sl]).items():
+                    stages.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
             if s == 0 and c == 0 and keep:
                 kept = {"ee_pos": np.asarray(traj.obs["ee_pos"][:keep]), "goal": np.asarray(traj.goal[:keep]),
                         "phi": np.asarray(traj.obs["phi"][:keep]), "qpos": np.asarray(traj.obs["qpos"][:keep]),
                         "gripper": np.asarray(traj.action[:keep, :, 7])}
             if progress is not None:
                 progress(batch)
-    return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon), kept
+    return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon,
+                      {k: v[:, :n_episodes] for k, v in stages.items()}), kept
+
+
+def stage_summary(stages: dict[str, np.ndarray]) -> dict[str, Any]:
+    """{stage: fraction of episodes that got that far} plus the median final xy error (cm) of
+    the grasped episodes (None without stages, or when none was grasped)."""
+    if not stages:
+        return {}
+    out: dict[str, Any] = {k: float(np.mean(stages[k])) for k in STAGES}
+    g = np.asarray(stages["grasped"], bool)
+    out["xy_err_cm_median_grasped"] = float(100 * np.median(stages["xy_err"][g])) if g.any() else None
+    return out
+
+
+def stage_line(summary: dict[str, Any]) -> str:
+    """'grasped 80% > carried 40% > ...; grasped blocks end 2.1 cm (median) from the goal'."""
+    if not summary:
+        return ""
+    line = " > ".join(f"{k} {100 * summary[k]:.1f}%" for k in STAGES)
+    err = summary["xy_err_cm_median_grasped"]
+    return line + ("" if err is None else f"; grasped blocks end {err:.1f} cm (median, xy) from the goal")
 
 
 def rollout_chunk(env, policy, params, key: jax.Array, n: int, mesh=None):

@@ -79,7 +79,8 @@ def run(config: Config) -> dict[str, Any]:
     summary = {"scene": scene, "variant": train_cfg["variant"], "horizon": ev.horizon,
                "longest_demo": train_metrics.get("longest_demo"), "episodes_per_seed": config.episodes,
                "success": A.success_summary(ev.success),
-               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "eval_s": wall, "config": dataclasses.asdict(config)}
+               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": A.stage_summary(ev.stages),
+               "eval_s": wall, "config": dataclasses.asdict(config)}
     write_json_atomic(run_dir / "eval.json", summary)
     np.savez_compressed(run_dir / "examples.npz", horizon=ev.horizon, **kept)
     png = plot_adaptation(kept["ee_pos"], kept["goal"], run_dir / "adaptation.png",
@@ -90,5 +91,7 @@ def run(config: Config) -> dict[str, Any]:
                   f"{100 * s['ci95'][1]:.1f}] over {s['n_episodes']} episodes ({n_seeds} seeds), per seed "
                   f"{np.round(100 * np.array(s['per_seed']), 1).tolist()}; median final distance "
                   f"{summary['final_dist_cm_median']:.1f} cm; {wall:.0f} s")
+    if summary["stages"]:
+        console.print(f"stages: {A.stage_line(summary['stages'])}")
     console.print(f"wrote {run_dir / 'eval.json'} and {png}")
     return summary

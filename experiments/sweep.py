@@ -9,7 +9,8 @@ pair as one `jax.jit(jax.vmap(train))`, sharded over all local devices by
 `jax.distributed.initialize`), then evaluates each trained model closed loop on the same
 `--episodes` randomised episodes (goal / target changes, horizons longer than every
 demonstration). Writes to a new run folder: config.json, results.json (after every cell, so an
-interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals),
+interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
+for the manipulation scenes how far the episodes got: `armdn_paper.task_stages`),
 success.png (bars with intervals), examples_<scene>_<variant>.npz (a few trajectories for
 `python -m experiments plot`), and checkpoints/<scene>_<variant>_<i> (orbax) per sweep point.
 """
@@ -97,6 +98,16 @@ def markdown(results: dict[str, Any]) -> str:
             row.append("–" if cell is None else f"{100 * cell['success']['rate']:.1f}% "
                        f"[{100 * cell['success']['ci95'][0]:.1f}, {100 * cell['success']['ci95'][1]:.1f}]")
         lines.append(f"| {v} | " + " | ".join(row) + " |")
+    staged = [r for r in results["cells"] if r.get("stages")]
+    if staged:
+        lines += ["", "Where the episodes got to (`experiments.armdn_paper.task_stages`; each stage implies the ones before):",
+                  "", "| scene | variant | " + " | ".join(A.STAGES) + " | final xy error of grasped blocks (median) |",
+                  "|---|---|" + "---|" * (len(A.STAGES) + 1)]
+        for r in staged:
+            st = r["stages"]
+            err = st["xy_err_cm_median_grasped"]
+            lines.append(f"| {r['scene']} | {r['variant']} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in A.STAGES)
+                         + f" | {'–' if err is None else f'{err:.1f} cm'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -181,6 +192,7 @@ def run(config: Config) -> dict[str, Any]:
                             "n_demos": n, "longest_demo": max_len, "horizon": ev.horizon,
                             "success": A.success_summary(ev.success[sel]),
                             "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
+                            "stages": A.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
                             "loss_last": [float(loss[i, -50:].mean()) for i in sel],
                             "train_s": train_s, "eval_s": eval_s}
                     results["cells"].append(cell)
@@ -189,6 +201,8 @@ def run(config: Config) -> dict[str, Any]:
                                   f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over {sr['n_episodes']} "
                                   f"episodes, median final distance {cell['final_dist_cm_median']:.1f} cm "
                                   f"(train {train_s:.0f} s, eval {eval_s:.0f} s)")
+                    if cell["stages"]:
+                        console.print(f"  stages: {A.stage_line(cell['stages'])}")
                 write_json_atomic(run_dir / "results.json", results)
                 (run_dir / "results.md").write_text(markdown(results))
                 plot_success(results, run_dir / "success.png")

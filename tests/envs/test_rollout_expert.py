@@ -126,6 +126,10 @@ def test_expert_success_small_batch(task):
         assert set(np.unique(np.asarray(demo.phase))) == {0, 4}
     else:
         assert set(modes) == {0, 1}  # both grasp modes occur
+        from experiments.armdn_paper import task_stages
+
+        stages = task_stages(task, np.asarray(demo.phi), np.asarray(demo.gripper_obs[:, -1]), success)
+        np.testing.assert_array_equal(stages["success"], success)  # a success passes every stage
         for i in range(n):  # every phase appears, in order
             ph = np.asarray(demo.phase[i, : lengths[i]])
             assert np.all(np.diff(ph) >= 0) and set(ph) == {0, 1, 2, 3, 4}
