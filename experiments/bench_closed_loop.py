@@ -11,7 +11,11 @@ reset + vmapped (policy -> env.step) (`envs.core.episode` under `jax.vmap`), com
 - "armdn": the auto-conditioned LSTM-MDN policy adapter (3 x 64 LSTM, 5 components, the sweep's
   size; timing does not depend on the weights, so they are freshly initialised unless --checkpoint);
 - "plan replay": an open-loop joint-target plan replayed by step index, as an hsmm plan
-  retrieved by LQT and turned into joint targets by IK is executed.
+  retrieved by LQT and turned into joint targets by IK is executed;
+- "armdn's actions replayed": each episode replays, open loop from the same reset, the actions
+  the armdn policy sent in it: the physics of the closed loop (same states, same contacts)
+  without the policy. `fraction_of_same_physics` = armdn / this is the policy's own cost; the
+  rest of armdn's gap to "raw MJX" is physics that costs more when the arm moves and touches.
 
 C MuJoCo baseline (CPU, one thread, batch 1): the same armdn policy as a jitted JAX call per
 step, then `n_substeps` `mujoco.mj_step`s, and C MuJoCo with fixed targets. Results:
@@ -52,37 +56,56 @@ def policies(env, scene: str, checkpoint: str = ""):
         mp = M.init(jax.random.key(0), tcfg.model)
         params = policy_params(mp, M.identity_normalizer(tcfg.model))
     plan = jnp.tile(home, (1024, 1)) + 0.01 * jnp.sin(jnp.arange(1024.0))[:, None]
-    replay = envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32),
-                         lambda p, o, c, k: (p[jnp.minimum(c, p.shape[0] - 1)], c + 1))
     return {"raw MJX": (hold, home), "armdn": (make_policy(tcfg.model, how="sample"), params),
-            "plan replay": (replay, plan)}
+            "plan replay": (_replay_policy(), plan)}
 
 
-def make_run(env, policy, n: int, horizon: int):
+def make_run(env, policy, n: int, horizon: int, *, per_env: bool = False, actions: bool = False):
+    """jit(params, key) -> (success, final qpos) of `n` episodes (and the actions [n, horizon, 8]
+    with `actions`); `per_env`: params has a leading [n] axis, one per episode."""
     from envs.core import episode
 
     def run(params, key):
-        traj = jax.vmap(lambda k: episode(env, policy, params, k, horizon))(jax.random.split(key, n))
-        return traj.success[:, -1], traj.final_obs["qpos"]
+        traj = jax.vmap(lambda p, k: episode(env, policy, p, k, horizon), in_axes=(0 if per_env else None, 0))(
+            params, jax.random.split(key, n))
+        return traj.success[:, -1], traj.final_obs["qpos"], *((traj.action,) if actions else ())
 
     return jax.jit(run)
+
+
+def _replay_policy():
+    import envs
+
+    return envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32),
+                       lambda p, o, c, k: (p[jnp.minimum(c, p.shape[0] - 1)], c + 1))
 
 
 def bench_scene(scene: str, impl: str, batch: int, horizon: int, n_runs: int, checkpoint: str = "") -> list[dict]:
     import envs
 
     env = envs.make(scene, impl=impl, max_batch=batch, horizon=horizon)
-    out = []
-    for name, (pol, params) in policies(env, scene, checkpoint).items():
-        rec = time_fn(f"{scene} {name} mjx-{impl}", make_run(env, pol, batch, horizon), params, jax.random.key(0),
+    out, key, pols = [], jax.random.key(0), policies(env, scene, checkpoint)
+    for name, (pol, params) in pols.items():
+        rec = time_fn(f"{scene} {name} mjx-{impl}", make_run(env, pol, batch, horizon), params, key,
                       n_runs=n_runs, n_warmup=1, sizes={"batch": batch, "horizon": horizon}, scene=scene,
                       backend=f"mjx-{impl}", policy=name)
         rec["env_steps_per_s"] = batch * horizon / rec["median_s"]
         out.append(rec)
+    # The same physics without the policy: every episode replays the actions armdn sent in it,
+    # from the same reset, so the states (contacts included) are those of the closed loop.
+    pol, params = pols["armdn"]
+    sent = make_run(env, pol, batch, horizon, actions=True)(params, key)[2]
+    rec = time_fn(f"{scene} armdn's actions replayed mjx-{impl}", make_run(env, _replay_policy(), batch, horizon,
+                  per_env=True), sent, key, n_runs=n_runs, n_warmup=1, sizes={"batch": batch, "horizon": horizon},
+                  scene=scene, backend=f"mjx-{impl}", policy="armdn's actions replayed")
+    rec["env_steps_per_s"] = batch * horizon / rec["median_s"]
+    out.append(rec)
     raw = out[0]
     for rec in out[1:]:
         rec["fraction_of_raw"] = rec["env_steps_per_s"] / raw["env_steps_per_s"]
         rec["baseline"] = raw["name"]
+    out[1]["fraction_of_same_physics"] = out[1]["env_steps_per_s"] / rec["env_steps_per_s"]
+    out[1]["weights"] = checkpoint or "freshly initialised"
     return out
 
 
@@ -147,7 +170,8 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
             print(f"{scene} mjx-{impl} batch {batch}: " + ", ".join(
                 f"{r['policy']} {r['env_steps_per_s']:.0f}/s" + (f" ({100 * r['fraction_of_raw']:.0f}% of raw)"
                                                                    if "fraction_of_raw" in r else "")
-                for r in recs) + f" [{time.perf_counter() - t0:.0f} s]", flush=True)
+                for r in recs) + f"; armdn {100 * recs[1]['fraction_of_same_physics']:.0f}% of its own actions "
+                f"replayed [{time.perf_counter() - t0:.0f} s]", flush=True)
             write_json(f"closed_loop_{suite}", records, out_dir)  # a run cut short keeps what it measured
     path = write_json(f"closed_loop_{suite}", records, out_dir)
     print(markdown_table(records))

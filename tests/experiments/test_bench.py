@@ -73,3 +73,19 @@ def test_table_from_saved_json(tmp_path):
         benchmarks.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
     with pytest.raises(ValueError, match="no cpu benchmark JSON"):
         benchmarks.table_from_json(tmp_path, "cpu", ["envs"])
+
+
+def test_replaying_armdns_actions_reproduces_its_closed_loop():
+    """The closed-loop benchmark's 'same physics' baseline: replaying the actions armdn sent,
+    from the same resets, reaches the same states as the closed loop itself."""
+    import envs
+    from experiments import bench_closed_loop as CL
+
+    n, horizon = 2, 6
+    env = envs.make("pick_place", impl="warp", max_batch=n, horizon=horizon)
+    pol, params = CL.policies(env, "pick_place")["armdn"]
+    key = jax.random.key(3)
+    success, qpos, sent = CL.make_run(env, pol, n, horizon, actions=True)(params, key)
+    assert sent.shape == (n, horizon, 8) and float(np.abs(np.diff(np.asarray(sent[..., :7]), axis=1)).max()) > 0
+    _, qpos_replayed = CL.make_run(env, CL._replay_policy(), n, horizon, per_env=True)(sent, key)
+    np.testing.assert_allclose(np.asarray(qpos_replayed), np.asarray(qpos), atol=1e-6)
