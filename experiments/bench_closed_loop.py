@@ -100,12 +100,12 @@ def bench_scene(scene: str, impl: str, batch: int, horizon: int, n_runs: int, ch
                   scene=scene, backend=f"mjx-{impl}", policy="armdn's actions replayed")
     rec["env_steps_per_s"] = batch * horizon / rec["median_s"]
     out.append(rec)
-    raw = out[0]
-    for rec in out[1:]:
-        rec["fraction_of_raw"] = rec["env_steps_per_s"] / raw["env_steps_per_s"]
-        rec["baseline"] = raw["name"]
-    out[1]["fraction_of_same_physics"] = out[1]["env_steps_per_s"] / rec["env_steps_per_s"]
-    out[1]["weights"] = checkpoint or "freshly initialised"
+    raw, armdn, replayed = out[0], out[list(pols).index("armdn")], out[-1]
+    for r in out[1:]:
+        r["fraction_of_raw"] = r["env_steps_per_s"] / raw["env_steps_per_s"]
+        r["baseline"] = raw["name"]
+    armdn["fraction_of_same_physics"] = armdn["env_steps_per_s"] / replayed["env_steps_per_s"]
+    armdn["weights"] = checkpoint or "freshly initialised"
     return out
 
 
@@ -167,11 +167,12 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
             t0 = time.perf_counter()
             recs = bench_scene(scene, impl, batch, horizon, n_runs, checkpoint)
             records += recs
+            same = next(r["fraction_of_same_physics"] for r in recs if "fraction_of_same_physics" in r)
             print(f"{scene} mjx-{impl} batch {batch}: " + ", ".join(
                 f"{r['policy']} {r['env_steps_per_s']:.0f}/s" + (f" ({100 * r['fraction_of_raw']:.0f}% of raw)"
                                                                    if "fraction_of_raw" in r else "")
-                for r in recs) + f"; armdn {100 * recs[1]['fraction_of_same_physics']:.0f}% of its own actions "
-                f"replayed [{time.perf_counter() - t0:.0f} s]", flush=True)
+                for r in recs) + f"; armdn {100 * same:.0f}% of its own actions replayed "
+                f"[{time.perf_counter() - t0:.0f} s]", flush=True)
             write_json(f"closed_loop_{suite}", records, out_dir)  # a run cut short keeps what it measured
     path = write_json(f"closed_loop_{suite}", records, out_dir)
     print(markdown_table(records))
