@@ -164,7 +164,8 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
                 |b_z - g_z| < 1 cm);
       released: placed and the final opening > 0.7;
       success:  released and the scene's success test (which also asks for rest).
-    Also "xy_err" [E] (m): the final xy distance of block to goal.
+    Also "xy_err" [E] (m): the final xy distance of block to goal, and "closest_xy" [E] (m): the
+    least xy distance of the lifted block to the goal (inf when it was never lifted 1 cm).
     """
     if scene not in PLACE_TOL:
         raise ValueError(f"scene: task stages are defined for {tuple(PLACE_TOL)}, got {scene!r}")
@@ -177,7 +178,8 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
     rise = block[..., 2] - block[:, :1, 2]
     xy = np.linalg.norm(block[..., :2] - goal[..., :2], axis=-1)
     grasped = rise.max(axis=1) > LIFT
-    carried = grasped & np.any((rise > 0.01) & (xy < tol), axis=1)
+    closest = np.where(rise > 0.01, xy, np.inf).min(axis=1)
+    carried = grasped & (closest < tol)
     if scene == "stack":
         at_goal = (xy[:, -1] < tol) & (np.abs(block[:, -1, 2] - goal[:, -1, 2]) < 0.01)
     else:
@@ -185,7 +187,7 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
     placed = carried & at_goal
     released = placed & (np.asarray(opening) > 0.7)
     return {"grasped": grasped, "carried": carried, "placed": placed, "released": released,
-            "success": released & np.asarray(success, bool), "xy_err": xy[:, -1]}
+            "success": released & np.asarray(success, bool), "xy_err": xy[:, -1], "closest_xy": closest}
 
 
 def make_env(scene: str, *, backend: str = "auto", batch: int = 256, horizon: int | None = None):

@@ -72,13 +72,12 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--batch", type=int, default=100)
     a = p.parse_args(argv)
-    lift = np.array([0.0, 0.0, A.BLOCK_HEIGHT]) if a.scene == "stack" else 0.0
 
     demos, _ = A.load_demos(a.scene, a.demos, 50)
     last = np.asarray(demos.lengths) - 1
     dphi = np.asarray(demos.phi)[np.arange(len(last)), last]  # [N, 6] at each demonstration's end
     dstart = np.asarray(demos.phi)[:, 0, :2]
-    demo_fit = placement_fit(dphi[:, :2], (dphi[:, 3:6] + lift)[:, :2], dstart)
+    demo_fit = placement_fit(dphi[:, :2], dphi[:, 3:5], dstart)
     demo_err = np.linalg.norm(dphi[:, :2] - dphi[:, 3:5], axis=1)
 
     phi, opening, success = rollout_phi(a.checkpoint, a.scene, a.episodes, a.batch)
@@ -87,10 +86,7 @@ def main(argv=None) -> None:
     final, goal, start = phi[g, -1, :2], phi[g, -1, 3:5], phi[g, 0, :2]
     fit = placement_fit(final, goal, start)
     err = final - goal
-    top = phi[g, :, 3:6] + lift
-    rise = phi[g, :, 2] - phi[g, :1, 2]
-    xy = np.linalg.norm(phi[g, :, :2] - top[..., :2], axis=-1)
-    closest = np.where(rise > 0.01, xy, np.inf).min(axis=1)  # nearest the lifted block came to the goal
+    closest = st["closest_xy"][g]  # nearest the lifted block came to the goal
     moved = np.linalg.norm(phi[g, -1, 3:5] - phi[g, 0, 3:5], axis=1)  # how far the target / bottom block moved
     lines = [f"{a.scene}, {a.checkpoint}, {a.episodes} episodes (mixture mean): " + A.stage_line(A.stage_summary(st)),
              describe(f"demonstrations ({len(last)})", demo_fit, demo_err),

@@ -66,6 +66,7 @@ def test_task_stages_follow_hand_made_episodes():
     got = np.stack([st[k] for k in A.STAGES], 1).sum(1)  # how many stages each episode passed
     np.testing.assert_array_equal(got, [0, 1, 2, 3, 4, 5])
     np.testing.assert_allclose(st["xy_err"], [np.hypot(0.05, 0.2), np.hypot(0.1, 0.2), 0.05, 0.01, 0.01, 0.0], atol=1e-12)
+    assert st["closest_xy"][0] == np.inf and st["closest_xy"][-1] == pytest.approx(0.0, abs=1e-12)
     summary = A.stage_summary(st)
     assert summary["grasped"] == 5 / 6 and summary["success"] == 1 / 6
     assert summary["xy_err_cm_median_grasped"] == pytest.approx(1.0)
