@@ -1,31 +1,38 @@
 """Benchmark: closed-loop evaluation throughput (env-steps/s): policy + physics vs physics alone.
 
-    python -m experiments.bench_closed_loop --suite cpu --out experiments/results/bench
-    python -m experiments.bench_closed_loop --suite gpu --out experiments/results/bench   # on a GPU
+    python -m experiments.bench_closed_loop --suite cpu
+    python -m experiments.bench_closed_loop --suite gpu --checkpoints pick_place=CKPT ... \
+        --hsmm-skills pick_place=skills_pick_place.npz stack=skills_stack.npz [--resume]
 
-For each scene and batch size it times one jitted program of `horizon` steps of
-reset + vmapped (policy -> env.step) (`envs.core.episode` under `jax.vmap`), compile apart:
+For each scene and batch size (gpu: 1, 64, 1024, 8192; cpu: 1, 64, 512) it times one jitted
+program of `horizon` steps of reset + (policy -> env.step) per episode (`envs.core.episode` under
+`jax.vmap`), compile apart. Episode i is the same episode at every batch size (`episode_keys`).
 
-- "raw MJX": a policy that holds the home joint targets (no computation): the physics limit of
-  this design, the baseline of the ratio `fraction_of_raw` = policy throughput / raw throughput;
-- "armdn": the auto-conditioned LSTM-MDN policy adapter (3 x 64 LSTM, 5 components, the sweep's
-  size; timing does not depend on the weights, so they are freshly initialised unless --checkpoint);
-- "plan replay": an open-loop joint-target plan replayed by step index, as an hsmm plan
-  retrieved by LQT and turned into joint targets by IK is executed;
+- "raw MJX": the home joint targets held (no computation): the physics limit of this design,
+  the baseline of `fraction_of_raw` = throughput / raw throughput;
+- "armdn": the auto-conditioned LSTM-MDN policy adapter, sampling, with the scene's checkpoint
+  (`--checkpoints`) or fresh weights (3 x 64 LSTM, 5 components, the sweep's size);
 - "armdn's actions replayed": each episode replays, open loop from the same reset, the actions
-  the armdn policy sent in it: the physics of the closed loop (same states, same contacts)
-  without the policy. `fraction_of_same_physics` = armdn / this is the policy's own cost; the
-  rest of armdn's gap to "raw MJX" is physics that costs more when the arm moves and touches.
+  armdn sent in it: the closed loop's physics (same states, same contacts) without the policy.
+  `fraction_of_same_physics` = armdn / this is the policy's own cost; the rest of armdn's gap
+  to raw MJX is physics that costs more when the arm moves and touches;
+- "hsmm plan replayed" (pick_place, stack; skills from `--hsmm-skills`): the sequenced TP-HSMM
+  plan of each episode (cascade + modified Viterbi + LQT + IK, `hsmm_scenes.plan_batch`)
+  replayed by step index, in the same replay program; the planning itself is timed apart, once
+  per scene at the largest batch ("hsmm plan: ...", plans/s).
 
 C MuJoCo baseline (CPU, one thread, batch 1): the same armdn policy as a jitted JAX call per
 step, then `n_substeps` `mujoco.mj_step`s, and C MuJoCo with fixed targets. Results:
-`<out>/closed_loop_<suite>.json` (experiments/bench.py format).
+`<out>/closed_loop_<suite>.json` (experiments/bench.py format), rewritten after every case;
+`--resume` keeps the cases already there (same device kind) and runs the others, so a long
+suite can be run in pieces.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -33,80 +40,142 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from experiments.bench import markdown_table, time_fn, write_json
+from experiments.bench import RESULTS_DIR, device_info, markdown_table, skipped, time_fn, write_json
 
 SCENES = ("reach", "pick_place", "stack")
+HSMM_SCENES = ("pick_place", "stack")  # the hsmm skills are object-centric
+SUITES = {  # suite -> (MJX backend, batch sizes, horizon)
+    "gpu": ("jax", (1, 64, 1024, 8192), 100),
+    "cpu": ("warp", (1, 64, 512), 50),
+    "smoke": ("warp", (2,), 5),
+}
 
 
-def policies(env, scene: str, checkpoint: str = ""):
-    """{name: (Policy, params)} for the three timed policies."""
+def parse_scene_paths(items, what: str) -> dict[str, str]:
+    """["reach=PATH", ...] -> {"reach": "PATH"}; ValueError for a malformed item or unknown scene."""
+    out = {}
+    for item in items or ():
+        scene, sep, path = str(item).partition("=")
+        if not sep or scene not in SCENES or not path:
+            raise ValueError(f"{what}: expected SCENE=PATH with SCENE one of {SCENES}, got {item!r}")
+        out[scene] = path
+    return out
+
+
+def hold_policy(env):
+    """The raw-physics policy: the home joint targets, gripper open, every step (no computation)."""
     import envs
+
+    home = jnp.concatenate([jnp.asarray(env.home_qpos[:7]), jnp.zeros(1)]).astype(jnp.float32)
+    return envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32), lambda p, o, c, k: (p, c)), home
+
+
+def armdn_policy(env, checkpoint: str = ""):
+    """(Policy, params, weights): the auto-conditioned LSTM-MDN policy adapter, sampling, from a
+    checkpoint of this scene, or freshly initialised (3 x 64 LSTM, 5 components, the sweep's size)."""
     from armdn import model as M
     from armdn import train as T
     from armdn.policy import make_policy, policy_params
     from experiments.armdn_paper import Hyper, train_config
 
-    home = jnp.concatenate([jnp.asarray(env.home_qpos[:7]), jnp.zeros(1)]).astype(jnp.float32)
-    hold = envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32), lambda p, o, c, k: (p, c))
     if checkpoint:
         state, tcfg = T.restore_checkpoint(checkpoint)
+        if tcfg.model.n_phi != env.n_phi:
+            raise ValueError(f"checkpoint {checkpoint}: a model with n_phi = {tcfg.model.n_phi}, the {env.name} "
+                             f"scene has n_phi = {env.n_phi} (a checkpoint of another scene?)")
         params = policy_params(state.params, state.norm)
     else:
         tcfg = train_config("ac_lstm_mdn", env.n_phi, Hyper())
-        mp = M.init(jax.random.key(0), tcfg.model)
-        params = policy_params(mp, M.identity_normalizer(tcfg.model))
-    plan = jnp.tile(home, (1024, 1)) + 0.01 * jnp.sin(jnp.arange(1024.0))[:, None]
-    return {"raw MJX": (hold, home), "armdn": (make_policy(tcfg.model, how="sample"), params),
-            "plan replay": (_replay_policy(), plan)}
+        params = policy_params(M.init(jax.random.key(0), tcfg.model), M.identity_normalizer(tcfg.model))
+    return make_policy(tcfg.model, how="sample"), params, checkpoint or "freshly initialised"
 
 
-def make_run(env, policy, n: int, horizon: int, *, per_env: bool = False, actions: bool = False):
-    """jit(params, key) -> (success, final qpos) of `n` episodes (and the actions [n, horizon, 8]
-    with `actions`); `per_env`: params has a leading [n] axis, one per episode."""
-    from envs.core import episode
-
-    def run(params, key):
-        traj = jax.vmap(lambda p, k: episode(env, policy, p, k, horizon), in_axes=(0 if per_env else None, 0))(
-            params, jax.random.split(key, n))
-        return traj.success[:, -1], traj.final_obs["qpos"], *((traj.action,) if actions else ())
-
-    return jax.jit(run)
-
-
-def _replay_policy():
+def replay_policy():
+    """Open-loop replay of per-episode joint targets + gripper [horizon, 8] by step index."""
     import envs
 
     return envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32),
                        lambda p, o, c, k: (p[jnp.minimum(c, p.shape[0] - 1)], c + 1))
 
 
-def bench_scene(scene: str, impl: str, batch: int, horizon: int, n_runs: int, checkpoint: str = "") -> list[dict]:
-    import envs
+def episode_keys(n: int, seed: int = 0) -> jax.Array:
+    """[n] episode keys: episode i of every batch size is the same episode (the first n of 8192)."""
+    return jax.random.split(jax.random.key(seed), max(n, 8192))[:n]
 
-    env = envs.make(scene, impl=impl, max_batch=batch, horizon=horizon)
-    out, key, pols = [], jax.random.key(0), policies(env, scene, checkpoint)
-    for name, (pol, params) in pols.items():
-        rec = time_fn(f"{scene} {name} mjx-{impl}", make_run(env, pol, batch, horizon), params, key,
-                      n_runs=n_runs, n_warmup=1, sizes={"batch": batch, "horizon": horizon}, scene=scene,
-                      backend=f"mjx-{impl}", policy=name)
+
+def make_run(env, policy, horizon: int, *, per_env: bool = False, actions: bool = False):
+    """jit(params, keys [n]) -> (success [n], final qpos [n, nq]) (and the actions [n, horizon, 8]
+    with `actions`) of one episode per key (`envs.core.episode` under vmap); `per_env`: params
+    has a leading [n] axis, one per episode."""
+    from envs.core import episode
+
+    def run(params, keys):
+        traj = jax.vmap(lambda p, k: episode(env, policy, p, k, horizon), in_axes=(0 if per_env else None, 0))(
+            params, keys)
+        return traj.success[:, -1], traj.final_obs["qpos"], *((traj.action,) if actions else ())
+
+    return jax.jit(run)
+
+
+def hsmm_plans(env, model, keys: jax.Array, n_runs: int) -> tuple[dict, jax.Array]:
+    """Time the hsmm planner for the episodes of `keys` and return (record, actions [n, horizon, 8]).
+
+    What is timed: the batched `experiments.hsmm_scenes.plan_batch` (cascade + modified Viterbi
+    per grasp mode, LQT, grasp orientation, IK over the episode's steps) from the reset states of
+    the episodes (`envs.core.episode`'s reset key), the step before the plan is replayed."""
+    from experiments import hsmm_scenes as H
+
+    init = H.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
+    n = int(keys.shape[0])
+    rec = time_fn(f"{env.name} hsmm plan: cascade + Viterbi + LQT + IK", lambda: H.plan_batch(model, env, init).actions,
+                  n_runs=n_runs, n_warmup=1, sizes={"batch": n, "plan_T": H.plan_horizon(model),
+                                                    "horizon": int(env.config.horizon)},
+                  scene=env.name, backend="jax", policy="hsmm plan (planning)")
+    rec["plans_per_s"] = n / rec["median_s"]
+    return rec, H.plan_batch(model, env, init).actions
+
+
+def bench_scene(env, batch: int, horizon: int, n_runs: int, armdn, plan_actions=None, hsmm_reason: str = "") -> list[dict]:
+    """One scene at one batch size: raw MJX, armdn in the loop, and the replays (same program).
+
+    armdn: (Policy, params, weights) from `armdn_policy`; plan_actions: the hsmm plans [>= batch,
+    horizon, 8] of the first episodes, or None (then the hsmm row is skipped with `hsmm_reason`)."""
+    scene, backend = env.name, f"mjx-{env.impl}"
+    keys = episode_keys(batch)
+    sizes = {"batch": batch, "horizon": horizon}
+
+    def timed(name, fn, params):
+        rec = time_fn(f"{scene} {name} {backend}", fn, params, keys, n_runs=n_runs, n_warmup=1, sizes=sizes,
+                      scene=scene, backend=backend, policy=name)
         rec["env_steps_per_s"] = batch * horizon / rec["median_s"]
-        out.append(rec)
+        return rec
+
+    hold, home = hold_policy(env)
+    pol, params, weights = armdn
+    closed = make_run(env, pol, horizon, actions=True)
+    raw, arm = timed("raw MJX", make_run(env, hold, horizon), home), timed("armdn", closed, params)
+    arm["weights"] = weights
     # The same physics without the policy: every episode replays the actions armdn sent in it,
     # from the same reset, so the states (contacts included) are those of the closed loop.
-    pol, params = pols["armdn"]
-    sent = make_run(env, pol, batch, horizon, actions=True)(params, key)[2]
-    rec = time_fn(f"{scene} armdn's actions replayed mjx-{impl}", make_run(env, _replay_policy(), batch, horizon,
-                  per_env=True), sent, key, n_runs=n_runs, n_warmup=1, sizes={"batch": batch, "horizon": horizon},
-                  scene=scene, backend=f"mjx-{impl}", policy="armdn's actions replayed")
-    rec["env_steps_per_s"] = batch * horizon / rec["median_s"]
-    out.append(rec)
-    raw, armdn, replayed = out[0], out[list(pols).index("armdn")], out[-1]
-    for r in out[1:]:
-        r["fraction_of_raw"] = r["env_steps_per_s"] / raw["env_steps_per_s"]
-        r["baseline"] = raw["name"]
-    armdn["fraction_of_same_physics"] = armdn["env_steps_per_s"] / replayed["env_steps_per_s"]
-    armdn["weights"] = checkpoint or "freshly initialised"
-    return out
+    replay = make_run(env, replay_policy(), horizon, per_env=True)
+    same = timed("armdn's actions replayed", replay, closed(params, keys)[2])
+    recs = [raw, arm, same]
+    if plan_actions is not None:
+        recs.append(timed("hsmm plan replayed", replay, plan_actions[:batch, :horizon]))
+    else:
+        recs.append(skipped(f"{scene} hsmm plan replayed {backend}", hsmm_reason, sizes))
+    for r in recs[1:]:
+        if "skipped" not in r:
+            r["fraction_of_raw"] = r["env_steps_per_s"] / raw["env_steps_per_s"]
+            r["baseline"] = raw["name"]
+    arm["fraction_of_same_physics"] = arm["env_steps_per_s"] / same["env_steps_per_s"]
+    for r in recs:
+        r["case"] = case_key(scene, backend, batch, horizon)
+    return recs
+
+
+def case_key(scene: str, backend: str, batch: int, horizon: int) -> str:
+    return f"{scene}/{backend}/batch {batch}/horizon {horizon}"
 
 
 def bench_c(scene: str, horizon: int, n_runs: int, checkpoint: str = "") -> list[dict]:
@@ -115,7 +184,7 @@ def bench_c(scene: str, horizon: int, n_runs: int, checkpoint: str = "") -> list
 
     env = envs.make(scene, impl="warp" if jax.default_backend() == "cpu" else "jax", max_batch=1, horizon=horizon)
     m, d = env.mj_model, mujoco.MjData(env.mj_model)
-    pol, params = policies(env, scene, checkpoint)["armdn"]
+    pol, params, _ = armdn_policy(env, checkpoint)
     state = jax.jit(env.reset)(jax.random.key(0))
     obs0 = jax.tree.map(np.asarray, state.obs)
     apply = jax.jit(pol.apply)
@@ -146,35 +215,91 @@ def bench_c(scene: str, horizon: int, n_runs: int, checkpoint: str = "") -> list
         rec = time_fn(f"{scene} {name}", lambda: loop(wp), jit=False, n_runs=n_runs, n_warmup=1,
                       sizes={"batch": 1, "horizon": horizon}, scene=scene, backend="c-mujoco", policy=name)
         rec["env_steps_per_s"] = horizon / rec["median_s"]
+        rec["case"] = case_key(scene, "c-mujoco", 1, horizon)
         recs.append(rec)
     return recs
 
 
-def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=None, checkpoint: str = "") -> list[dict]:
-    if suite not in ("cpu", "gpu", "smoke"):
-        raise ValueError(f"suite: expected 'cpu', 'gpu' or 'smoke', got {suite!r}")
-    if suite == "gpu":
-        plan = [("jax", b, 100) for b in (batches or (1, 64, 512, 2048, 8192))]
-    elif suite == "cpu":
-        plan = [("warp", b, 50) for b in (batches or (1, 64, 512))]
-    else:
-        plan = [("warp", b, 5) for b in (batches or (2,))]
+def load_done(path: Path, resume: bool) -> list[dict]:
+    """The records of an earlier run to keep (`resume`), after checking they come from this device."""
+    import json
+
+    if not resume or not path.exists():
+        return []
+    try:
+        doc = json.loads(path.read_text())
+        kind, records = doc["device"]["device_kind"], list(doc["records"])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: cannot resume from it, not a benchmark JSON ({type(e).__name__}: {e})") from None
+    here = device_info()["device_kind"]
+    if kind != here:
+        raise ValueError(f"{path}: measured on {kind}, this is {here}; resume on the same device kind or "
+                         f"use another --out (the file is left as it is)")
+    return [r for r in records if "case" in r]
+
+
+def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=None, checkpoints=None,
+        hsmm_skills=None, resume: bool = False) -> list[dict]:
+    """Run the suite's cases (scene x batch) and write `<out>/closed_loop_<suite>.json` after each.
+
+    checkpoints / hsmm_skills: {scene: path} of armdn checkpoints / `hsmm_scenes.save_model` files
+    (a scene without a checkpoint uses fresh weights; without skills its hsmm rows are skipped).
+    resume: keep the cases already in the JSON (same device kind) and run only the others."""
+    import envs
+    from experiments import hsmm_scenes as H
+
+    if suite not in SUITES:
+        raise ValueError(f"suite: expected one of {sorted(SUITES)}, got {suite!r}")
+    checkpoints, hsmm_skills = dict(checkpoints or {}), dict(hsmm_skills or {})
+    impl, default_batches, horizon = SUITES[suite]
+    batches = tuple(int(b) for b in (batches or default_batches))
+    if min(batches) < 1:
+        raise ValueError(f"batches: expected sizes >= 1, got {batches}")
+    for what, paths in (("checkpoints", checkpoints), ("hsmm_skills", hsmm_skills)):
+        bad = {s: p for s, p in paths.items() if s not in SCENES or not Path(p).exists()}
+        if bad:
+            raise ValueError(f"{what}: unknown scene or missing path: {bad}")
+    if set(hsmm_skills) - set(HSMM_SCENES):
+        raise ValueError(f"hsmm_skills: the hsmm skills exist for {HSMM_SCENES}, got {sorted(hsmm_skills)}")
+    models = {s: H.load_model(p) for s, p in hsmm_skills.items()}  # a corrupt file fails here, before any run
+    for s, m in models.items():
+        if m.scene != s:
+            raise ValueError(f"hsmm_skills: {hsmm_skills[s]} holds {m.scene} skills, given for {s}")
+    path = Path(out_dir if out_dir is not None else RESULTS_DIR) / f"closed_loop_{suite}.json"
+    records: list[dict[str, Any]] = load_done(path, resume)
+    done = {r["case"] for r in records}
     n_runs = 2 if suite == "smoke" else 3
-    records: list[dict[str, Any]] = []
+    c_horizon = 5 if suite == "smoke" else 50
     for scene in scenes:
-        records += bench_c(scene, 50 if suite != "smoke" else 5, n_runs, checkpoint)
-        for impl, batch, horizon in plan:
+        todo = [b for b in batches if case_key(scene, f"mjx-{impl}", b, horizon) not in done]
+        if case_key(scene, "c-mujoco", 1, c_horizon) not in done:
+            records += bench_c(scene, c_horizon, n_runs, checkpoints.get(scene, ""))
+            write_json(f"closed_loop_{suite}", records, path.parent)
+        if not todo:
+            print(f"{scene}: all cases already in {path}", flush=True)
+            continue
+        env = envs.make(scene, impl=impl, max_batch=max(todo), horizon=horizon)
+        armdn = armdn_policy(env, checkpoints.get(scene, ""))
+        plans, reason = None, ("the hsmm skills are object-centric (pick_place, stack)" if scene not in HSMM_SCENES
+                               else f"no hsmm skills file for {scene} (--hsmm-skills {scene}=PATH)")
+        if scene in models:
             t0 = time.perf_counter()
-            recs = bench_scene(scene, impl, batch, horizon, n_runs, checkpoint)
+            rec, plans = hsmm_plans(env, models[scene], episode_keys(max(todo)), n_runs)
+            rec["case"] = f"{scene}/hsmm-plan/batch {max(todo)}"
+            records = [r for r in records if r["case"] != rec["case"]] + [rec]
+            print(f"{scene} hsmm plans for {max(todo)} episodes: {rec['plans_per_s']:.0f} plans/s "
+                  f"(compile {rec['compile_s']:.0f} s) [{time.perf_counter() - t0:.0f} s]", flush=True)
+        for batch in todo:
+            t0 = time.perf_counter()
+            recs = bench_scene(env, batch, horizon, n_runs, armdn, plans, reason)
             records += recs
-            same = next(r["fraction_of_same_physics"] for r in recs if "fraction_of_same_physics" in r)
             print(f"{scene} mjx-{impl} batch {batch}: " + ", ".join(
                 f"{r['policy']} {r['env_steps_per_s']:.0f}/s" + (f" ({100 * r['fraction_of_raw']:.0f}% of raw)"
                                                                    if "fraction_of_raw" in r else "")
-                for r in recs) + f"; armdn {100 * same:.0f}% of its own actions replayed "
-                f"[{time.perf_counter() - t0:.0f} s]", flush=True)
-            write_json(f"closed_loop_{suite}", records, out_dir)  # a run cut short keeps what it measured
-    path = write_json(f"closed_loop_{suite}", records, out_dir)
+                for r in recs if "skipped" not in r) + f"; armdn {100 * recs[1]['fraction_of_same_physics']:.0f}% "
+                f"of its own actions replayed [{time.perf_counter() - t0:.0f} s]", flush=True)
+            write_json(f"closed_loop_{suite}", records, path.parent)  # a run cut short keeps what it measured
+    path = write_json(f"closed_loop_{suite}", records, path.parent)
     print(markdown_table(records))
     print(f"wrote {path}")
     return records
@@ -182,13 +307,21 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--suite", default="cpu", choices=("cpu", "gpu", "smoke"))
+    p.add_argument("--suite", default="cpu", choices=sorted(SUITES))
     p.add_argument("--out", default=None, help="output folder (default experiments/results/bench)")
     p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
     p.add_argument("--batches", nargs="+", type=int, default=None, help="override the suite's batch sizes")
-    p.add_argument("--checkpoint", default="", help="an armdn checkpoint (default: freshly initialised weights)")
+    p.add_argument("--checkpoints", nargs="+", default=(), metavar="SCENE=PATH",
+                   help="armdn checkpoints per scene (default: freshly initialised weights)")
+    p.add_argument("--hsmm-skills", nargs="+", default=(), metavar="SCENE=PATH",
+                   help="learned skills per scene (skills_<scene>.npz of `python -m experiments hsmm-scenes`)")
+    p.add_argument("--resume", action="store_true", help="keep the cases already in the output JSON, run the rest")
     a = p.parse_args(argv)
-    run(a.suite, a.out, tuple(a.scenes), tuple(a.batches) if a.batches else None, a.checkpoint)
+    try:
+        run(a.suite, a.out, tuple(a.scenes), tuple(a.batches) if a.batches else None,
+            parse_scene_paths(a.checkpoints, "checkpoints"), parse_scene_paths(a.hsmm_skills, "hsmm_skills"), a.resume)
+    except ValueError as e:
+        p.error(str(e))
 
 
 if __name__ == "__main__":

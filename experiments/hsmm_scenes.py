@@ -31,6 +31,9 @@ et al.) in the Sawyer scenes, with `experiments/hsmm_skills_demo.py`'s structure
    distance of the block to the target, for the plan, the independent skills and the expert on
    the same episodes. Writes results.json and a top/side-view plot of gripper paths.
 
+The learned skills are saved as `<out>/skills_<scene>.npz` (`save_model`; read back with
+`load_model`).
+
 Reuse (side-by-side with other methods on the same episodes): `evaluate(env, model, reset_keys)`
 returns per-episode success and final block distance; `run_episodes` executes any per-episode
 params with any Policy from explicit reset keys.
@@ -254,6 +257,90 @@ def learn_skills(scene: str, demos, n_states=(10, 3, 6, 3, 6), *, n_iter: int = 
         lls.append(np.asarray(fit.log_likelihood))
         side.append(_side_fraction(fit.skill, xs, ls, fr, modes))
     return SceneModel(scene, tuple(skills), tuple(side), tuple(lls), names)
+
+
+_SKILL_ARRAYS = ("log_init", "log_trans", "dur_mean", "dur_std", "log_start", "log_end", "log_exit", "mean_length")
+MODEL_FORMAT = 1
+
+
+def save_model(path: str | Path, model: SceneModel) -> Path:
+    """Write the learned skills to `path` (.npz, no pickles) atomically (temporary file + rename):
+    per skill j the arrays `j/<field>` (emissions, HSMM, side fraction, EM trace) and one JSON
+    `meta` (scene, frame names, each skill's static fields)."""
+    import json
+    import os
+    import tempfile
+
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"path: expected a .npz file name, got {str(path)!r}")
+    check_scene(model.scene)
+    arrays, statics = {}, []
+    for j, sk in enumerate(model.skills):
+        arrays |= {f"{j}/{f}": np.asarray(getattr(sk, f)) for f in _SKILL_ARRAYS}
+        arrays |= {f"{j}/emissions.{f}": np.asarray(getattr(sk.emissions, f)) for f in sk.emissions._fields}
+        arrays |= {f"{j}/side_fraction": np.asarray(model.side_fraction[j]),
+                   f"{j}/log_likelihood": np.asarray(model.log_likelihood[j])}
+        statics.append({"frame_names": list(sk.frame_names), "start_states": list(sk.start_states),
+                        "end_states": list(sk.end_states), "max_duration": int(sk.max_duration)})
+    meta = {"format": MODEL_FORMAT, "scene": model.scene, "frame_names": list(model.frame_names), "skills": statics}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def load_model(path: str | Path) -> SceneModel:
+    """Read skills written by `save_model`.
+
+    Raises:
+      ValueError: a missing, truncated or foreign file, another format version, or arrays whose
+        shapes disagree with the skill's number of states (the file names what is wrong).
+    """
+    import json
+    import zipfile
+
+    from hsmm import learn, tpgmm
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"path: no such skills file {str(path)!r}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+        meta = json.loads(str(data.pop("meta")))
+        if meta.get("format") != MODEL_FORMAT:
+            raise ValueError(f"format {meta.get('format')!r}, expected {MODEL_FORMAT}")
+        check_scene(meta["scene"])
+        skills, side, lls = [], [], []
+        for j, st in enumerate(meta["skills"]):
+            em = tpgmm.TPGMMParams(*(jnp.asarray(data[f"{j}/emissions.{f}"]) for f in tpgmm.TPGMMParams._fields))
+            sk = learn.Skill(em, *(jnp.asarray(data[f"{j}/{f}"]) for f in _SKILL_ARRAYS),
+                             frame_names=tuple(st["frame_names"]), start_states=tuple(st["start_states"]),
+                             end_states=tuple(st["end_states"]), max_duration=int(st["max_duration"]))
+            k, p = sk.n_states, len(sk.frame_names)
+            want = {"log_trans": (k, k), "emissions.means": (k, p), "emissions.covs": (k, p), "side_fraction": (k,)}
+            got = {"log_trans": sk.log_trans.shape, "emissions.means": em.means.shape[:2],
+                   "emissions.covs": em.covs.shape[:2], "side_fraction": data[f"{j}/side_fraction"].shape}
+            bad = [f"{n} {got[n]} (expected {w})" for n, w in want.items() if tuple(got[n]) != w]
+            if bad or not all(bool(jnp.all(jnp.isfinite(a))) for a in (em.means, em.covs)):
+                raise ValueError(f"skill {j}: " + (", ".join(bad) or "non-finite emission means or covariances"))
+            skills.append(sk)
+            side.append(data[f"{j}/side_fraction"])
+            lls.append(data[f"{j}/log_likelihood"])
+        if len(skills) != len(SKILL_NAMES):
+            raise ValueError(f"{len(skills)} skills, expected {len(SKILL_NAMES)} ({SKILL_NAMES})")
+        return SceneModel(meta["scene"], tuple(skills), tuple(side), tuple(lls), tuple(meta["frame_names"]))
+    except (zipfile.BadZipFile, EOFError, OSError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable skills file ({type(e).__name__}: {e})") from None
 
 
 def _side_fraction(skill, xs, ls, frames, modes) -> np.ndarray:
@@ -638,6 +725,7 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
     model = learn_skills(scene, demos, config.n_states, n_iter=config.n_iter, n_init=config.n_init, reg=config.reg,
                          key=jax.random.key(config.demo_seed))
     t_learn = time.perf_counter() - t0
+    skills_path = save_model(out / f"skills_{scene}.npz", model)  # reusable: load_model, the closed-loop benchmark
     env = make_env(scene, config.batch, config.backend, config.goal_change_prob)
     keys = jax.random.split(jax.random.key(config.seed), config.n_episodes)
     evals, secs = {}, {}
@@ -668,7 +756,7 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
         "backend": env.impl, "eval_seconds": secs,
         **{method: summarize(ev) for method, ev in evals.items()},
         "plan_closer_than_independent": bool(np.mean(evals["plan"].final_dist) < np.mean(evals["independent"].final_dist)),
-        "plot": str(png),
+        "plot": str(png), "skills_file": str(skills_path),
     }
     if "expert" in evals:
         res["plan_on_expert_episodes"] = summarize(Evaluation(evals["plan"].success[:n_same],

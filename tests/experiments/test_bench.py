@@ -2,6 +2,7 @@
 
 import json
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -9,6 +10,8 @@ import numpy as np
 import pytest
 
 from experiments import bench
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "experiments" / "results" / "envs" / "pick_place_example.npz"
 
 
 def test_time_fn_reports_compile_apart_and_statistics(tmp_path):
@@ -83,9 +86,67 @@ def test_replaying_armdns_actions_reproduces_its_closed_loop():
 
     n, horizon = 2, 6
     env = envs.make("pick_place", impl="warp", max_batch=n, horizon=horizon)
-    pol, params = CL.policies(env, "pick_place")["armdn"]
-    key = jax.random.key(3)
-    success, qpos, sent = CL.make_run(env, pol, n, horizon, actions=True)(params, key)
+    pol, params, weights = CL.armdn_policy(env)
+    keys = CL.episode_keys(n, seed=3)
+    success, qpos, sent = CL.make_run(env, pol, horizon, actions=True)(params, keys)
+    assert weights == "freshly initialised"
     assert sent.shape == (n, horizon, 8) and float(np.abs(np.diff(np.asarray(sent[..., :7]), axis=1)).max()) > 0
-    _, qpos_replayed = CL.make_run(env, CL._replay_policy(), n, horizon, per_env=True)(sent, key)
+    _, qpos_replayed = CL.make_run(env, CL.replay_policy(), horizon, per_env=True)(sent, keys)
     np.testing.assert_allclose(np.asarray(qpos_replayed), np.asarray(qpos), atol=1e-6)
+
+
+def test_closed_loop_episodes_are_the_same_at_every_batch_size():
+    from experiments import bench_closed_loop as CL
+
+    np.testing.assert_array_equal(jax.random.key_data(CL.episode_keys(3)), jax.random.key_data(CL.episode_keys(8192)[:3]))
+    assert CL.episode_keys(9000).shape == (9000,)
+
+
+def test_closed_loop_bench_rejects_bad_input_before_running(tmp_path):
+    import json
+
+    from experiments import bench_closed_loop as CL
+
+    assert CL.parse_scene_paths(["reach=/a", "stack=/b"], "checkpoints") == {"reach": "/a", "stack": "/b"}
+    for bad in (["/a"], ["kitchen=/a"], ["reach="]):
+        with pytest.raises(ValueError, match="SCENE=PATH"):
+            CL.parse_scene_paths(bad, "checkpoints")
+    with pytest.raises(ValueError, match="suite"):
+        CL.run("tpu", tmp_path)
+    with pytest.raises(ValueError, match="missing path"):
+        CL.run("smoke", tmp_path, checkpoints={"reach": str(tmp_path / "nothing")})
+    (tmp_path / "reach.npz").write_bytes(b"")
+    with pytest.raises(ValueError, match="object-centric|exist for"):
+        CL.run("smoke", tmp_path, hsmm_skills={"reach": str(tmp_path / "reach.npz")})
+    with pytest.raises(ValueError, match="not a readable skills file"):
+        CL.run("smoke", tmp_path, hsmm_skills={"stack": str(tmp_path / "reach.npz")})
+    saved = tmp_path / "closed_loop_smoke.json"
+    saved.write_text(json.dumps({"device": {"device_kind": "an accelerator from elsewhere"}, "records": []}))
+    with pytest.raises(ValueError, match="an accelerator from elsewhere.*file is left as it is"):
+        CL.run("smoke", tmp_path, resume=True)
+    assert "elsewhere" in saved.read_text()
+
+
+@pytest.mark.slow
+def test_closed_loop_suite_runs_every_row_and_resumes_without_rerunning(tmp_path):
+    """The smoke suite in pick_place with learned skills: every row is measured once, the ratios
+    are those of the medians, and --resume keeps the finished cases instead of timing them again."""
+    from experiments import bench_closed_loop as CL
+    from experiments import hsmm_scenes as H
+
+    demos = H.load_demos("pick_place", str(EXAMPLE), n=4)
+    skills = H.save_model(tmp_path / "skills_pick_place.npz",
+                          H.learn_skills("pick_place", demos, (4, 2, 3, 2, 3), n_iter=3, n_init=1))
+    recs = CL.run("smoke", tmp_path, scenes=("pick_place",), hsmm_skills={"pick_place": str(skills)})
+    by = {r["policy"]: r for r in recs}
+    assert set(by) == {"C MuJoCo fixed targets", "C MuJoCo + armdn (jitted JAX per step)", "hsmm plan (planning)",
+                       "raw MJX", "armdn", "armdn's actions replayed", "hsmm plan replayed"}
+    assert not any("skipped" in r for r in recs)
+    raw, arm, same = by["raw MJX"], by["armdn"], by["armdn's actions replayed"]
+    assert arm["fraction_of_raw"] == pytest.approx(raw["median_s"] / arm["median_s"])
+    assert arm["fraction_of_same_physics"] == pytest.approx(same["median_s"] / arm["median_s"])
+    assert by["hsmm plan (planning)"]["plans_per_s"] == pytest.approx(2 / by["hsmm plan (planning)"]["median_s"])
+    saved = json.loads((tmp_path / "closed_loop_smoke.json").read_text())["records"]
+    assert [r["median_s"] for r in saved] == [r["median_s"] for r in recs]
+    again = CL.run("smoke", tmp_path, scenes=("pick_place",), resume=True)
+    assert [r["median_s"] for r in again] == [r["median_s"] for r in recs]

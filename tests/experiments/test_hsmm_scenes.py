@@ -139,3 +139,35 @@ def test_bad_input_is_a_value_error(tmp_path, tiny):
         H.evaluate(tiny["env"], tiny["model"], tiny["keys"][:0])
     with pytest.raises(ValueError, match="method"):
         H.evaluate(tiny["env"], tiny["model"], tiny["keys"], method="viterbi")
+
+
+def test_saved_skills_load_back_and_plan_the_same(tmp_path, tiny):
+    path = H.save_model(tmp_path / "skills_pick_place.npz", tiny["model"])
+    model = H.load_model(path)
+    assert model.scene == "pick_place" and model.frame_names == tiny["model"].frame_names
+    for a, b in zip(jax.tree.leaves(tiny["model"]), jax.tree.leaves(model)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert [s.max_duration for s in model.skills] == [s.max_duration for s in tiny["model"].skills]
+    plan = H.plan_batch(model, tiny["env"], tiny["init"], "plan")
+    np.testing.assert_array_equal(np.asarray(plan.actions), np.asarray(tiny["plan"].actions))
+
+
+def test_a_corrupt_or_foreign_skills_file_is_a_value_error(tmp_path, tiny):
+    good = H.save_model(tmp_path / "skills.npz", tiny["model"])
+    with pytest.raises(ValueError, match="no such skills file"):
+        H.load_model(tmp_path / "missing.npz")
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(good.read_bytes()[:200])
+    with pytest.raises(ValueError, match="truncated.npz: not a readable skills file"):
+        H.load_model(truncated)
+    with pytest.raises(ValueError, match="not a readable skills file"):
+        H.load_model(EXAMPLE)  # a demonstrations file, no skills in it
+    with np.load(good) as f:
+        data = {k: f[k] for k in f.files}
+    data["0/log_trans"] = data["0/log_trans"][:-1]
+    np.savez(tmp_path / "bad_shape.npz", **data)
+    with pytest.raises(ValueError, match="skill 0: log_trans"):
+        H.load_model(tmp_path / "bad_shape.npz")
+    with pytest.raises(ValueError, match=".npz"):
+        H.save_model(tmp_path / "skills.pkl", tiny["model"])
+    assert H.load_model(good).scene == "pick_place"  # the failed save left the good file as it was
