@@ -33,6 +33,17 @@ class Config:
     table_only: bool = dataclasses.field(default=False, metadata={
         "help": "run nothing: write BENCHMARKS-<suite>.md from the <name>_<suite>.json files already in --out "
                 "(e.g. JSON brought back from a GPU machine)"})
+    checkpoints: tuple[str, ...] = dataclasses.field(default=(), metadata={
+        "help": "closed-loop benchmark: SCENE=PATH armdn checkpoints (default: freshly initialised weights)"})
+    hsmm_skills: tuple[str, ...] = dataclasses.field(default=(), metadata={
+        "help": "closed-loop benchmark: SCENE=PATH learned skills (skills_<scene>.npz of hsmm-scenes) for its "
+                "hsmm rows (skipped without)"})
+
+    def __post_init__(self):
+        from experiments.bench_closed_loop import parse_scene_paths
+
+        parse_scene_paths(self.checkpoints, "checkpoints")
+        parse_scene_paths(self.hsmm_skills, "hsmm_skills")
 
 
 def write_table(out: Path, suite: str, records: list[dict], device: dict) -> Path:
@@ -89,7 +100,13 @@ def run(config: Config) -> list[dict]:
             print(f"[{i + 1}/{len(names)}] {name} ({suite} suite) ...", flush=True)
             try:
                 module = importlib.import_module(BENCHMARKS[name])
-                got = module.run(suite, out)
+                extra = {}
+                if name == "closed_loop":
+                    from experiments.bench_closed_loop import parse_scene_paths
+
+                    extra = {"checkpoints": parse_scene_paths(config.checkpoints, "checkpoints"),
+                             "hsmm_skills": parse_scene_paths(config.hsmm_skills, "hsmm_skills")}
+                got = module.run(suite, out, **extra)
             except Exception as e:  # one failing benchmark must not lose the others' results
                 traceback.print_exc()
                 got = [bench.skipped(f"{name} ({suite})", f"{type(e).__name__}: {e}")]

@@ -150,3 +150,13 @@ def test_closed_loop_suite_runs_every_row_and_resumes_without_rerunning(tmp_path
     assert [r["median_s"] for r in saved] == [r["median_s"] for r in recs]
     again = CL.run("smoke", tmp_path, scenes=("pick_place",), resume=True)
     assert [r["median_s"] for r in again] == [r["median_s"] for r in recs]
+
+
+def test_bench_command_checks_the_closed_loop_paths_before_running():
+    from experiments import benchmarks
+
+    assert benchmarks.Config(checkpoints=("pick_place=/ckpt",)).checkpoints == ("pick_place=/ckpt",)
+    with pytest.raises(ValueError, match="SCENE=PATH"):
+        benchmarks.Config(checkpoints=("/ckpt",))
+    with pytest.raises(ValueError, match="SCENE=PATH"):
+        benchmarks.Config(hsmm_skills=("kitchen=skills.npz",))
