@@ -117,22 +117,35 @@ def make_run(env, policy, horizon: int, *, per_env: bool = False, actions: bool 
     return jax.jit(run)
 
 
+# On the CPU, XLA never returned (idle, no error) from one plan_batch of 512 episodes; 64 at a
+# time works (hsmm-scenes also plans in chunks of 64 there). The GPU plans 8192 at once.
+CPU_PLAN_CHUNK = 64
+
+
 def hsmm_plans(env, model, keys: jax.Array, n_runs: int) -> tuple[dict, jax.Array]:
     """Time the hsmm planner for the episodes of `keys` and return (record, actions [n, horizon, 8]).
 
     What is timed: the batched `experiments.hsmm_scenes.plan_batch` (cascade + modified Viterbi
     per grasp mode, LQT, grasp orientation, IK over the episode's steps) from the reset states of
-    the episodes (`envs.core.episode`'s reset key), the step before the plan is replayed."""
+    the episodes (`envs.core.episode`'s reset key), the step before the plan is replayed; on the
+    CPU for the first CPU_PLAN_CHUNK episodes (the batch is planned in such chunks)."""
     from experiments import hsmm_scenes as H
 
     init = H.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
     n = int(keys.shape[0])
-    rec = time_fn(f"{env.name} hsmm plan: cascade + Viterbi + LQT + IK", lambda: H.plan_batch(model, env, init).actions,
-                  n_runs=n_runs, n_warmup=1, sizes={"batch": n, "plan_T": H.plan_horizon(model),
-                                                    "horizon": int(env.config.horizon)},
+    chunk = min(n, CPU_PLAN_CHUNK) if jax.default_backend() == "cpu" else n
+    part = lambda lo: jax.tree.map(lambda a: a[lo:lo + chunk], init)  # noqa: E731
+    first = part(0)
+    rec = time_fn(f"{env.name} hsmm plan: cascade + Viterbi + LQT + IK",
+                  lambda: H.plan_batch(model, env, first).actions, n_runs=n_runs, n_warmup=1,
+                  sizes={"batch": chunk, "plan_T": H.plan_horizon(model), "horizon": int(env.config.horizon)},
                   scene=env.name, backend="jax", policy="hsmm plan (planning)")
-    rec["plans_per_s"] = n / rec["median_s"]
-    return rec, H.plan_batch(model, env, init).actions
+    rec["plans_per_s"] = chunk / rec["median_s"]
+    acts = [H.plan_batch(model, env, part(lo)).actions for lo in range(0, n - n % chunk, chunk)]
+    if n % chunk:  # the last, partial chunk padded to the compiled size
+        tail = jax.tree.map(lambda a: jnp.concatenate([a[n - n % chunk:], a[:chunk - n % chunk]]), init)
+        acts.append(H.plan_batch(model, env, tail).actions[:n % chunk])
+    return rec, jnp.concatenate(acts)
 
 
 def bench_scene(env, batch: int, horizon: int, n_runs: int, armdn, plan_actions=None, hsmm_reason: str = "") -> list[dict]:

@@ -84,7 +84,12 @@ def count_iterations(env, qpos: np.ndarray, qvel: np.ndarray, actions: np.ndarra
 
 
 def summary(iters: np.ndarray, limit: int) -> dict:
+    """Iterations [n episodes, physics steps] -> the episode mean, the batch maximum per step
+    (averaged over steps; also for the first 1, 8, 64, ... episodes as batches) and the shares
+    of steps at the limit."""
+    sizes = [b for b in (1, 8, 64, 512, 4096) if b < iters.shape[0]] + [iters.shape[0]]
     return {"mean_per_episode_step": float(iters.mean()), "batch_max_per_step": float(iters.max(0).mean()),
+            "batch_max_by_batch_size": {str(b): float(iters[:b].max(0).mean()) for b in sizes},
             "share_at_limit": float(np.mean(iters >= limit)),
             "batch_share_at_limit": float(np.mean(iters.max(0) >= limit))}
 
@@ -114,7 +119,8 @@ def main(argv=None) -> dict:
     for row, acts in row_actions(env, keys, a.checkpoint, a.skills).items():
         res["rows"][row] = s = summary(count_iterations(env, qpos, qvel, acts), limit)
         print(f"{a.scene} {row}: {s['mean_per_episode_step']:.2f} iterations per physics step (episode mean), "
-              f"{s['batch_max_per_step']:.2f} batch maximum; at the limit of {limit}: {100 * s['share_at_limit']:.0f}% "
+              f"{s['batch_max_per_step']:.2f} batch maximum (by batch size: " + ", ".join(
+                  f"{b}: {v:.2f}" for b, v in s["batch_max_by_batch_size"].items()) + f"); at the limit of {limit}: {100 * s['share_at_limit']:.0f}% "
               f"of episode steps, {100 * s['batch_share_at_limit']:.0f}% of batch steps", flush=True)
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"solver_iterations_{a.scene}.json"

@@ -160,3 +160,20 @@ def test_bench_command_checks_the_closed_loop_paths_before_running():
         benchmarks.Config(checkpoints=("/ckpt",))
     with pytest.raises(ValueError, match="SCENE=PATH"):
         benchmarks.Config(hsmm_skills=("kitchen=skills.npz",))
+
+
+def test_chunked_cpu_plans_are_the_plans_of_the_whole_batch(tmp_path, monkeypatch):
+    """On the CPU the benchmark plans in chunks (the last one padded): the same plans as one call."""
+    import envs
+    from experiments import bench_closed_loop as CL
+    from experiments import hsmm_scenes as H
+
+    model = H.learn_skills("pick_place", H.load_demos("pick_place", str(EXAMPLE), n=4), (4, 2, 3, 2, 3),
+                           n_iter=3, n_init=1)
+    env = envs.make("pick_place", impl="warp", max_batch=3, horizon=5)
+    keys = CL.episode_keys(3)
+    monkeypatch.setattr(CL, "CPU_PLAN_CHUNK", 2)
+    rec, acts = CL.hsmm_plans(env, model, keys, n_runs=1)
+    assert rec["sizes"]["batch"] == 2 and acts.shape == (3, 5, 8)
+    init = H.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
+    np.testing.assert_allclose(np.asarray(acts), np.asarray(H.plan_batch(model, env, init).actions), atol=1e-5)

@@ -44,3 +44,4 @@ def test_batch_maximum_is_what_a_vmapped_while_loop_pays():
     assert s["mean_per_episode_step"] == iters.mean()
     assert s["batch_max_per_step"] == np.mean([3, 5, 0, 5])
     assert s["share_at_limit"] == 2 / 8 and s["batch_share_at_limit"] == 2 / 4
+    assert s["batch_max_by_batch_size"] == {"1": np.mean([1, 5, 0, 2]), "2": np.mean([3, 5, 0, 5])}
