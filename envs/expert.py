@@ -201,7 +201,7 @@ def sample_plan(kp_a: Keypoints, kp_b: Keypoints, t_change, times, config: Exper
 
 
 # ------------------------------------------------------------------------ grasp geometry
-DOWN = jnp.array([0.0, 0.0, -1.0])
+DOWN = np.array([0.0, 0.0, -1.0], np.float32)  # numpy: a jnp constant made while a trace imports this module leaks
 
 
 def _face_normals(yaw):

@@ -43,9 +43,8 @@ def row_actions(env, keys, checkpoint: str = "", skills: str = "") -> dict[str, 
     pol, params, _ = CL.armdn_policy(env, checkpoint)
     rows = {"raw MJX": np.broadcast_to(np.asarray(home), (n, horizon, 8)),
             "armdn": np.asarray(CL.make_run(env, pol, horizon, actions=True)(params, keys)[2])}
-    if skills:
-        init = H.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
-        rows["hsmm plan"] = np.asarray(H.plan_batch(H.load_model(skills), env, init).actions)
+    if skills:  # the benchmark's planning (in chunks on the CPU)
+        rows["hsmm plan"] = np.asarray(CL.hsmm_plans(env, H.load_model(skills), keys, n_runs=1)[1])
     return rows
 
 
