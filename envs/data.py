@@ -153,11 +153,18 @@ def save(path: str | os.PathLike, demos: Demos) -> Path:
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"path: expected a .npz file name, got {str(path)!r}")
+    return savez_atomic(path, demos._asdict())
+
+
+def savez_atomic(path: str | os.PathLike, arrays: dict) -> Path:
+    """np.savez(`path`, **arrays) through a temporary file and a rename: a failed or interrupted
+    write leaves any earlier file at `path` as it was."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **demos._asdict())
+            np.savez(f, **arrays)
         os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
         os.replace(tmp, path)
     except BaseException:

@@ -268,8 +268,8 @@ def save_model(path: str | Path, model: SceneModel) -> Path:
     per skill j the arrays `j/<field>` (emissions, HSMM, side fraction, EM trace) and one JSON
     `meta` (scene, frame names, each skill's static fields)."""
     import json
-    import os
-    import tempfile
+
+    from envs.data import savez_atomic
 
     path = Path(path)
     if path.suffix != ".npz":
@@ -284,18 +284,7 @@ def save_model(path: str | Path, model: SceneModel) -> Path:
         statics.append({"frame_names": list(sk.frame_names), "start_states": list(sk.start_states),
                         "end_states": list(sk.end_states), "max_duration": int(sk.max_duration)})
     meta = {"format": MODEL_FORMAT, "scene": model.scene, "frame_names": list(model.frame_names), "skills": statics}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+    return savez_atomic(path, {"meta": np.asarray(json.dumps(meta)), **arrays})
 
 
 def load_model(path: str | Path) -> SceneModel:
