@@ -180,12 +180,20 @@ def load(path: str | os.PathLike) -> Demos:
     Raises:
       ValueError: the file is missing, not an npz (e.g. truncated), or any field is invalid.
     """
+    return validate(load_npz(path, "dataset"), source=str(path))
+
+
+def load_npz(path: str | os.PathLike, what: str) -> dict[str, np.ndarray]:
+    """Every array of the .npz at `path`, no pickles allowed.
+
+    Raises:
+      ValueError: no such file, or not a readable .npz (truncated or foreign), naming `what`.
+    """
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"path: no such dataset file {str(path)!r}")
+        raise ValueError(f"path: no such {what} file {str(path)!r}")
     try:
         with np.load(path, allow_pickle=False) as f:
-            fields = {k: f[k] for k in f.files}
+            return {k: f[k] for k in f.files}
     except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
-        raise ValueError(f"{path}: not a readable .npz dataset (truncated or foreign file?): {e}") from None
-    return validate(fields, source=str(path))
+        raise ValueError(f"{path}: not a readable {what} file (a truncated or foreign .npz?): {e}") from None

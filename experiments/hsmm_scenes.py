@@ -295,16 +295,12 @@ def load_model(path: str | Path) -> SceneModel:
         shapes disagree with the skill's number of states (the file names what is wrong).
     """
     import json
-    import zipfile
 
+    from envs.data import load_npz
     from hsmm import learn, tpgmm
 
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"path: no such skills file {str(path)!r}")
+    data = load_npz(path, "skills")
     try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
         meta = json.loads(str(data.pop("meta")))
         if meta.get("format") != MODEL_FORMAT:
             raise ValueError(f"format {meta.get('format')!r}, expected {MODEL_FORMAT}")
@@ -328,7 +324,7 @@ def load_model(path: str | Path) -> SceneModel:
         if len(skills) != len(SKILL_NAMES):
             raise ValueError(f"{len(skills)} skills, expected {len(SKILL_NAMES)} ({SKILL_NAMES})")
         return SceneModel(meta["scene"], tuple(skills), tuple(side), tuple(lls), tuple(meta["frame_names"]))
-    except (zipfile.BadZipFile, EOFError, OSError, KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: not a readable skills file ({type(e).__name__}: {e})") from None
 
 
