@@ -3,10 +3,12 @@
 Modules: `mdn` (mixture head), `model` (LSTM stack + head), `unroll` (auto-conditioned
 training unroll, generation), `train` (loss, optax, `make_train`, checkpoints), `smooth`
 (trajectory optimiser; `armdn.smooth` is its function, import the module's other names with
-`from armdn.smooth import ...`), `policy` (adapter for `envs.rollout`), `synthetic` (test data).
+`from armdn.smooth import ...`), `synthetic` (test data). These import no simulator;
+`armdn.policy` (the adapter for `envs.rollout`, the scene layer) imports envs and is imported
+on its own: `from armdn.policy import make_policy`.
 """
 
-from armdn import mdn, model, policy, synthetic, train, unroll  # noqa: F401
+from armdn import mdn, model, synthetic, train, unroll  # noqa: F401
 from armdn.mdn import Mixture, log_prob, mean, mode, sample  # noqa: F401
 from armdn.model import ModelConfig, Normalizer, Params  # noqa: F401
 from armdn.smooth import smooth  # noqa: F401

@@ -11,9 +11,11 @@ fields fix what the entries mean (`armdn.train.states_from_arrays` builds them f
   measured motion lags the commands; predicting the commands reproduces the demonstrator's
   speed. `delta="measured"`: delta q_t = q_t - q_{t-1}, the measured motion, and the gripper
   command g_t.
-- `phi_frame="ee"` (default): phi_t holds the task points (goal, block, target: xyz triples)
-  relative to the end effector, p - x_ee, the error the motion must close, which is what lets
-  the closed loop correct itself; `phi_frame="world"`: phi_t as the scene gives it. The model
+- `phi_frame="ee"` (default): phi_t holds the task points (goal, block, target: the first
+  `n_phi_points` xyz triples of the scene's phi) relative to the end effector, p - x_ee, the
+  error the motion must close, which is what lets the closed loop correct itself; the entries
+  after the points (e.g. cos and sin of a block's yaw) stay as given; `phi_frame="world"`:
+  phi_t as the scene gives it. The model
 predicts the first `out_dim` entries of s_{t+1}: the controlled part (delta q, gripper) by
 default (`predict="control"`; phi and psi are measured / given, never generated), or the whole
 state (`predict="state"`, the paper's literal p(s_{t+1} | s_t)).
@@ -39,6 +41,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from armdn import mdn
@@ -50,8 +53,10 @@ class ModelConfig:
 
     n_dq: int = dataclasses.field(default=7, metadata={"help": "joint deltas in the state"})
     n_gripper: int = dataclasses.field(default=1, metadata={"help": "gripper command entries in the state"})
-    n_phi: int = dataclasses.field(default=3, metadata={"help": "task-specific input entries (reach 3, pick_place / stack 6)"})
-    n_psi: int = dataclasses.field(default=3, metadata={"help": "task description entries (one-hot)"})
+    n_phi: int = dataclasses.field(default=3, metadata={"help": "task-specific input entries (reach 3, pick_place / stack 8)"})
+    n_phi_points: int = dataclasses.field(default=-1, metadata={
+        "help": "leading xyz points of phi (-1: all of phi, n_phi / 3); phi_frame='ee' moves only these"})
+    n_psi: int = dataclasses.field(default=3, metadata={"help": "task description entries (task, then grasp mode)"})
     n_layers: int = dataclasses.field(default=3, metadata={"help": "LSTM layers"})
     hidden: int = dataclasses.field(default=256, metadata={"help": "hidden units per LSTM layer"})
     n_components: int = dataclasses.field(default=20, metadata={"help": "mixture components m"})
@@ -85,10 +90,19 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.delta: expected 'commanded' or 'measured', got {self.delta!r}")
         if self.phi_frame not in ("ee", "world"):
             raise ValueError(f"ModelConfig.phi_frame: expected 'ee' or 'world', got {self.phi_frame!r}")
-        if self.phi_frame == "ee" and self.n_phi % 3:
-            raise ValueError(f"ModelConfig.phi_frame='ee': n_phi must hold xyz triples, got n_phi = {self.n_phi}")
+        if not isinstance(self.n_phi_points, int) or not -1 <= self.n_phi_points <= self.n_phi // 3:
+            raise ValueError(f"ModelConfig.n_phi_points: expected -1 or 0 .. n_phi / 3 = {self.n_phi // 3}, "
+                             f"got {self.n_phi_points!r}")
+        if self.phi_frame == "ee" and self.n_phi_points == -1 and self.n_phi % 3:
+            raise ValueError(f"ModelConfig.phi_frame='ee': n_phi must hold xyz triples unless n_phi_points says how "
+                             f"many lead, got n_phi = {self.n_phi}")
         if not self.min_scale > 0:
             raise ValueError(f"ModelConfig.min_scale: expected > 0, got {self.min_scale!r}")
+
+    @property
+    def phi_points(self) -> int:
+        """The number of leading xyz points of phi."""
+        return self.n_phi // 3 if self.n_phi_points == -1 else self.n_phi_points
 
     @property
     def state_dim(self) -> int:
@@ -109,17 +123,18 @@ class ModelConfig:
         return m + m * d + (m if self.covariance == "isotropic" else m * d)
 
 
-def task_input(phi, ee_pos, frame: str):
-    """phi as the state holds it: `frame="world"` returns phi; `frame="ee"` returns each xyz
-    triple p of phi [.., 3k] relative to the end effector ee_pos [.., 3], p - x_ee."""
+def task_input(phi, ee_pos, frame: str, n_points: int | None = None):
+    """phi as the state holds it: `frame="world"` returns phi; `frame="ee"` returns each of the
+    first `n_points` xyz triples p of phi [.., F] (None: all, F / 3) relative to the end effector
+    ee_pos [.., 3], p - x_ee, and the remaining entries unchanged."""
     if frame == "world":
         return phi
     if frame != "ee":
         raise ValueError(f"frame: expected 'ee' or 'world', got {frame!r}")
-    xp = jnp if isinstance(phi, jax.Array) or isinstance(ee_pos, jax.Array) else __import__("numpy")
-    k = phi.shape[-1] // 3
-    rel = xp.reshape(phi, phi.shape[:-1] + (k, 3)) - ee_pos[..., None, :]
-    return xp.reshape(rel, phi.shape)
+    xp = jnp if isinstance(phi, jax.Array) or isinstance(ee_pos, jax.Array) else np
+    k = phi.shape[-1] // 3 if n_points is None else n_points
+    pts = xp.reshape(phi[..., :3 * k], phi.shape[:-1] + (k, 3)) - ee_pos[..., None, :]
+    return xp.concatenate([xp.reshape(pts, phi.shape[:-1] + (3 * k,)), phi[..., 3 * k:]], axis=-1)
 
 
 @struct.dataclass

@@ -27,14 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from armdn import model as M
-
-
-class Policy(NamedTuple):
-    """Same fields as `envs.core.Policy`: init(params, obs, key) -> carry and
-    apply(params, obs, carry, key) -> (action [n_dq + n_gripper], carry)."""
-
-    init: Any
-    apply: Any
+from envs.core import Policy
 
 
 class PolicyParams(NamedTuple):
@@ -66,7 +59,7 @@ def state_from_obs(config: M.ModelConfig, obs: dict, carry: PolicyCarry) -> jax.
     of `config` (delta: carry.delta if commanded, qpos - carry.prev_qpos if measured)."""
     q = jnp.asarray(obs["qpos"])
     dq = carry.delta if config.delta == "commanded" else q - carry.prev_qpos
-    phi = M.task_input(jnp.asarray(obs["phi"]), jnp.asarray(obs["ee_pos"]), config.phi_frame)
+    phi = M.task_input(jnp.asarray(obs["phi"]), jnp.asarray(obs["ee_pos"]), config.phi_frame, config.phi_points)
     return jnp.concatenate([dq, carry.gripper, phi, obs["psi"]]).astype(q.dtype)
 
 

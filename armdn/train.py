@@ -101,7 +101,7 @@ class TrainResult(NamedTuple):
 
 
 def states_from_arrays(qpos, gripper, phi, psi, lengths, *, action=None, ee_pos=None,
-                       delta: str = "measured", phi_frame: str = "world") -> np.ndarray:
+                       delta: str = "measured", phi_frame: str = "world", phi_points: int | None = None) -> np.ndarray:
     """States [N, T, S] from demo arrays (contract layout; `armdn.model` defines the layouts).
 
     qpos [N, T, J], gripper command [N, T] or [N, T, G], phi [N, T, n_phi], psi [N, n_psi]
@@ -109,7 +109,8 @@ def states_from_arrays(qpos, gripper, phi, psi, lengths, *, action=None, ee_pos=
     at t = 0) and gripper g_t. `delta="commanded"` (needs `action` [N, T, J + G], the joint
     targets and gripper command sent at each step): delta q_t = c_{t-1} - c_{t-2} with
     c_{-1} = c_{-2} = qpos_0, and gripper g_{t-1} with g_{-1} = 0. `phi_frame="ee"` (needs
-    `ee_pos` [N, T, 3]) makes phi's xyz triples relative to the end effector. Padding (t >=
+    `ee_pos` [N, T, 3]) makes phi's first `phi_points` xyz triples (None: all) relative to the end
+    effector. Padding (t >=
     length) repeats the last valid row, so its delta is 0 beyond the first padded step."""
     dims: dict[str, int] = {}
     check_array("qpos", qpos, ("N", "T", "J"), dims=dims)
@@ -139,9 +140,10 @@ def states_from_arrays(qpos, gripper, phi, psi, lengths, *, action=None, ee_pos=
         if ee_pos is None:
             raise ValueError("ee_pos: phi_frame='ee' needs the end-effector positions [N, T, 3]")
         check_array("ee_pos", ee_pos, ("N", "T", 3), dims=dims)
-        if phi.shape[-1] % 3:
-            raise ValueError(f"phi: phi_frame='ee' needs xyz triples, got {phi.shape[-1]} entries")
-        phi = M.task_input(phi, np.asarray(ee_pos, qpos.dtype), "ee")
+        if phi_points is None and phi.shape[-1] % 3 or phi_points is not None and 3 * phi_points > phi.shape[-1]:
+            raise ValueError(f"phi: phi_frame='ee' needs {'xyz triples' if phi_points is None else phi_points} "
+                             f"xyz points, got {phi.shape[-1]} entries")
+        phi = M.task_input(phi, np.asarray(ee_pos, qpos.dtype), "ee", phi_points)
     elif phi_frame != "world":
         raise ValueError(f"phi_frame: expected 'ee' or 'world', got {phi_frame!r}")
     psi = np.broadcast_to(np.asarray(psi)[:, None, :], qpos.shape[:2] + (np.shape(psi)[-1],))
@@ -161,7 +163,7 @@ def data_from_demos(demos, model: M.ModelConfig | None = None, dtype=np.float32)
     extra = {"action": np.asarray(get("action")) if "action" in needed else None,
              "ee_pos": np.asarray(get("ee_pos")) if "ee_pos" in needed else None}
     states = states_from_arrays(*(np.asarray(get(k)) for k in needed[:5]), **extra,
-                                delta=model.delta, phi_frame=model.phi_frame)
+                                delta=model.delta, phi_frame=model.phi_frame, phi_points=model.phi_points)
     return prepare_data(states.astype(dtype), np.asarray(get("lengths")).astype(np.int32))
 
 

@@ -1,6 +1,6 @@
 """MJX Sawyer scenes (reach, pick_place, stack), kinematics, scripted expert and datasets.
 
-    env = envs.make("pick_place", impl="warp", horizon=200)
+    env = envs.make("pick_place", impl="warp", horizon=200)   # protocol="paper": the paper's preset
     state = jax.jit(env.reset)(key)
     state = jax.jit(env.step)(state, action)          # action [8]: 7 joint targets + gripper
     traj, metrics = envs.rollout(env, policy, params, key, n_envs=64, horizon=200)
@@ -18,19 +18,19 @@ import os
 if not os.environ.get("DISPLAY") and ctypes.util.find_library("EGL"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
-from envs.core import TASKS, Env, EnvConfig, Policy, State, Trajectory, default_impl, rollout
+from envs.core import GRASP_MODES, PROTOCOLS, TASKS, Env, EnvConfig, Policy, State, Trajectory, default_impl, rollout
 
-__all__ = ["TASKS", "Env", "EnvConfig", "Policy", "State", "Trajectory", "default_config", "default_impl",
-           "make", "rollout"]
+__all__ = ["GRASP_MODES", "PROTOCOLS", "TASKS", "Env", "EnvConfig", "Policy", "State", "Trajectory", "default_config",
+           "default_impl", "make", "protocol_overrides", "rollout", "state_dims"]
 
 
 def _registry():
     from envs import pick_place, reach, stack
 
     return {
-        "reach": (reach.Reach, reach.Config),
-        "pick_place": (pick_place.PickPlace, pick_place.Config),
-        "stack": (stack.Stack, stack.Config),
+        "reach": (reach.Reach, reach.Config, reach.PROTOCOLS),
+        "pick_place": (pick_place.PickPlace, pick_place.Config, pick_place.PROTOCOLS),
+        "stack": (stack.Stack, stack.Config, stack.PROTOCOLS),
     }
 
 
@@ -42,15 +42,37 @@ def default_config(name: str) -> EnvConfig:
     return reg[name][1]()
 
 
-def make(name: str, config: EnvConfig | None = None, **overrides) -> Env:
-    """Build scene `name` ("reach", "pick_place", "stack") from its default config + overrides."""
+def state_dims(name: str) -> dict[str, int]:
+    """The observation sizes of scene `name` that a learned model is built for: n_phi (phi
+    entries), n_phi_points (phi's leading xyz points) and n_psi (task description entries)."""
     reg = _registry()
     if name not in reg:
         raise ValueError(f"name: expected one of {tuple(reg)}, got {name!r}")
-    cls, cfg_cls = reg[name]
+    cls = reg[name][0]
+    return {"n_phi": cls.n_phi, "n_phi_points": cls.n_phi_points, "n_psi": len(TASKS) + len(GRASP_MODES)}
+
+
+def protocol_overrides(name: str, protocol: str) -> dict:
+    """The config fields that scene `name`'s protocol ("random" or "paper") sets, with
+    `protocol` itself (each scene module's PROTOCOLS and docstring say what they are)."""
+    reg = _registry()
+    if name not in reg:
+        raise ValueError(f"name: expected one of {tuple(reg)}, got {name!r}")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol: expected one of {PROTOCOLS}, got {protocol!r}")
+    return dict(reg[name][2][protocol], protocol=protocol)
+
+
+def make(name: str, config: EnvConfig | None = None, *, protocol: str = "random", **overrides) -> Env:
+    """Build scene `name` ("reach", "pick_place", "stack"): its default config (or `config`),
+    then the protocol's preset (`protocol_overrides`), then `overrides`."""
+    reg = _registry()
+    if name not in reg:
+        raise ValueError(f"name: expected one of {tuple(reg)}, got {name!r}")
+    cls, cfg_cls, _ = reg[name]
     config = cfg_cls() if config is None else config
     fields = {f.name for f in dataclasses.fields(cfg_cls)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"overrides: unknown config fields {unknown} for {name!r}; expected some of {sorted(fields)}")
-    return cls(dataclasses.replace(config, **overrides))
+    return cls(dataclasses.replace(config, **{**protocol_overrides(name, protocol), **overrides}))

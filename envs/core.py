@@ -33,6 +33,9 @@ from mujoco import mjx
 from envs import sawyer
 
 TASKS = ("reach", "pick_place", "stack")
+GRASP_MODES = ("top", "side")  # grasp_mode 0 / 1 of the manipulation scenes (-1: none, reach)
+PROTOCOLS = ("random", "paper")
+GOAL_CHANGE_TRIGGERS = ("time", "lift")
 ACTION_DIM = 8
 NO_CHANGE = 2**30  # goal-change step of an episode whose goal never changes
 
@@ -57,15 +60,18 @@ class State:
     Attributes:
       data: the mjx.Data of the simulation.
       obs: dict of float32 arrays: "qpos" [7], "qvel" [7], "gripper" [1] (measured finger
-        opening, 0 closed .. 1 open), "ee_pos" [3], "phi" [n_phi] (task input), "psi" [3]
-        (one-hot task description over TASKS).
+        opening, 0 closed .. 1 open), "ee_pos" [3], "phi" [n_phi] (task input: `n_phi_points`
+        xyz points, then the scene's other entries), "psi" [5] (task description: one-hot over
+        TASKS, then one-hot over GRASP_MODES, all zero for reach).
       reward: [] float32, the scene's shaped reward (negative distances).
       done: [] bool, True once `step >= horizon`.
       metrics: dict of [] arrays, including "success" (bool: the scene's success test now).
       info: dict: "step" [] int32 (control steps taken), the goal schedule "goal_0" [3],
-        "goal_1" [3], "change_step" [] int32 (goal_1 applies from that step on; NO_CHANGE if
-        never), "goal" [3] (current), "frames_A" [P, 3, 3], "frames_b" [P, 3] (task frames,
-        world first), "gripper_cmd" [] float32 (last command), plus scene extras.
+        "goal_1" [3], "change_armed" [] bool (the goal will change once), "change_step" []
+        int32 (goal_1 applies from that step on; NO_CHANGE until it is known: drawn at reset
+        for the time trigger, set when the block is lifted for the lift trigger), "goal" [3]
+        (current), "grasp_mode" [] int32 (index into GRASP_MODES; -1 for reach), "frames_A"
+        [P, 3, 3], "frames_b" [P, 3] (task frames, world first), "gripper_cmd" [] float32 (last command), plus scene extras.
     """
 
     data: mjx.Data
@@ -97,7 +103,15 @@ class EnvConfig:
       njmax: constraint rows per world (0: the scene's default).
       goal_change_prob: probability that an episode's goal (reach) / target (pick_place)
         moves once, mid-episode.
-      goal_change_time: (lo, hi) seconds: uniform range of the change time.
+      goal_change_trigger: "time": the change happens at a uniform time in goal_change_time;
+        "lift": right after the grasp, at the first step the block is `lift_height` above its
+        start height (manipulation scenes).
+      goal_change_time: (lo, hi) seconds: uniform range of the change time ("time" trigger).
+      lift_height: block rise (m) that fires the "lift" trigger.
+      p_side: probability that an episode's task asks for a side grasp (manipulation scenes;
+        the mode is part of the task description psi).
+      protocol: the protocol this config was made for ("random" or "paper"; `envs.make`
+        applies the scene's preset, recorded here so result files can name it).
     """
 
     ctrl_dt: float = 0.025
@@ -108,7 +122,11 @@ class EnvConfig:
     naconmax: int = 0
     njmax: int = 0
     goal_change_prob: float = 0.5
+    goal_change_trigger: str = "time"
     goal_change_time: tuple[float, float] = (0.8, 1.6)
+    lift_height: float = 0.02
+    p_side: float = 0.0
+    protocol: str = "random"
 
     @property
     def n_substeps(self) -> int:
@@ -127,7 +145,38 @@ def validate_config(config: EnvConfig) -> None:
     lo, hi = config.goal_change_time
     if not 0.0 <= lo <= hi:
         raise ValueError(f"goal_change_time: expected 0 <= lo <= hi, got {config.goal_change_time}")
+    if config.goal_change_trigger not in GOAL_CHANGE_TRIGGERS:
+        raise ValueError(f"goal_change_trigger: expected one of {GOAL_CHANGE_TRIGGERS}, got {config.goal_change_trigger!r}")
+    if not config.lift_height > 0:
+        raise ValueError(f"lift_height: expected > 0 (m), got {config.lift_height}")
+    if not 0.0 <= config.p_side <= 1.0:
+        raise ValueError(f"p_side: expected in [0, 1], got {config.p_side}")
+    if config.protocol not in PROTOCOLS:
+        raise ValueError(f"protocol: expected one of {PROTOCOLS}, got {config.protocol!r}")
+    if config.max_batch < 1 or config.naconmax < 0 or config.njmax < 0:
+        raise ValueError(f"max_batch, naconmax, njmax: expected >= 1, >= 0, >= 0, got "
+                         f"{config.max_batch}, {config.naconmax}, {config.njmax}")
     resolve_impl(config.impl)
+
+
+def check_box(name: str, low, high) -> None:
+    """ValueError unless `low` and `high` are finite and low <= high entrywise."""
+    lo, hi = np.asarray(low, float), np.asarray(high, float)
+    if lo.shape != hi.shape or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(lo > hi):
+        raise ValueError(f"{name}: expected finite low <= high entrywise, got {tuple(low)}, {tuple(high)}")
+
+
+def check_positive(**values: float) -> None:
+    """ValueError naming the first value that is not finite and > 0."""
+    for name, v in values.items():
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: expected a finite value > 0, got {v}")
+
+
+def yaw_of(quat: jax.Array) -> jax.Array:
+    """Heading (rad) of a body's x axis in the world xy plane, from its quaternion (w, x, y, z)."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    return jnp.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
 
 
 def yaw_rotation(yaw: jax.Array) -> jax.Array:
@@ -155,12 +204,15 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
 class Env:
     """Base of the scenes: the model on the chosen backend, action mapping, substepping, obs.
 
-    Subclasses set `name`, `n_phi`, `contacts_per_env`, and implement `_reset_task(key)` ->
-    (qpos [nq], info extras) and `_task(data, info) -> (phi, reward, success, metrics, frames)`.
+    Subclasses set `name`, `n_phi`, `n_phi_points` (phi's leading xyz points), `contacts_per_env`,
+    and implement `_reset_task(key)` -> (qpos [nq], info extras) and `_task(data, info) ->
+    (phi, reward, success, metrics, frames)`; scenes with a block also `block_rise(data, info)`
+    (the "lift" trigger).
     """
 
     name: str = ""
     n_phi: int = 3
+    n_phi_points: int = 1
     contacts_per_env: int = 0
 
     def __init__(self, config: EnvConfig):
@@ -176,7 +228,7 @@ class Env:
         self.mj_model = m
         self.mjx_model = mjx.put_model(m, impl=self.impl)
         self.kin = sawyer.default_kinematics()
-        self.psi = np.eye(len(TASKS), dtype=np.float32)[TASKS.index(self.name)]
+        self.task_onehot = np.eye(len(TASKS), dtype=np.float32)[TASKS.index(self.name)]
         self.arm_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in sawyer.ARM_JOINTS])
         self.arm_dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in sawyer.ARM_JOINTS])
         self.finger_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in sawyer.FINGER_JOINTS])
@@ -210,17 +262,44 @@ class Env:
         return jnp.where(step >= info["change_step"], info["goal_1"], info["goal_0"])
 
     def sample_schedule(self, key: jax.Array, goal_0: jax.Array, goal_1: jax.Array) -> dict[str, jax.Array]:
-        """The goal-change schedule: with prob. goal_change_prob the goal becomes goal_1 at a
-        uniform time in goal_change_time (converted to a control step)."""
+        """The goal-change schedule: with prob. goal_change_prob the goal becomes goal_1 once,
+        at a uniform time in goal_change_time (converted to a control step; "time" trigger) or
+        when the block is first lifted `lift_height` ("lift" trigger, `fire_lift_trigger`)."""
         c = self.config
         k1, k2 = jax.random.split(key)
         change = jax.random.bernoulli(k1, c.goal_change_prob)
         t = jax.random.uniform(k2, (), minval=c.goal_change_time[0], maxval=c.goal_change_time[1])
         step = jnp.round(t / c.ctrl_dt).astype(jnp.int32)
-        return {"goal_0": goal_0, "goal_1": goal_1,
-                "change_step": jnp.where(change, step, NO_CHANGE).astype(jnp.int32)}
+        timed = change & (c.goal_change_trigger == "time")
+        return {"goal_0": goal_0, "goal_1": goal_1, "change_armed": change,
+                "change_step": jnp.where(timed, step, NO_CHANGE).astype(jnp.int32)}
 
-    def observe(self, data: mjx.Data, phi: jax.Array) -> dict[str, jax.Array]:
+    def sample_grasp_mode(self, key: jax.Array) -> jax.Array:
+        """The grasp the task asks for: 1 (side) with probability p_side, else 0 (top)."""
+        return jax.random.bernoulli(key, self.config.p_side).astype(jnp.int32)
+
+    def task_description(self, grasp_mode: jax.Array) -> jax.Array:
+        """psi [5]: one-hot task over TASKS, then one-hot grasp mode (zeros when grasp_mode < 0)."""
+        mode = jnp.where(grasp_mode[..., None] == jnp.arange(len(GRASP_MODES)), 1.0, 0.0)
+        return jnp.concatenate([jnp.asarray(self.task_onehot), mode.astype(jnp.float32)])
+
+    def block_rise(self, data: mjx.Data, info: dict[str, Any]) -> jax.Array:
+        """Height (m) of the manipulated block above its start (scenes without one: 0)."""
+        del data, info
+        return jnp.zeros((), jnp.float32)
+
+    def fire_lift_trigger(self, data: mjx.Data, info: dict[str, Any], step: jax.Array) -> dict[str, Any]:
+        """"lift" trigger: an armed change that has not happened takes effect at `step` once the
+        block has risen `lift_height`."""
+        if self.config.goal_change_trigger != "lift":
+            return info
+        fire = info["change_armed"] & (info["change_step"] == NO_CHANGE) \
+            & (self.block_rise(data, info) > self.config.lift_height)
+        info = dict(info, change_step=jnp.where(fire, step, info["change_step"]).astype(jnp.int32))
+        info["goal"] = self.current_goal(info, step)
+        return info
+
+    def observe(self, data: mjx.Data, phi: jax.Array, info: dict[str, Any]) -> dict[str, jax.Array]:
         f = data.qpos[self.finger_qadr]
         return {
             "qpos": data.qpos[self.arm_qadr].astype(jnp.float32),
@@ -228,7 +307,7 @@ class Env:
             "gripper": (jnp.sum(f) / (2 * sawyer.FINGER_OPEN))[None].astype(jnp.float32),
             "ee_pos": data.site_xpos[self.ee_site].astype(jnp.float32),
             "phi": phi.astype(jnp.float32),
-            "psi": jnp.asarray(self.psi),
+            "psi": self.task_description(info["grasp_mode"]),
         }
 
     def gripper_opening(self, data: mjx.Data) -> jax.Array:
@@ -257,13 +336,14 @@ class Env:
         info["goal"] = self.current_goal(info, step)
         data = state.data.replace(mocap_pos=state.data.mocap_pos.at[0].set(info["goal"]))
         data = self.physics(data, self.action_to_ctrl(action))
+        info = self.fire_lift_trigger(data, info, step)
         return self._finish(data, info, done=step >= self.config.horizon)
 
     def _finish(self, data: mjx.Data, info: dict[str, Any], done: jax.Array) -> State:
         phi, reward, success, metrics, (fa, fb) = self._task(data, info)
         info = dict(info, frames_A=fa, frames_b=fb)
         metrics = dict(metrics, success=success)
-        return State(data=data, obs=self.observe(data, phi), reward=reward.astype(jnp.float32),
+        return State(data=data, obs=self.observe(data, phi, info), reward=reward.astype(jnp.float32),
                      done=jnp.asarray(done), metrics=metrics, info=info)
 
     def _reset_task(self, key: jax.Array):

@@ -1,6 +1,6 @@
 """Demonstration datasets: the on-disk format, save / load with validation.
 
-Format (schema_version 1): one `.npz` file (numpy's zip of arrays, read with
+Format (schema_version 2): one `.npz` file (numpy's zip of arrays, read with
 `allow_pickle=False`, so a file is data, never code) with N demonstrations padded to T steps:
 
   "schema_version" []        int    SCHEMA_VERSION
@@ -12,7 +12,9 @@ Format (schema_version 1): one `.npz` file (numpy's zip of arrays, read with
   "gripper"        [N, T]    float  gripper command (= action[..., 7]; 0 open, 1 closed)
   "ee_pos"         [N, T, 3] float  end-effector site position (world)
   "phi"            [N, T, F] float  task-specific input (the scene's obs["phi"], goal changes included)
-  "psi"            [N, 3]    float  one-hot task description over (reach, pick_place, stack)
+  "psi"            [N, 5]    float  task description: one-hot over (reach, pick_place, stack), then
+                                    one-hot grasp mode (top, side; zeros for reach)
+  "protocol"       []        str    the scene's protocol ("random" or "paper", `envs.make`)
   "phase"          [N, T]    int32  skill phase 0..4 (names in "phase_names")
   "phase_names"    [5]       str    reach, grasp, transport, place, release
   "grasp_mode"     [N]       int32  0 from above, 1 from the side, -1 for reach
@@ -35,12 +37,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from envs.core import GRASP_MODES, PROTOCOLS, TASKS
+from envs import expert
+from envs.expert import PHASE_NAMES
 from hsmm.validate import check_array, check_keys
 
-SCHEMA_VERSION = 1
-TASKS = ("reach", "pick_place", "stack")
-PHASE_NAMES = ("reach", "grasp", "transport", "place", "release")
-N_PHI = {"reach": 3, "pick_place": 6, "stack": 6}
+SCHEMA_VERSION = 2
+N_PHI = {"reach": 3, "pick_place": 8, "stack": 8}
+N_PSI = len(TASKS) + len(GRASP_MODES)
 PER_STEP = ("qpos", "qvel", "action", "gripper", "ee_pos", "phi", "phase")
 
 
@@ -49,6 +53,7 @@ class Demos(NamedTuple):
 
     schema_version: np.ndarray
     task: np.ndarray
+    protocol: np.ndarray
     lengths: np.ndarray
     qpos: np.ndarray
     qvel: np.ndarray
@@ -73,16 +78,15 @@ def pad_repeat_last(x: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
 
 
-def from_expert(task: str, demo) -> Demos:
-    """Build a dataset from batched `envs.expert.Demo` arrays (leading axis N)."""
-    from envs import expert
-
+def from_expert(task: str, demo, protocol: str = "random") -> Demos:
+    """Build a dataset from batched `envs.expert.Demo` arrays (leading axis N) made under `protocol`."""
     d = expert.to_numpy(demo)
     lengths = d["length"].astype(np.int32)
     per = {k: pad_repeat_last(d[k], lengths) for k in ("qpos", "qvel", "action", "ee_pos", "phi", "phase")}
     return Demos(
         schema_version=np.asarray(SCHEMA_VERSION, np.int64),
         task=np.asarray(task),
+        protocol=np.asarray(protocol),
         lengths=lengths,
         qpos=per["qpos"].astype(np.float32),
         qvel=per["qvel"].astype(np.float32),
@@ -108,14 +112,19 @@ def validate(demos: Demos, source: str = "demos") -> Demos:
       ValueError: naming `source`, the field and what was wrong.
     """
     fields = dict(demos._asdict()) if isinstance(demos, Demos) else dict(demos)
-    check_keys(source, fields, Demos._fields)
+    check_keys(source, fields, ("schema_version",))
     version = np.asarray(fields["schema_version"])
     if version.shape != () or version.dtype.kind not in "iu" or int(version) != SCHEMA_VERSION:
-        raise ValueError(f"{source}: schema_version: expected {SCHEMA_VERSION}, got {version!r}")
+        raise ValueError(f"{source}: schema_version: expected {SCHEMA_VERSION}, got {version!r} (a dataset of "
+                         "another version of this library: make it again with `python -m experiments demos`)")
+    check_keys(source, fields, Demos._fields)
     task = np.asarray(fields["task"])
     if task.shape != () or task.dtype.kind != "U" or str(task) not in TASKS:
         raise ValueError(f"{source}: task: expected one of {TASKS}, got {task!r}")
     task = str(task)
+    protocol = np.asarray(fields["protocol"])
+    if protocol.shape != () or protocol.dtype.kind != "U" or str(protocol) not in PROTOCOLS:
+        raise ValueError(f"{source}: protocol: expected one of {PROTOCOLS}, got {protocol!r}")
     dims: dict[str, int] = {"F": N_PHI[task]}
     n = lambda k: f"{source}: {k}"
     check_array(n("lengths"), fields["lengths"], ("N",), dtype="int", dims=dims, min_value=1)
@@ -126,7 +135,7 @@ def validate(demos: Demos, source: str = "demos") -> Demos:
     check_array(n("gripper"), fields["gripper"], ("N", "T"), dims=dims, min_value=0.0, max_value=1.0)
     check_array(n("ee_pos"), fields["ee_pos"], ("N", "T", 3), dims=dims)
     check_array(n("phi"), fields["phi"], ("N", "T", "F"), dims=dims)
-    check_array(n("psi"), fields["psi"], ("N", 3), dims=dims, min_value=0.0, max_value=1.0)
+    check_array(n("psi"), fields["psi"], ("N", N_PSI), dims=dims, min_value=0.0, max_value=1.0)
     check_array(n("phase"), fields["phase"], ("N", "T"), dtype="int", dims=dims, min_value=0,
                 max_value=len(PHASE_NAMES) - 1)
     check_array(n("phase_names"), fields["phase_names"], (len(PHASE_NAMES),), dtype=None)
@@ -193,7 +202,13 @@ def load_npz(path: str | os.PathLike, what: str) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise ValueError(f"path: no such {what} file {str(path)!r}")
     try:
-        with np.load(path, allow_pickle=False) as f:
+        f = np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable {what} file (a truncated or foreign .npz?): {e}") from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: not a {what} file: it holds a single .npy array, not an .npz archive")
+    try:
+        with f:
             return {k: f[k] for k in f.files}
     except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
         raise ValueError(f"{path}: not a readable {what} file (a truncated or foreign .npz?): {e}") from None

@@ -9,15 +9,18 @@ quintic with zero end velocity and acceleration (Flash & Hogan 1985 minimum jerk
 which for v_0 = a_0 = 0 is p_0 + (p_1 - p_0)(10 tau^3 - 15 tau^4 + 6 tau^5); the rotation is
 slerped and the gripper interpolated with the same profile s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5.
 
-When the scene's goal moves at time t_c (its schedule, `State.info`), the plan is re-made from
-t_c: the segment under way is replaced by a quintic starting from the current position,
+When the scene's goal moves at time t_c, the plan is re-made from t_c. With the "time" trigger
+t_c comes from the schedule drawn at reset (`State.info`); with the "lift" trigger the plan
+without a change is executed once to find the step at which the block's lift moves the
+target, and the demonstration reacts from the next action on, the first that sees the new
+target in phi: the segment under way is replaced by a quintic starting from the current position,
 velocity and acceleration (continuous up to acceleration) to the re-planned keypoint, and the
 later keypoints shift by the change in arrival time. The task-space path goes through
 damped-least-squares IK (`sawyer.ik_path`) to joint targets, which the scene executes.
 
-Grasp modes (chosen at random per episode): 0 from above (gripper z down, fingers closing
-across a block face), 1 from the side (gripper z horizontal along the block face normal closest
-to the radial direction from the robot, palm up).
+Grasp modes (the task's `info["grasp_mode"]`, drawn by the scene, `core.GRASP_MODES`): 0 from
+above (gripper z down, fingers closing across a block face), 1 from the side (gripper z
+horizontal along the block face normal closest to the radial direction from the robot, palm up).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import numpy as np
 from envs import core, sawyer
 
 PHASE_NAMES = ("reach", "grasp", "transport", "place", "release")
-ABOVE, SIDE = 0, 1
+ABOVE, SIDE = core.GRASP_MODES.index("top"), core.GRASP_MODES.index("side")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +53,6 @@ class ExpertConfig:
       grasp_dz_above: end-effector height above the block centre for top grasps.
       replan_min, replan_max: bounds on the duration of a re-planned segment.
       settle: time after the last keypoint counted in a demonstration's length.
-      p_side: probability of a side grasp.
     """
 
     t_approach: float = 1.0
@@ -72,7 +74,6 @@ class ExpertConfig:
     replan_min: float = 0.6
     replan_max: float = 1.2
     settle: float = 0.5
-    p_side: float = 0.5
 
 
 class Keypoints(NamedTuple):
@@ -259,7 +260,7 @@ class Demo(NamedTuple):
 
     Attributes:
       qpos, qvel: [T, 7] observed before each action; action: [T, 8]; ee_pos: [T, 3];
-      phi: [T, n_phi]; psi: [3]; phase: [T] int32; grasp_mode: [] int32 (-1 for reach);
+      phi: [T, n_phi]; psi: [5]; phase: [T] int32; grasp_mode: [] int32 (-1 for reach);
       frames_A: [P, 3, 3], frames_b: [P, 3] at the end; success: [] bool at the end;
       length: [] int32 valid steps (plan end + settle); gripper_obs: [T] measured opening;
       ik_error: [] max |p_des - fk(q_target)| along the path (m);
@@ -286,39 +287,57 @@ class Demo(NamedTuple):
 
 
 def plan_for(env: core.Env, state: core.State, key: jax.Array, c: ExpertConfig):
-    """The expert's task-space plan for a freshly reset scene (its schedule included)."""
+    """The expert's task-space plan for a freshly reset scene (its schedule included):
+    (Plan, grasp mode). The mode is the task's (`info["grasp_mode"]`); `key` is not used."""
+    del key
     dt, T = env.config.ctrl_dt, env.config.horizon
     times = (jnp.arange(T) + 1.0) * dt  # action t is the target for the end of step t
     q0 = state.obs["qpos"]
     ee0, rot0 = sawyer.fk(env.kin, q0)
     info = state.info
-    tc = jnp.where(info["change_step"] < T, info["change_step"] * dt, 1e6)
+    # a lift-triggered change shows in the observation after step change_step: react from there
+    react = dt if env.config.goal_change_trigger == "lift" else 0.0
+    tc = jnp.where(info["change_step"] < T, info["change_step"] * dt + react, 1e6)
     if env.name == "reach":
         kp_a = reach_keypoints(ee0, rot0, info["goal_0"], c)
         kp_b = reach_keypoints(ee0, rot0, info["goal_1"], c)
         return sample_plan(kp_a, kp_b, tc, times, c, phase_override=0), jnp.int32(-1)
-    mode = jax.random.bernoulli(key, c.p_side).astype(jnp.int32)
+    mode = info["grasp_mode"]
     block, yaw = info["block_pos0"], info["block_yaw0"]
     kp_a = pick_keypoints(ee0, rot0, block, yaw, info["goal_0"], mode, c)
     kp_b = pick_keypoints(ee0, rot0, block, yaw, info["goal_1"], mode, c)
     return sample_plan(kp_a, kp_b, tc, times, c), mode
 
 
-def demonstrate(env: core.Env, key: jax.Array, config: ExpertConfig = ExpertConfig()) -> Demo:
-    """Reset `env`, plan, solve IK along the plan and execute it for `horizon` steps."""
-    k_reset, k_mode = jax.random.split(key)
-    state = env.reset(k_reset)
-    plan, mode = plan_for(env, state, k_mode, config)
+def plan_actions(env: core.Env, state: core.State, plan: Plan) -> tuple[jax.Array, jax.Array]:
+    """(actions [T, 8], max IK position error (m)): the plan through damped-least-squares IK."""
     q_path = sawyer.ik_path(env.kin, plan.pos, plan.rot, state.obs["qpos"])
     p_ik = jax.vmap(lambda q: sawyer.fk(env.kin, q)[0])(q_path)
     ik_error = jnp.max(jnp.linalg.norm(p_ik - plan.pos, axis=-1))
-    actions = jnp.concatenate([q_path, plan.grip[:, None]], axis=1).astype(jnp.float32)
+    return jnp.concatenate([q_path, plan.grip[:, None]], axis=1).astype(jnp.float32), ik_error
 
+
+def execute(env: core.Env, state: core.State, actions: jax.Array):
+    """Step `env` through `actions` [T, 8]: (final State, (obs, success, sim qpos, goal) per step)."""
     def body(s, a):
         nxt = env.step(s, a)
         return nxt, (s.obs, nxt.metrics["success"], s.data.qpos, s.info["goal"])
 
-    final, (obs, succ, sim_qpos, goal) = jax.lax.scan(body, state, actions)
+    return jax.lax.scan(body, state, actions)
+
+
+def demonstrate(env: core.Env, key: jax.Array, config: ExpertConfig = ExpertConfig()) -> Demo:
+    """Reset `env`, plan, solve IK along the plan and execute it for `horizon` steps (with the
+    "lift" trigger, first without the change to find its step: module docstring)."""
+    k_reset, k_plan = jax.random.split(key)
+    state = env.reset(k_reset)
+    plan, mode = plan_for(env, state, k_plan, config)
+    if env.config.goal_change_trigger == "lift" and env.name != "reach":
+        first, _ = execute(env, state, plan_actions(env, state, plan)[0])
+        state = state.replace(info=dict(state.info, change_step=first.info["change_step"]))
+        plan, mode = plan_for(env, state, k_plan, config)
+    actions, ik_error = plan_actions(env, state, plan)
+    final, (obs, succ, sim_qpos, goal) = execute(env, state, actions)
     length = jnp.minimum(jnp.ceil((plan.end_time + config.settle) / env.config.ctrl_dt), env.config.horizon)
     return Demo(qpos=obs["qpos"], qvel=obs["qvel"], action=actions, ee_pos=obs["ee_pos"], phi=obs["phi"],
                 psi=state.obs["psi"], phase=plan.phase, grasp_mode=mode, frames_A=final.info["frames_A"],

@@ -1,6 +1,6 @@
 """Reach: bring the end effector to a goal point; the goal may jump once mid-episode.
 
-Success (issue 5): the end effector is within `success_radius` (2 cm) of the *current* goal at
+Success: the end effector is within `success_radius` (2 cm) of the *current* goal at
 the end of the episode (`metrics["success"]` is that test at every step; read the last one).
 phi = the current goal xyz [3]; frames: world, goal (A = I, b = goal).
 """
@@ -11,6 +11,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs import core
 
@@ -32,6 +33,14 @@ class Config(core.EnvConfig):
     qpos_noise: float = 0.02
     success_radius: float = 0.02
 
+    def __post_init__(self):
+        core.check_box("goal_low, goal_high", self.goal_low, self.goal_high)
+        if not (np.isfinite(self.qpos_noise) and self.qpos_noise >= 0):
+            raise ValueError(f"qpos_noise: expected a finite value >= 0 (rad), got {self.qpos_noise}")
+        core.check_positive(success_radius=self.success_radius)
+
+
+PROTOCOLS = {"random": {}, "paper": {}}  # the paper's reacher is this scene: the goal jumps once mid-way
 
 def default_config() -> Config:
     return Config()
@@ -50,7 +59,7 @@ class Reach(core.Env):
         g1 = jax.random.uniform(k1, (3,), minval=lo, maxval=hi)
         qpos = jnp.asarray(self.home_qpos)
         qpos = qpos.at[self.arm_qadr].add(jax.random.uniform(k3, (7,), minval=-c.qpos_noise, maxval=c.qpos_noise))
-        return qpos, self.sample_schedule(k2, g0, g1)
+        return qpos, dict(self.sample_schedule(k2, g0, g1), grasp_mode=jnp.int32(-1))
 
     def _task(self, data, info):
         goal = info["goal"]

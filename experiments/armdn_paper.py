@@ -10,14 +10,17 @@ The four variants of the paper's comparison differ in the head and the training 
 
 `train_seeds` trains one variant on one scene's demonstrations for several seeds as one
 `jax.jit(jax.vmap(train))`, sharded over the local devices (`experiments.sharding.run_sweep`).
-`evaluate` rolls each seed's policy out closed loop in fresh randomised episodes (goal or
-target changes mid-episode, horizons longer than every demonstration) and returns per-episode
-success and final distance; `success_summary` gives rates with 95% Wilson intervals.
+`evaluate` rolls each seed's policy out closed loop in fresh episodes of the scene's protocol
+(`envs.make(..., protocol=...)`: "paper" presets or "random" scenes; goal or target changes
+mid-episode, horizons longer than every demonstration) and returns per-episode success and
+final distance; `success_summary` gives rates with 95% Wilson intervals (episodes pooled) and
+a bootstrap interval over seeds and episodes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -26,10 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs
 from armdn import model as M
 from armdn import train as T
 from armdn.policy import make_policy, policy_params
 from armdn.unroll import UnrollConfig
+from envs.data import PER_STEP
 
 VARIANTS: dict[str, tuple[str, bool]] = {  # name -> (head, auto-conditioned)
     "lstm": ("mse", False),
@@ -38,6 +43,9 @@ VARIANTS: dict[str, tuple[str, bool]] = {  # name -> (head, auto-conditioned)
     "ac_lstm_mdn": ("mdn", True),
 }
 SCENES = ("reach", "pick_place", "stack")
+MAX_DEMOS = 500  # the largest demonstration budget of the experiments (the paper used a few)
+# the dataset fields with one entry per demonstration (the first n of a dataset are its first n demos)
+PER_DEMO = PER_STEP + ("lengths", "psi", "grasp_mode", "frames_A", "frames_b", "success")
 # evaluation horizons (control steps), each longer than every demonstration of the scene
 EVAL_HORIZON = {"reach": 160, "pick_place": 360, "stack": 360}
 
@@ -56,6 +64,11 @@ class Hyper:
     nll_beta: float = dataclasses.field(default=0.0, metadata={"help": "beta-NLL weight exponent (MDN heads; 0: plain NLL)"})
     min_scale: float = dataclasses.field(default=0.1, metadata={
         "help": "lower bound on the MDN sigmas (normalised units; caps the NLL's precision weight 1/sigma^2)"})
+    feedback: str = dataclasses.field(default="mean", metadata={
+        "help": "auto-conditioning: the prediction fed back (mixture mean, a sample, or the mode)",
+        "choices": ("mean", "sample", "mode")})
+    stop_gradient: bool = dataclasses.field(default=True, metadata={
+        "help": "auto-conditioning: fed-back predictions are constants for the gradient (False: backpropagate through them)"})
 
 
 def hyper_of(config: Any) -> Hyper:
@@ -63,39 +76,57 @@ def hyper_of(config: Any) -> Hyper:
     return Hyper(**{f.name: getattr(config, f.name) for f in dataclasses.fields(Hyper) if hasattr(config, f.name)})
 
 
-def train_config(variant: str, n_phi: int, hyper: Hyper = Hyper()) -> T.TrainConfig:
-    """The TrainConfig of one variant (module docstring) for a scene with n_phi task inputs."""
+def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> T.TrainConfig:
+    """The TrainConfig of one variant (module docstring) for a scene's observations (`envs.state_dims`)."""
     if variant not in VARIANTS:
         raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {variant!r}")
+    if scene not in SCENES:
+        raise ValueError(f"scene: expected one of {SCENES}, got {scene!r}")
     head, ac = VARIANTS[variant]
-    model = M.ModelConfig(n_phi=n_phi, hidden=hyper.hidden, n_components=hyper.n_components, head=head,
+    model = M.ModelConfig(**envs.state_dims(scene), hidden=hyper.hidden, n_components=hyper.n_components, head=head,
                           min_scale=hyper.min_scale)
-    return T.TrainConfig(model=model, unroll=UnrollConfig(u=hyper.u, v=hyper.v if ac else 0),
+    unroll = UnrollConfig(u=hyper.u, v=hyper.v if ac else 0, feedback=hyper.feedback, stop_gradient=hyper.stop_gradient)
+    return T.TrainConfig(model=model, unroll=unroll,
                          batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
                          nll_beta=hyper.nll_beta)
 
 
-def load_demos(scene: str, path: str = "", n_demos: int = 50, *, backend: str = "auto"):
-    """(Demos, n): the first n_demos of the dataset at `path` (envs.data format), or fresh
-    successful expert demonstrations when `path` is empty (goal / target changes always on,
-    except in stack, which has none)."""
+def load_demos(scene: str, path: str = "", n_demos: int = 50, *, protocol: str = "random", backend: str = "auto"):
+    """(Demos, n): the first n_demos of the dataset at `path` (envs.data format; it must be of
+    `scene` and `protocol`), or fresh successful expert demonstrations of the protocol when
+    `path` is empty (goal / target changes always on, except in stack, which has none)."""
     from envs import data
 
     if scene not in SCENES:
         raise ValueError(f"scene: expected one of {SCENES}, got {scene!r}")
+    if protocol not in envs.PROTOCOLS:
+        raise ValueError(f"protocol: expected one of {envs.PROTOCOLS}, got {protocol!r}")
     if path:
         demos = data.load(path)
         if str(demos.task) != scene:
             raise ValueError(f"{path}: holds demonstrations of {str(demos.task)!r}, not {scene!r}")
+        if str(demos.protocol) != protocol:
+            raise ValueError(f"{path}: holds demonstrations of the {str(demos.protocol)!r} protocol, not {protocol!r}")
     else:
         from experiments import demos as D
 
-        cfg = D.Config(task=scene, n=n_demos, seed=0, backend=backend, plot=0, only_success=True,
+        cfg = D.Config(task=scene, protocol=protocol, n=n_demos, seed=0, backend=backend, plot=0, only_success=True,
                        goal_change_prob=1.0 if scene != "stack" else -1.0, out="unused.npz")
         demos, _ = D.generate(cfg)
     n = min(n_demos, len(np.asarray(demos.lengths)))
-    per_demo = data.PER_STEP + ("lengths", "psi", "grasp_mode", "frames_A", "frames_b", "success")
-    return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in per_demo}), n
+    return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in PER_DEMO}), n
+
+
+def dataset_hash(demos) -> str:
+    """sha256 (hex, first 16 digits) of a dataset's arrays in field order: names the exact
+    demonstrations a result was trained on."""
+    h = hashlib.sha256()
+    for k, v in demos._asdict().items():
+        a = np.ascontiguousarray(np.asarray(v))
+        h.update(k.encode())
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
 
 
 def seed_keys(seeds: Sequence[int]) -> jax.Array:
@@ -154,8 +185,8 @@ BLOCK_HEIGHT = 0.05  # envs.sawyer.BLOCK_HALF * 2 (m)
 def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.ndarray) -> dict[str, np.ndarray]:
     """Where each manipulation episode got to: {stage: [E] bool}, each stage implying the ones before.
 
-    phi [E, T, 6] (block xyz, target xyz (pick_place) / bottom block xyz (stack), the last step
-    included), opening [E] the final finger opening, success [E] the scene's test. With b the
+    phi [E, T, F] (block xyz, target xyz (pick_place) / bottom block xyz (stack), then the
+    block's yaw; the last step included), opening [E] the final finger opening, success [E] the scene's test. With b the
     block, g the goal (the target, or the bottom block raised one block height) and tol the
     scene's tolerance (3 cm, 3D / 1.5 cm, xy):
       grasped:  max_t b_z(t) - b_z(0) > 2 cm;
@@ -170,8 +201,8 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
     if scene not in PLACE_TOL:
         raise ValueError(f"scene: task stages are defined for {tuple(PLACE_TOL)}, got {scene!r}")
     phi = np.asarray(phi, np.float64)
-    if phi.ndim != 3 or phi.shape[-1] != 6 or phi.shape[1] < 1:
-        raise ValueError(f"phi: expected [E, T, 6] with T >= 1, got shape {phi.shape}")
+    if phi.ndim != 3 or phi.shape[-1] < 6 or phi.shape[1] < 1:
+        raise ValueError(f"phi: expected [E, T, >= 6] with T >= 1, got shape {phi.shape}")
     tol = PLACE_TOL[scene]
     block = phi[..., :3]
     goal = phi[..., 3:6] + (np.array([0.0, 0.0, BLOCK_HEIGHT]) if scene == "stack" else 0.0)
@@ -190,19 +221,20 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
             "success": released & np.asarray(success, bool), "xy_err": xy[:, -1], "closest_xy": closest}
 
 
-def make_env(scene: str, *, backend: str = "auto", batch: int = 256, horizon: int | None = None):
-    """The evaluation env: goal changes always on (reach: goal; pick_place: target after the grasp)."""
-    import envs
-
+def make_env(scene: str, *, protocol: str = "random", backend: str = "auto", batch: int = 256,
+             horizon: int | None = None):
+    """The evaluation env of the protocol, goal changes always on (reach: the goal mid-way;
+    pick_place: the target, after the grasp under "paper", at 2.7-3.7 s under "random")."""
     if scene not in SCENES:
         raise ValueError(f"scene: expected one of {SCENES}, got {scene!r}")
     horizon = EVAL_HORIZON[scene] if horizon is None else horizon
     over = {"goal_change_prob": 1.0} if scene in ("reach", "pick_place") else {}
-    return envs.make(scene, impl=backend, horizon=horizon, max_batch=batch, **over)
+    return envs.make(scene, protocol=protocol, impl=backend, horizon=horizon, max_batch=batch, **over)
 
 
 def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes: int, *, seed: int = 1000,
-             backend: str = "auto", batch: int = 256, horizon: int | None = None, how: str = "mean",
+             protocol: str = "random", backend: str = "auto", batch: int = 256, horizon: int | None = None,
+             how: str = "mean",
              progress: Callable[[int], None] | None = None, keep: int = 0, mesh=None) -> tuple[EvalResult, dict]:
     """Roll every seed's policy out on the same `n_episodes` episodes, in chunks of `batch`.
 
@@ -213,13 +245,11 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
     fold_in(key(seed), c)), so every seed and method sees the same resets and schedules.
     `keep` > 0 returns the first `keep` trajectories of seed 0 (for plots) in the second output.
     """
-    import envs
-
     if n_episodes < 1 or batch < 1:
         raise ValueError(f"n_episodes, batch: expected >= 1, got {n_episodes}, {batch}")
     n_seeds = int(jax.tree.leaves(states.step)[0].shape[0])
     batch = min(batch, n_episodes)
-    env = make_env(scene, backend=backend, batch=batch, horizon=horizon)
+    env = make_env(scene, protocol=protocol, backend=backend, batch=batch, horizon=horizon)
     policy = make_policy(config.model, how=how)
     mesh = None if mesh is None and jax.device_count() == 1 else mesh
     if mesh is None and jax.device_count() > 1:
@@ -278,7 +308,6 @@ def rollout_chunk(env, policy, params, key: jax.Array, n: int, mesh=None):
     """The `n` episodes of `envs.rollout(env, policy, params, key, n)` (episode i starts from
     split(key, n)[i]); with a mesh, the episodes are sharded over its 'sweep' axis
     (`experiments.sharding.run_sweep`, params replicated) and gathered as numpy arrays."""
-    import envs
     from envs.core import episode
 
     if mesh is None:
@@ -301,11 +330,33 @@ def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def bootstrap_interval(success: np.ndarray, n_boot: int = 4000, seed: int = 0, level: float = 0.95) -> tuple[float, float]:
+    """Percentile interval of the pooled rate under a two-level bootstrap of success [S, E]:
+    draw S seeds with replacement, then E episodes with replacement within each drawn seed, so
+    the spread between training seeds widens the interval (with one seed it is the episodes' alone)."""
+    success = np.asarray(success, np.float64)
+    if success.ndim != 2 or success.size == 0:
+        raise ValueError(f"success: expected [S, E] with S, E >= 1, got shape {success.shape}")
+    S, E = success.shape
+    rng = np.random.default_rng(seed)
+    rates = np.empty(n_boot)
+    for b in range(0, n_boot, 500):
+        m = min(500, n_boot - b)
+        seeds = rng.integers(0, S, size=(m, S, 1))
+        eps = rng.integers(0, E, size=(m, S, E))
+        rates[b:b + m] = success[seeds, eps].mean(axis=(1, 2))
+    a = (1 - level) / 2
+    return float(np.quantile(rates, a)), float(np.quantile(rates, 1 - a))
+
+
 def success_summary(success: np.ndarray) -> dict[str, Any]:
-    """Pooled success rate over seeds and episodes with its 95% Wilson interval, and per seed."""
+    """Pooled success rate over seeds and episodes with its 95% Wilson interval (episodes
+    pooled), the 95% bootstrap interval over seeds and episodes (`bootstrap_interval`), and
+    the rate per seed."""
     success = np.asarray(success, bool)
     if success.ndim == 1:
         success = success[None]
     k, n = int(success.sum()), int(success.size)
     lo, hi = wilson_interval(k, n)
-    return {"rate": k / n, "ci95": [lo, hi], "n_episodes": n, "per_seed": success.mean(axis=1).tolist()}
+    return {"rate": k / n, "ci95": [lo, hi], "ci95_seeds": list(bootstrap_interval(success)), "n_episodes": n,
+            "per_seed": success.mean(axis=1).tolist()}

@@ -21,6 +21,9 @@ import numpy as np
 class Config:
     task: str = dataclasses.field(default="pick_place", metadata={
         "help": "scene: reach, pick_place or stack", "choices": ("reach", "pick_place", "stack")})
+    protocol: str = dataclasses.field(default="random", metadata={
+        "help": "scene protocol: random (randomised scenes) or paper (the paper's presets; envs.make)",
+        "choices": ("random", "paper")})
     n: int = dataclasses.field(default=50, metadata={"help": "number of demonstrations"})
     out: str = dataclasses.field(default="experiments/results/demos/demos.npz",
                                  metadata={"help": "output .npz path (written atomically)"})
@@ -52,7 +55,7 @@ def generate(config: Config, progress=None):
     overrides = {"impl": config.backend, "max_batch": config.batch}
     if config.goal_change_prob >= 0:
         overrides["goal_change_prob"] = config.goal_change_prob
-    env = envs.make(config.task, **overrides)
+    env = envs.make(config.task, protocol=config.protocol, **overrides)
     key = jax.random.key(config.seed)
     chunks, kept, tried, t0 = [], 0, 0, time.perf_counter()
     while kept < config.n:
@@ -69,10 +72,10 @@ def generate(config: Config, progress=None):
             progress(min(kept, config.n), tried)
     cat = {k: np.concatenate([c[k] for c in chunks])[: config.n] for k in chunks[0]}
     all_success = np.concatenate([c["success"] for c in chunks]) if not config.only_success else None
-    demos = data.from_expert(config.task, expert.Demo(**cat))
+    demos = data.from_expert(config.task, expert.Demo(**cat), protocol=config.protocol)
     first = {k: cat[k][: max(config.plot, 1)] for k in ("ee_pos", "goal", "sim_qpos", "length")}
     summary = {
-        "task": config.task, "n": config.n, "episodes_run": tried, "backend": env.impl,
+        "task": config.task, "protocol": config.protocol, "n": config.n, "episodes_run": tried, "backend": env.impl,
         "success_rate": float(np.mean(all_success)) if all_success is not None else kept / tried,
         "grasp_mode_counts": {str(m): int(c) for m, c in zip(*np.unique(cat["grasp_mode"], return_counts=True))},
         "mean_length": float(np.mean(cat["length"])), "max_ik_error_m": float(np.max(cat["ik_error"])),

@@ -67,16 +67,18 @@ def run(config: Config) -> dict[str, Any]:
     train_cfg = json.loads((run_dir / "config.json").read_text())
     train_metrics = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}
     scene = train_cfg["scene"]
+    protocol = train_cfg.get("protocol", "random")
     tcfg, states = restore_seeds(run_dir)
     n_seeds = int(np.asarray(states.step).shape[0])
     t0 = time.perf_counter()
     with Progress(console=console) as progress:
         task = progress.add_task(f"{scene}: {n_seeds} seeds x {config.episodes} episodes", total=n_seeds * config.episodes)
-        ev, kept = A.evaluate(tcfg, states, scene, config.episodes, seed=config.seed, backend=config.backend,
+        ev, kept = A.evaluate(tcfg, states, scene, config.episodes, seed=config.seed, protocol=protocol,
+                              backend=config.backend,
                               batch=config.batch, horizon=config.horizon or None, how=config.how, keep=4,
                               progress=lambda k: progress.advance(task, k))
     wall = time.perf_counter() - t0
-    summary = {"scene": scene, "variant": train_cfg["variant"], "horizon": ev.horizon,
+    summary = {"scene": scene, "protocol": protocol, "variant": train_cfg["variant"], "horizon": ev.horizon,
                "longest_demo": train_metrics.get("longest_demo"), "episodes_per_seed": config.episodes,
                "success": A.success_summary(ev.success),
                "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": A.stage_summary(ev.stages),

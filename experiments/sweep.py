@@ -11,8 +11,9 @@ pair as one `jax.jit(jax.vmap(train))`, sharded over all local devices by
 demonstration). Writes to a new run folder: config.json, results.json (after every cell, so an
 interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
 for the manipulation scenes how far the episodes got: `armdn_paper.task_stages`),
-success.png (bars with intervals), examples_<scene>_<variant>.npz (a few trajectories for
-`python -m experiments plot`), and checkpoints/<scene>_<variant>_<i> (orbax) per sweep point.
+success.png (bars with intervals), examples_<cell>.npz (a few trajectories for
+`python -m experiments plot`), and checkpoints/<cell>_<i> (orbax) per sweep point, where <cell>
+is `cell_name`: scene, variant, protocol and demonstration count.
 """
 
 from __future__ import annotations
@@ -37,9 +38,12 @@ class Config:
     seeds: int = dataclasses.field(default=3, metadata={"help": "training seeds 0 .. SEEDS-1"})
     lr_scales: tuple[float, ...] = dataclasses.field(default=(1.0,), metadata={
         "help": "learning-rate multipliers swept together with the seeds in one vmap"})
+    protocols: tuple[str, ...] = dataclasses.field(default=("random",), metadata={
+        "help": "scene protocols (envs.make): paper (the paper's presets) and / or random (randomised scenes)"})
     demos_dir: str = dataclasses.field(default="", metadata={
-        "help": "folder with <scene>.npz datasets (empty: generate them with the expert)"})
-    n_demos: int = dataclasses.field(default=50, metadata={"help": "demonstrations per scene (at most 50)"})
+        "help": "folder with <scene>.npz (protocol random) and <scene>_paper.npz datasets (empty: generate them)"})
+    n_demos: tuple[int, ...] = dataclasses.field(default=(50,), metadata={
+        "help": "demonstrations per scene: the first N of the dataset; several values sweep the count"})
     hidden: int = dataclasses.field(default=A.Hyper.hidden, metadata={"help": "LSTM hidden units per layer"})
     n_components: int = dataclasses.field(default=A.Hyper.n_components, metadata={"help": "mixture components"})
     u: int = dataclasses.field(default=A.Hyper.u, metadata={"help": "auto-conditioning ground-truth steps"})
@@ -50,6 +54,10 @@ class Config:
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
     min_scale: float = dataclasses.field(default=A.Hyper.min_scale, metadata={
         "help": "lower bound on the MDN sigmas (normalised units)"})
+    feedback: str = dataclasses.field(default=A.Hyper.feedback, metadata={
+        "help": "auto-conditioning: prediction fed back", "choices": ("mean", "sample", "mode")})
+    stop_gradient: bool = dataclasses.field(default=A.Hyper.stop_gradient, metadata={
+        "help": "auto-conditioning: fed-back predictions are constants for the gradient"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
     eval_batch: int = dataclasses.field(default=334, metadata={"help": "episodes simulated together"})
     eval_seed: int = dataclasses.field(default=1000, metadata={"help": "seed of the evaluation episodes"})
@@ -64,10 +72,15 @@ class Config:
         for v in self.variants:
             if v not in A.VARIANTS:
                 raise ValueError(f"variants: expected some of {tuple(A.VARIANTS)}, got {v!r}")
-        if not self.scenes or not self.variants or not self.lr_scales:
-            raise ValueError("scenes, variants, lr_scales: expected at least one each")
-        if not 1 <= self.n_demos <= 50:
-            raise ValueError(f"n_demos: expected 1 .. 50 (the paper's budget), got {self.n_demos}")
+        for p in self.protocols:
+            if p not in ("random", "paper"):
+                raise ValueError(f"protocols: expected some of ('random', 'paper'), got {p!r}")
+        if not self.scenes or not self.variants or not self.lr_scales or not self.protocols or not self.n_demos:
+            raise ValueError("scenes, variants, lr_scales, protocols, n_demos: expected at least one each")
+        if any(not 1 <= n <= A.MAX_DEMOS for n in self.n_demos):
+            raise ValueError(f"n_demos: expected values in 1 .. {A.MAX_DEMOS}, got {self.n_demos}")
+        if self.demos_dir and not Path(self.demos_dir).is_dir():
+            raise ValueError(f"demos_dir: no such folder {self.demos_dir!r}")
         for name in ("seeds", "episodes", "eval_batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
@@ -78,35 +91,63 @@ class Config:
         return A.hyper_of(self)
 
 
-def load_demos(scene: str, config: Config, console: Console):
-    """The scene's dataset `<demos_dir>/<scene>.npz`, or fresh expert demonstrations."""
-    path = str(Path(config.demos_dir) / f"{scene}.npz") if config.demos_dir else ""
-    demos, n = A.load_demos(scene, path, config.n_demos, backend=config.backend)
-    console.print(f"{scene}: {n} demonstrations, longest {int(np.asarray(demos.lengths).max())} steps")
+def demos_path(demos_dir: str, scene: str, protocol: str) -> str:
+    """`<demos_dir>/<scene>.npz` (random protocol) or `<demos_dir>/<scene>_paper.npz`; "" without a folder."""
+    if not demos_dir:
+        return ""
+    return str(Path(demos_dir) / (f"{scene}.npz" if protocol == "random" else f"{scene}_{protocol}.npz"))
+
+
+def load_demos(scene: str, protocol: str, n_demos: int, config: Config, console: Console):
+    """The first n_demos of the scene's dataset (`demos_path`), or fresh expert demonstrations."""
+    demos, n = A.load_demos(scene, demos_path(config.demos_dir, scene, protocol), n_demos, protocol=protocol,
+                            backend=config.backend)
+    if n < n_demos:
+        raise ValueError(f"n_demos: {n_demos} asked for, the {scene} ({protocol}) dataset holds {n}")
+    console.print(f"{scene} ({protocol}): {n} demonstrations, longest {int(np.asarray(demos.lengths).max())} steps")
     return demos, n
 
 
+def cell_name(cell: dict[str, Any]) -> str:
+    """'<scene>_<variant>_<protocol>_n<demos>': the file-name stem of a cell's checkpoints and examples."""
+    return f"{cell['scene']}_{cell['variant']}_{cell.get('protocol', 'random')}_n{cell['n_demos']}"
+
+
+def row_label(cell: dict[str, Any]) -> str:
+    """'variant (protocol, N demos)' of a result cell (older cells: random protocol)."""
+    return f"{cell['variant']} ({cell.get('protocol', 'random')}, {cell['n_demos']} demos)"
+
+
 def markdown(results: dict[str, Any]) -> str:
-    """The success table: rows = variants, columns = scenes, cells = rate [95% CI]."""
-    scenes = list(dict.fromkeys(r["scene"] for r in results["cells"]))
-    variants = list(dict.fromkeys(r["variant"] for r in results["cells"]))
-    lines = ["| variant | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
-    for v in variants:
+    """The success table: rows = variant (protocol, demonstrations), columns = scenes, cells =
+    pooled rate [95% Wilson] [95% bootstrap over seeds] (per-seed rates)."""
+    cells = results["cells"]
+    scenes = list(dict.fromkeys(r["scene"] for r in cells))
+    rows = list(dict.fromkeys(row_label(r) for r in cells))
+    lines = ["Cells: pooled success [95% Wilson, episodes] {95% bootstrap, seeds and episodes} (per seed).", "",
+             "| variant (protocol, demos) | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+    for label in rows:
         row = []
         for s in scenes:
-            cell = next((r for r in results["cells"] if r["scene"] == s and r["variant"] == v), None)
-            row.append("–" if cell is None else f"{100 * cell['success']['rate']:.1f}% "
-                       f"[{100 * cell['success']['ci95'][0]:.1f}, {100 * cell['success']['ci95'][1]:.1f}]")
-        lines.append(f"| {v} | " + " | ".join(row) + " |")
-    staged = [r for r in results["cells"] if r.get("stages")]
+            cell = next((r for r in cells if r["scene"] == s and row_label(r) == label), None)
+            if cell is None:
+                row.append("–")
+                continue
+            sr = cell["success"]
+            boot = sr.get("ci95_seeds")
+            row.append(f"{100 * sr['rate']:.1f}% [{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}]"
+                       + ("" if boot is None else f" {{{100 * boot[0]:.1f}, {100 * boot[1]:.1f}}}")
+                       + " (" + " / ".join(f"{100 * p:.0f}" for p in sr["per_seed"]) + ")")
+        lines.append(f"| {label} | " + " | ".join(row) + " |")
+    staged = [r for r in cells if r.get("stages")]
     if staged:
         lines += ["", "Where the episodes got to (`experiments.armdn_paper.task_stages`; each stage implies the ones before):",
-                  "", "| scene | variant | " + " | ".join(A.STAGES) + " | final xy error of grasped blocks (median) |",
-                  "|---|---|" + "---|" * (len(A.STAGES) + 1)]
+                  "", "| scene | variant (protocol, demos) | " + " | ".join(A.STAGES)
+                  + " | final xy error of grasped blocks (median) |", "|---|---|" + "---|" * (len(A.STAGES) + 1)]
         for r in staged:
             st = r["stages"]
             err = st["xy_err_cm_median_grasped"]
-            lines.append(f"| {r['scene']} | {r['variant']} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in A.STAGES)
+            lines.append(f"| {r['scene']} | {row_label(r)} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in A.STAGES)
                          + f" | {'–' if err is None else f'{err:.1f} cm'} |")
     return "\n".join(lines) + "\n"
 
@@ -120,13 +161,13 @@ def plot_success(results: dict[str, Any], path: Path) -> Path:
 
     cells = results["cells"]
     scenes = list(dict.fromkeys(r["scene"] for r in cells))
-    variants = list(dict.fromkeys(r["variant"] for r in cells))
+    variants = list(dict.fromkeys(row_label(r) for r in cells))
     fig, ax = plt.subplots(figsize=(1.8 + 2.2 * len(scenes), 3.6))
     w = 0.8 / len(variants)
     for j, v in enumerate(variants):
         xs, ys, lo, hi = [], [], [], []
         for i, s in enumerate(scenes):
-            c = next((r for r in cells if r["scene"] == s and r["variant"] == v), None)
+            c = next((r for r in cells if r["scene"] == s and row_label(r) == v), None)
             if c is None:
                 continue
             xs.append(i + (j - (len(variants) - 1) / 2) * w)
@@ -156,56 +197,70 @@ def run(config: Config) -> dict[str, Any]:
     write_json_atomic(run_dir / "config.json", config)
     devices = jax.devices()
     console.print(f"sweep: {len(devices)} {devices[0].platform} device(s), run folder {run_dir}")
-    results: dict[str, Any] = {"device": f"{len(devices)} x {devices[0].device_kind}", "cells": []}
+    results: dict[str, Any] = {"device": f"{len(devices)} x {devices[0].device_kind}", "hyper": dataclasses.asdict(
+        config.hyper()), "eval_seed": config.eval_seed, "cells": []}
     seeds = list(range(config.seeds))
     points = [(s, lr) for lr in config.lr_scales for s in seeds]
+    t_start = time.perf_counter()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as progress:
-        for scene in config.scenes:
-            demos, n = load_demos(scene, config, console)
-            max_len = int(np.asarray(demos.lengths).max())
-            for variant in config.variants:
-                tcfg = A.train_config(variant, int(np.asarray(demos.phi).shape[-1]), config.hyper())
-                data = T.data_from_demos(demos, tcfg.model)
-                task = progress.add_task(f"{scene} {variant}: training {len(points)} models", total=None)
-                t0 = time.perf_counter()
-                keys = A.seed_keys([s for s, _ in points])
-                scales = np.array([lr for _, lr in points], np.float32)
-                trained = run_sweep(T.make_train(tcfg), keys, data, scales, in_axes=(0, None, 0), mesh=sweep_mesh())
-                train_s = time.perf_counter() - t0
-                progress.update(task, description=f"{scene} {variant}: evaluating", total=len(points) * config.episodes,
-                                completed=0)
-                t0 = time.perf_counter()
-                ev, kept = A.evaluate(tcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
-                                      backend=config.backend, batch=config.eval_batch, keep=4,
-                                      progress=lambda k: progress.advance(task, k))
-                eval_s = time.perf_counter() - t0
-                progress.remove_task(task)
-                for i, (s, lr) in enumerate(points):
-                    T.save_checkpoint(run_dir / "checkpoints" / f"{scene}_{variant}_{i}",
-                                      A.seed_state(trained.state, i), tcfg)
-                np.savez_compressed(run_dir / f"examples_{scene}_{variant}.npz", horizon=ev.horizon, **kept)
-                loss = np.asarray(trained.metrics["loss"])
-                for lr in config.lr_scales:
-                    sel = [i for i, p in enumerate(points) if p[1] == lr]
-                    cell = {"scene": scene, "variant": variant, "lr_scale": lr, "seeds": seeds,
-                            "n_demos": n, "longest_demo": max_len, "horizon": ev.horizon,
-                            "success": A.success_summary(ev.success[sel]),
-                            "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
-                            "stages": A.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
-                            "loss_last": [float(loss[i, -50:].mean()) for i in sel],
-                            "train_s": train_s, "eval_s": eval_s}
-                    results["cells"].append(cell)
-                    sr = cell["success"]
-                    console.print(f"{scene:10s} {variant:12s} lr x{lr:g}: success {100 * sr['rate']:.1f}% "
-                                  f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over {sr['n_episodes']} "
-                                  f"episodes, median final distance {cell['final_dist_cm_median']:.1f} cm "
-                                  f"(train {train_s:.0f} s, eval {eval_s:.0f} s)")
-                    if cell["stages"]:
-                        console.print(f"  stages: {A.stage_line(cell['stages'])}")
-                write_json_atomic(run_dir / "results.json", results)
-                (run_dir / "results.md").write_text(markdown(results))
-                plot_success(results, run_dir / "success.png")
+        for protocol in config.protocols:
+            for scene in config.scenes:
+                all_demos, _ = load_demos(scene, protocol, max(config.n_demos), config, console)
+                for n_demos in config.n_demos:
+                    demos = all_demos._replace(**{k: np.asarray(getattr(all_demos, k))[:n_demos] for k in A.PER_DEMO})
+                    max_len = int(np.asarray(demos.lengths).max())
+                    for variant in config.variants:
+                        name = cell_name({"scene": scene, "variant": variant, "protocol": protocol, "n_demos": n_demos})
+                        tcfg = A.train_config(variant, scene, config.hyper())
+                        data = T.data_from_demos(demos, tcfg.model)
+                        task = progress.add_task(f"{name}: training {len(points)} models", total=None)
+                        t0 = time.perf_counter()
+                        keys = A.seed_keys([s for s, _ in points])
+                        scales = np.array([lr for _, lr in points], np.float32)
+                        trained = run_sweep(T.make_train(tcfg), keys, data, scales, in_axes=(0, None, 0),
+                                            mesh=sweep_mesh())
+                        train_s = time.perf_counter() - t0
+                        progress.update(task, description=f"{name}: evaluating", total=len(points) * config.episodes,
+                                        completed=0)
+                        t0 = time.perf_counter()
+                        ev, kept = A.evaluate(tcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
+                                              protocol=protocol, backend=config.backend, batch=config.eval_batch,
+                                              keep=4, progress=lambda k: progress.advance(task, k))
+                        eval_s = time.perf_counter() - t0
+                        progress.remove_task(task)
+                        for i in range(len(points)):
+                            T.save_checkpoint(run_dir / "checkpoints" / f"{name}_{i}", A.seed_state(trained.state, i),
+                                              tcfg)
+                        np.savez_compressed(run_dir / f"examples_{name}.npz", horizon=ev.horizon, **kept)
+                        loss = np.asarray(trained.metrics["loss"])
+                        for lr in config.lr_scales:
+                            sel = [i for i, p in enumerate(points) if p[1] == lr]
+                            cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
+                                    "seeds": seeds, "n_demos": n_demos,
+                                    "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
+                                              "hash": A.dataset_hash(demos)},
+                                    "longest_demo": max_len, "horizon": ev.horizon,
+                                    "success": A.success_summary(ev.success[sel]),
+                                    "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
+                                    "stages": A.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
+                                    "loss_last": [float(loss[i, -50:].mean()) for i in sel],
+                                    "train_s": train_s, "eval_s": eval_s}
+                            results["cells"].append(cell)
+                            sr = cell["success"]
+                            console.print(f"{name} lr x{lr:g}: success {100 * sr['rate']:.1f}% "
+                                          f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over "
+                                          f"{sr['n_episodes']} episodes, per seed "
+                                          f"{np.round(100 * np.array(sr['per_seed']), 1).tolist()}, median final "
+                                          f"distance {cell['final_dist_cm_median']:.1f} cm "
+                                          f"(train {train_s:.0f} s, eval {eval_s:.0f} s)")
+                            if cell["stages"]:
+                                console.print(f"  stages: {A.stage_line(cell['stages'])}")
+                        results["wall_s"] = time.perf_counter() - t_start
+                        write_json_atomic(run_dir / "results.json", results)
+                        (run_dir / "results.md").write_text(markdown(results))
+                        plot_success(results, run_dir / "success.png")
     console.print(markdown(results))
-    console.print(f"results: {run_dir / 'results.json'}, table: {run_dir / 'results.md'}, plot: {run_dir / 'success.png'}")
+    console.print(f"whole sweep {results.get('wall_s', 0):.0f} s; results: {run_dir / 'results.json'}, "
+                  f"table: {run_dir / 'results.md'}, plot: {run_dir / 'success.png'}")
     return results

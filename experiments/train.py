@@ -28,7 +28,9 @@ class Config:
     variant: str = dataclasses.field(default="ac_lstm_mdn", metadata={"help": "model variant", "choices": tuple(A.VARIANTS)})
     demos: str = dataclasses.field(default="", metadata={
         "help": "dataset (.npz, envs.data format; empty: generate N_DEMOS with the expert)"})
-    n_demos: int = dataclasses.field(default=50, metadata={"help": "demonstrations used (at most 50)"})
+    protocol: str = dataclasses.field(default="random", metadata={
+        "help": "scene protocol of the demonstrations and evaluation (envs.make)", "choices": ("random", "paper")})
+    n_demos: int = dataclasses.field(default=50, metadata={"help": "demonstrations used (at most 500)"})
     seeds: int = dataclasses.field(default=3, metadata={"help": "training seeds 0 .. SEEDS-1"})
     hidden: int = dataclasses.field(default=A.Hyper.hidden, metadata={"help": "LSTM hidden units per layer"})
     n_components: int = dataclasses.field(default=A.Hyper.n_components, metadata={"help": "mixture components"})
@@ -40,6 +42,10 @@ class Config:
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
     min_scale: float = dataclasses.field(default=A.Hyper.min_scale, metadata={
         "help": "lower bound on the MDN sigmas (normalised units)"})
+    feedback: str = dataclasses.field(default=A.Hyper.feedback, metadata={
+        "help": "auto-conditioning: prediction fed back", "choices": ("mean", "sample", "mode")})
+    stop_gradient: bool = dataclasses.field(default=A.Hyper.stop_gradient, metadata={
+        "help": "auto-conditioning: fed-back predictions are constants for the gradient"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend for generated demos", "choices": ("auto", "jax", "warp")})
     out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})
@@ -49,8 +55,8 @@ class Config:
             raise ValueError(f"scene: expected one of {A.SCENES}, got {self.scene!r}")
         if self.variant not in A.VARIANTS:
             raise ValueError(f"variant: expected one of {tuple(A.VARIANTS)}, got {self.variant!r}")
-        if not 1 <= self.n_demos <= 50:
-            raise ValueError(f"n_demos: expected 1 .. 50, got {self.n_demos}")
+        if not 1 <= self.n_demos <= A.MAX_DEMOS:
+            raise ValueError(f"n_demos: expected 1 .. {A.MAX_DEMOS}, got {self.n_demos}")
         if self.seeds < 1:
             raise ValueError(f"seeds: expected >= 1, got {self.seeds}")
         if self.demos and not Path(self.demos).is_file():
@@ -87,8 +93,9 @@ def run(config: Config) -> dict[str, Any]:
     console = Console()
     run_dir = make_run_dir(config.out, f"train-{config.scene}-{config.variant}")
     write_json_atomic(run_dir / "config.json", config)
-    demos, n = A.load_demos(config.scene, config.demos, config.n_demos, backend=config.backend)
-    tcfg = A.train_config(config.variant, int(np.asarray(demos.phi).shape[-1]), config.hyper())
+    demos, n = A.load_demos(config.scene, config.demos, config.n_demos, protocol=config.protocol,
+                            backend=config.backend)
+    tcfg = A.train_config(config.variant, config.scene, config.hyper())
     data = T.data_from_demos(demos, tcfg.model)
     with console.status(f"training {config.seeds} seeds of {config.variant} on {n} {config.scene} demonstrations ..."):
         t0 = time.perf_counter()
@@ -97,7 +104,8 @@ def run(config: Config) -> dict[str, Any]:
     for i in range(config.seeds):
         T.save_checkpoint(run_dir / "checkpoints" / f"seed_{i}", A.seed_state(result.state, i), tcfg)
     loss = np.asarray(result.metrics["loss"])
-    metrics = {"scene": config.scene, "variant": config.variant, "n_demos": n,
+    metrics = {"scene": config.scene, "protocol": config.protocol, "variant": config.variant, "n_demos": n,
+               "dataset_hash": A.dataset_hash(demos), "hyper": dataclasses.asdict(config.hyper()),
                "longest_demo": int(np.asarray(demos.lengths).max()), "train_s": wall,
                "loss_first": loss[:, :50].mean(axis=1).tolist(), "loss_last": loss[:, -50:].mean(axis=1).tolist()}
     write_json_atomic(run_dir / "metrics.json", metrics)

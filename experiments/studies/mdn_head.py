@@ -22,7 +22,7 @@ from experiments import armdn_paper as A
 def spec_config(spec: str) -> T.TrainConfig:
     """The ac_lstm_mdn TrainConfig of one spec m:covariance:min_scale:nll_beta[:feedback]."""
     m, cov, min_scale, beta, *rest = spec.split(":")
-    tcfg = A.train_config("ac_lstm_mdn", 3, A.Hyper(n_components=int(m), min_scale=float(min_scale), nll_beta=float(beta)))
+    tcfg = A.train_config("ac_lstm_mdn", "reach", A.Hyper(n_components=int(m), min_scale=float(min_scale), nll_beta=float(beta)))
     return dataclasses.replace(tcfg, model=dataclasses.replace(tcfg.model, covariance=cov),
                                unroll=dataclasses.replace(tcfg.unroll, feedback=rest[0] if rest else "mean"))
 

@@ -21,7 +21,7 @@ from experiments import armdn_paper as A
 def main(path: str) -> None:
     demos, _ = A.load_demos("reach", path, 50)
     for delta, frame in (("measured", "world"), ("measured", "ee"), ("commanded", "ee")):
-        tcfg = A.train_config("ac_lstm_mdn", 3, A.Hyper(v=5))
+        tcfg = A.train_config("ac_lstm_mdn", "reach", A.Hyper(v=5))
         tcfg = dataclasses.replace(tcfg, unroll=UnrollConfig(u=5, v=5),
                                    model=dataclasses.replace(tcfg.model, delta=delta, phi_frame=frame))
         res = A.train_seeds(tcfg, T.data_from_demos(demos, tcfg.model), [0])

@@ -18,7 +18,7 @@ def _synthetic(task="pick_place", n=3, t=9, seed=0) -> data.Demos:
         qpos=rng.normal(size=(n, t, 7)).astype(np.float32), qvel=rng.normal(size=(n, t, 7)).astype(np.float32),
         action=np.concatenate([rng.normal(size=(n, t, 7)), rng.uniform(size=(n, t, 1))], -1).astype(np.float32),
         ee_pos=rng.normal(size=(n, t, 3)).astype(np.float32), phi=rng.normal(size=(n, t, f)).astype(np.float32),
-        psi=np.tile(np.eye(3)[data.TASKS.index(task)], (n, 1)).astype(np.float32),
+        psi=np.tile(np.eye(data.N_PSI)[data.TASKS.index(task)], (n, 1)).astype(np.float32),
         phase=np.sort(rng.integers(0, 5, size=(n, t)), axis=1).astype(np.int32),
         grasp_mode=rng.integers(0, 2, size=n).astype(np.int32),
         frames_A=rng.normal(size=(n, P, 3, 3)).astype(np.float32), frames_b=rng.normal(size=(n, P, 3)).astype(np.float32),

@@ -24,12 +24,17 @@ def scene(request):
 
 def test_reset_obs_contract(scene):
     env, _, _, s = scene
-    n_phi = {"reach": 3, "pick_place": 6, "stack": 6}[env.name]
-    shapes = {"qpos": (7,), "qvel": (7,), "gripper": (1,), "ee_pos": (3,), "phi": (n_phi,), "psi": (3,)}
+    n_phi = {"reach": 3, "pick_place": 8, "stack": 8}[env.name]
+    shapes = {"qpos": (7,), "qvel": (7,), "gripper": (1,), "ee_pos": (3,), "phi": (n_phi,), "psi": (5,)}
     assert set(s.obs) == set(shapes)
     for k, shp in shapes.items():
         assert s.obs[k].shape == (B,) + shp and s.obs[k].dtype == jnp.float32, k
-    np.testing.assert_array_equal(np.asarray(s.obs["psi"][0]), np.eye(3)[envs.TASKS.index(env.name)])
+    # psi: the task one-hot, then the grasp mode the task asks for (none for reach)
+    psi = np.asarray(s.obs["psi"])
+    np.testing.assert_array_equal(psi[:, :3], np.broadcast_to(np.eye(3)[envs.TASKS.index(env.name)], (B, 3)))
+    mode = np.asarray(s.info["grasp_mode"])
+    np.testing.assert_array_equal(psi[:, 3:], (mode[:, None] == np.arange(2)).astype(np.float32))
+    assert np.all(mode == -1) if env.name == "reach" else np.all((mode == 0) | (mode == 1))
     np.testing.assert_allclose(np.asarray(s.obs["gripper"]), 1.0, atol=1e-5)  # open at reset
     # randomised task parameters differ between episodes
     assert np.ptp(np.asarray(s.obs["phi"]), axis=0).max() > 1e-3
@@ -115,7 +120,8 @@ def test_goal_schedule_applied_in_step(scene):
         want = np.where((np.asarray(change) <= t)[:, None], np.asarray(g1), np.asarray(g0))
         np.testing.assert_allclose(np.asarray(s.info["goal"]), want)
         if env.name != "stack":  # the goal is part of phi
-            np.testing.assert_allclose(np.asarray(s.obs["phi"][:, -3:]), want, atol=1e-6)
+            np.testing.assert_allclose(np.asarray(s.obs["phi"][:, 3 * env.n_phi_points - 3:3 * env.n_phi_points]),
+                                       want, atol=1e-6)
 
 
 def test_schedule_sampling_statistics():

@@ -26,12 +26,12 @@ def test_wilson_interval_matches_scipy(k, n):
 
 def test_variants_differ_in_head_and_schedule_only():
     hyper = A.Hyper(v=7)
-    cfgs = {v: A.train_config(v, 6, hyper) for v in A.VARIANTS}
+    cfgs = {v: A.train_config(v, "pick_place", hyper) for v in A.VARIANTS}
     assert {v: (c.model.head, c.unroll.v) for v, c in cfgs.items()} == {
         "lstm": ("mse", 0), "ac_lstm": ("mse", 7), "lstm_mdn": ("mdn", 0), "ac_lstm_mdn": ("mdn", 7)}
     assert len({(c.model.hidden, c.n_steps, c.learning_rate, c.model.n_phi) for c in cfgs.values()}) == 1
     with pytest.raises(ValueError, match="variant"):
-        A.train_config("gru", 3)
+        A.train_config("gru", "reach")
 
 
 def test_final_distance_per_scene():
@@ -108,7 +108,7 @@ def test_configs_reject_bad_input(tmp_path):
     with pytest.raises(ValueError, match="scenes"):
         S.Config(scenes=("fly",))
     with pytest.raises(ValueError, match="n_demos"):
-        S.Config(n_demos=51)
+        S.Config(n_demos=(501,))
     with pytest.raises(ValueError, match="lr_scales"):
         S.Config(lr_scales=(0.0,))
     with pytest.raises(ValueError, match="demos"):
@@ -133,7 +133,7 @@ def reach_demos(tmp_path_factory):
 @pytest.mark.slow
 def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_demos, tmp_path):
     cfg = S.Config(scenes=("reach",), variants=("ac_lstm_mdn",), seeds=2, lr_scales=(1.0, 0.5), demos_dir=str(reach_demos),
-                   n_demos=4, hidden=8, n_components=2, n_steps=4, episodes=3, eval_batch=3, out=str(tmp_path))
+                   n_demos=(4,), hidden=8, n_components=2, n_steps=4, episodes=3, eval_batch=3, out=str(tmp_path))
     res = S.run(cfg)
     (run_dir,) = tmp_path.glob("sweep-*")
     assert [c["lr_scale"] for c in res["cells"]] == [1.0, 0.5]
@@ -141,9 +141,9 @@ def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_dem
     assert json.loads((run_dir / "results.json").read_text())["cells"] == json.loads(json.dumps(res["cells"]))
     # sweep point 3 = (seed 1, lr x0.5): equal to training that point on its own
     demos, _ = A.load_demos("reach", str(reach_demos / "reach.npz"), 4)
-    tcfg = A.train_config("ac_lstm_mdn", 3, cfg.hyper())
+    tcfg = A.train_config("ac_lstm_mdn", "reach", cfg.hyper())
     direct = jax.jit(T.make_train(tcfg))(jax.random.key(1), T.data_from_demos(demos, tcfg.model), 0.5)
-    saved, saved_cfg = T.restore_checkpoint(run_dir / "checkpoints" / "reach_ac_lstm_mdn_3")
+    saved, saved_cfg = T.restore_checkpoint(run_dir / "checkpoints" / "reach_ac_lstm_mdn_random_n4_3")
     assert saved_cfg == tcfg
     assert_trees_close(saved.params, direct.state.params, rtol=1e-4, atol=1e-6)
     plots = PL.run(PL.Config(run=str(run_dir)))["plots"]

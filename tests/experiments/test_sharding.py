@@ -79,7 +79,7 @@ EVAL_SCRIPT = textwrap.dedent(
     from experiments.sharding import sweep_mesh
 
     env = envs.make("reach", impl="jax", horizon=3, goal_change_prob=1.0)
-    cfg = A.train_config("ac_lstm_mdn", 3, A.Hyper(hidden=8, n_components=2)).model
+    cfg = A.train_config("ac_lstm_mdn", "reach", A.Hyper(hidden=8, n_components=2)).model
     params = policy_params(M.init(jax.random.key(0), cfg), M.identity_normalizer(cfg))
     pol = make_policy(cfg, how="sample")
     key = jax.random.key(5)
