@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "train": ("experiments.train", "train one armdn variant on one scene's demonstrations, several seeds in one vmap"),
     "eval": ("experiments.evaluate", "closed-loop evaluation of a train run folder: success with 95%% intervals, plots"),
     "sweep": ("experiments.sweep", "the armdn paper table: variants x scenes x seeds (x learning rates), trained in one vmap, evaluated closed loop"),
+    "paper-table": ("experiments.paper_table", "the armdn paper table (JSON, Markdown, plots) from sweep run folders"),
     "hsmm-scenes": ("experiments.hsmm_scenes", "TP-HSMM skills sequenced in the MJX pick_place / stack scenes vs independent execution"),
     "side-by-side": ("experiments.side_by_side", "armdn and hsmm on the same pick_place / stack episodes"),
     "plot": ("experiments.plot", "(re)draw the plots of a sweep or eval run folder"),

@@ -1,0 +1,163 @@
+"""`python -m experiments paper-table --runs DIR ...`: the armdn paper table from sweep run folders.
+
+    bash experiments/results/armdn/paper_table_gpu.sh           # the sweeps (GPU), see its header
+    python -m experiments paper-table --runs <unpacked folders> --out experiments/results/armdn
+
+Gathers the cells of every `sweep` run folder under --runs (their results.json), one cell per
+(protocol, scene, variant, demonstrations); a cell found twice is an error, so the table never
+mixes two runs of one configuration silently. Writes paper_table.json (every cell with its
+hyperparameters, protocol, demonstration count and dataset hash, per-seed rates, the pooled
+Wilson interval, the bootstrap interval over seeds and episodes, the task stages, the device),
+paper_table.md (the table as the paper lays it out: variants x scenes, one block per protocol
+and demonstration count), success_vs_demos.png where a cell was run at several demonstration
+counts, and adaptation_<scene>_<protocol>.png (Fig. 3 style) for the auto-conditioned LSTM-MDN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments import armdn_paper as A
+from experiments import sweep as S
+from experiments.plot import plot_adaptation
+from experiments.runs import write_json_atomic
+
+PAPER = {"lstm": (80, 0, 0), "ac_lstm": (90, 50, 25), "lstm_mdn": (90, 60, 30), "ac_lstm_mdn": (100, 100, 80)}
+"""Success rates (%) of the paper's Table (real Sawyer; reach, pick-and-place, stacking), Zhang et al. 2019."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    runs: tuple[str, ...] = dataclasses.field(default=(), metadata={
+        "help": "folders holding sweep run folders (searched recursively for results.json)"})
+    out: str = dataclasses.field(default="experiments/results/armdn", metadata={"help": "output folder"})
+
+    def __post_init__(self):
+        if not self.runs:
+            raise ValueError("runs: expected at least one folder")
+        for r in self.runs:
+            if not Path(r).is_dir():
+                raise ValueError(f"runs: no such folder {r!r}")
+
+
+def key_of(cell: dict[str, Any]) -> tuple:
+    return (cell.get("protocol", "random"), cell["scene"], cell["variant"], cell["n_demos"])
+
+
+def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, Path]]:
+    """Every cell of the results.json files under `folders`, with its run folder."""
+    cells, where = [], {}
+    for f in folders:
+        for res in sorted(Path(f).rglob("results.json")):
+            data = json.loads(res.read_text())
+            if "cells" not in data:
+                continue
+            for c in data["cells"]:
+                k = key_of(c)
+                if k in where:
+                    raise ValueError(f"cell {k} is in both {where[k]} and {res.parent}: keep one run of it")
+                where[k] = res.parent
+                cells.append(dict(c, device=data.get("device"), hyper=data.get("hyper"), eval_seed=data.get("eval_seed")))
+    if not cells:
+        raise ValueError(f"runs: no sweep results.json under {folders}")
+    return cells, where
+
+
+def markdown(cells: list[dict[str, Any]]) -> str:
+    lines = []
+    scenes = [s for s in A.SCENES if any(c["scene"] == s for c in cells)]
+    blocks = sorted({(c.get("protocol", "random"), c["n_demos"]) for c in cells}, key=lambda b: (b[0] != "paper", b[1]))
+    for proto, n in blocks:
+        lines += [f"**Protocol {proto}, {n} demonstrations per scene.** Cells: pooled success "
+                  "[95% Wilson] {95% bootstrap over seeds and episodes} (per seed); the paper's rate after the slash.",
+                  "", "| variant | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
+        for v in A.VARIANTS:
+            row = []
+            for s in scenes:
+                c = next((c for c in cells if key_of(c) == (proto, s, v, n)), None)
+                paper = PAPER[v][A.SCENES.index(s)]
+                if c is None:
+                    row.append(f"– / {paper}%")
+                    continue
+                sr = c["success"]
+                boot = sr.get("ci95_seeds", [np.nan, np.nan])
+                row.append(f"{100 * sr['rate']:.1f}% [{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] "
+                           f"{{{100 * boot[0]:.1f}, {100 * boot[1]:.1f}}} ("
+                           + " / ".join(f"{100 * p:.0f}" for p in sr["per_seed"]) + f") / {paper}%")
+            if any(r[0] != "–" for r in row):
+                lines.append(f"| {v} | " + " | ".join(row) + " |")
+        lines.append("")
+    staged = [c for c in cells if c.get("stages")]
+    if staged:
+        lines += ["Task stages (`experiments.armdn_paper.task_stages`):", "",
+                  "| protocol | scene | variant | demos | " + " | ".join(A.STAGES) + " |", "|---|---|---|---|" + "---|" * len(A.STAGES)]
+        for c in sorted(staged, key=key_of):
+            lines.append(f"| {' | '.join(str(x) for x in key_of(c))} | "
+                         + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in A.STAGES) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
+    """Success against the number of demonstrations, one line per (protocol, scene, variant)."""
+    groups: dict[tuple, list] = {}
+    for c in cells:
+        groups.setdefault(key_of(c)[:3], []).append(c)
+    groups = {k: sorted(v, key=lambda c: c["n_demos"]) for k, v in groups.items() if len(v) > 1}
+    if not groups:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for (proto, scene, variant), cs in sorted(groups.items()):
+        n = [c["n_demos"] for c in cs]
+        r = np.array([100 * c["success"]["rate"] for c in cs])
+        lo = r - np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[0] for c in cs])
+        hi = np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[1] for c in cs]) - r
+        ax.errorbar(n, r, yerr=[lo, hi], marker="o", capsize=3, label=f"{scene} {variant} ({proto})")
+    ax.set_xscale("log")
+    ax.set_xlabel("demonstrations")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7)
+    ax.set_title("armdn: success vs demonstrations (95% bootstrap over seeds and episodes)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def run(config: Config) -> dict[str, Any]:
+    cells, where = gather(config.runs)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = {"paper_reference": {"source": "Zhang et al. 2019, real Sawyer; reach / pick_place / stack (%)",
+                                 "rates": PAPER}, "cells": sorted(cells, key=key_of)}
+    write_json_atomic(out / "paper_table.json", table)
+    (out / "paper_table.md").write_text(markdown(cells))
+    written = [out / "paper_table.json", out / "paper_table.md"]
+    curve = plot_vs_demos(cells, out / "success_vs_demos.png")
+    if curve is not None:
+        written.append(curve)
+    for c in cells:
+        proto, scene, variant, n = key_of(c)
+        if variant != "ac_lstm_mdn" or scene == "reach":
+            continue
+        ex = where[key_of(c)] / f"examples_{S.cell_name(c)}.npz"
+        if ex.exists():
+            with np.load(ex) as f:
+                written.append(plot_adaptation(
+                    f["ee_pos"], f["goal"], out / f"adaptation_{scene}_{proto}_n{n}.png",
+                    title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos): gripper path",
+                    longest_demo=c["longest_demo"]))
+    print(markdown(cells))
+    for p in written:
+        print(f"wrote {p}")
+    return {"cells": len(cells), "written": [str(p) for p in written]}
