@@ -17,7 +17,7 @@ program of `horizon` steps of reset + (policy -> env.step) per episode (`envs.co
   `fraction_of_same_physics` = armdn / this is the policy's own cost; the rest of armdn's gap
   to raw MJX is physics that costs more when the arm moves and touches;
 - "hsmm plan replayed" (pick_place, stack; skills from `--hsmm-skills`): the sequenced TP-HSMM
-  plan of each episode (cascade + modified Viterbi + LQT + IK, `hsmm_scenes.plan_batch`)
+  plan of each episode (cascade + modified Viterbi + LQT + IK, `hsmm.scene_planner.plan_batch`)
   replayed by step index, in the same replay program; the planning itself is timed apart, once
   per scene at the largest batch ("hsmm plan: ...", plans/s).
 
@@ -85,7 +85,7 @@ def armdn_policy(env, checkpoint: str = ""):
                              f"scene has n_phi = {env.n_phi} (a checkpoint of another scene?)")
         params = policy_params(state.params, state.norm)
     else:
-        tcfg = train_config("ac_lstm_mdn", env.n_phi, Hyper())
+        tcfg = train_config("ac_lstm_mdn", env.name, Hyper())
         params = policy_params(M.init(jax.random.key(0), tcfg.model), M.identity_normalizer(tcfg.model))
     return make_policy(tcfg.model, how="sample"), params, checkpoint or "freshly initialised"
 
@@ -125,26 +125,27 @@ CPU_PLAN_CHUNK = 64
 def hsmm_plans(env, model, keys: jax.Array, n_runs: int) -> tuple[dict, jax.Array]:
     """Time the hsmm planner for the episodes of `keys` and return (record, actions [n, horizon, 8]).
 
-    What is timed: the batched `experiments.hsmm_scenes.plan_batch` (cascade + modified Viterbi
+    What is timed: the batched `hsmm.scene_planner.plan_batch` (cascade + modified Viterbi
     per grasp mode, LQT, grasp orientation, IK over the episode's steps) from the reset states of
     the episodes (`envs.core.episode`'s reset key), the step before the plan is replayed; on the
     CPU for the first CPU_PLAN_CHUNK episodes (the batch is planned in such chunks)."""
-    from experiments import hsmm_scenes as H
+    from hsmm import scene_planner
 
-    init = H.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
+    init = scene_planner.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
     n = int(keys.shape[0])
     chunk = min(n, CPU_PLAN_CHUNK) if jax.default_backend() == "cpu" else n
     part = lambda lo: jax.tree.map(lambda a: a[lo:lo + chunk], init)  # noqa: E731
     first = part(0)
     rec = time_fn(f"{env.name} hsmm plan: cascade + Viterbi + LQT + IK",
-                  lambda: H.plan_batch(model, env, first).actions, n_runs=n_runs, n_warmup=1,
-                  sizes={"batch": chunk, "plan_T": H.plan_horizon(model), "horizon": int(env.config.horizon)},
+                  lambda: scene_planner.plan_batch(model, env, first).actions, n_runs=n_runs, n_warmup=1,
+                  sizes={"batch": chunk, "plan_T": scene_planner.plan_horizon(model),
+                         "horizon": int(env.config.horizon)},
                   scene=env.name, backend="jax", policy="hsmm plan (planning)")
     rec["plans_per_s"] = chunk / rec["median_s"]
-    acts = [H.plan_batch(model, env, part(lo)).actions for lo in range(0, n - n % chunk, chunk)]
+    acts = [scene_planner.plan_batch(model, env, part(lo)).actions for lo in range(0, n - n % chunk, chunk)]
     if n % chunk:  # the last, partial chunk padded to the compiled size
         tail = jax.tree.map(lambda a: jnp.concatenate([a[n - n % chunk:], a[:chunk - n % chunk]]), init)
-        acts.append(H.plan_batch(model, env, tail).actions[:n % chunk])
+        acts.append(scene_planner.plan_batch(model, env, tail).actions[:n % chunk])
     return rec, jnp.concatenate(acts)
 
 
@@ -255,11 +256,11 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
         hsmm_skills=None, resume: bool = False) -> list[dict]:
     """Run the suite's cases (scene x batch) and write `<out>/closed_loop_<suite>.json` after each.
 
-    checkpoints / hsmm_skills: {scene: path} of armdn checkpoints / `hsmm_scenes.save_model` files
+    checkpoints / hsmm_skills: {scene: path} of armdn checkpoints / `hsmm.scenes.save_model` files
     (a scene without a checkpoint uses fresh weights; without skills its hsmm rows are skipped).
     resume: keep the cases already in the JSON (same device kind) and run only the others."""
     import envs
-    from experiments import hsmm_scenes as H
+    import hsmm.scenes
 
     if suite not in SUITES:
         raise ValueError(f"suite: expected one of {sorted(SUITES)}, got {suite!r}")
@@ -274,7 +275,7 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
             raise ValueError(f"{what}: unknown scene or missing path: {bad}")
     if set(hsmm_skills) - set(HSMM_SCENES):
         raise ValueError(f"hsmm_skills: the hsmm skills exist for {HSMM_SCENES}, got {sorted(hsmm_skills)}")
-    models = {s: H.load_model(p) for s, p in hsmm_skills.items()}  # a corrupt file fails here, before any run
+    models = {s: hsmm.scenes.load_model(p) for s, p in hsmm_skills.items()}  # a corrupt file fails here, before any run
     for s, m in models.items():
         if m.scene != s:
             raise ValueError(f"hsmm_skills: {hsmm_skills[s]} holds {m.scene} skills, given for {s}")

@@ -20,6 +20,7 @@ floor time they imply.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -31,6 +32,7 @@ from jax import lax
 
 import hsmm
 from experiments import bench
+from hsmm import inference
 
 CPU_SIZES = ((200, 10, 40), (1000, 20, 100))
 # Cython/Eigen HSMM (forward-backward messages, Viterbi), ms, measured on these 2-core machines.
@@ -40,6 +42,9 @@ GPU_SIZE = (500, 20, 100)
 GPU_BATCHES = {"forward": (1, 256, 4096), "viterbi": (1, 256, 4096), "posterior": (1, 256, 1024)}
 # The layout study: the forward and Viterbi kernels with each message layout and scan unroll.
 LAYOUTS = ("shifted", "ring")
+# The layout of the public forward / Viterbi rows (`hsmm.forward(..., layout=...)`; "auto", the
+# default callers get, is shifted on CPUs and the ring elsewhere); the posterior always shifts.
+PUBLIC_LAYOUT = "auto"
 GPU_UNROLLS = (1, 2, 8)
 CPU_UNROLLS = (1, 2)
 
@@ -109,8 +114,15 @@ def _time(*args: Any, **kwargs: Any) -> dict[str, Any]:
     return rec
 
 
+def _public(name: str):
+    """The public kernel as callers use it; forward and Viterbi with `layout=PUBLIC_LAYOUT`."""
+    if name == "posterior":
+        return hsmm.posterior
+    return functools.partial({"forward": hsmm.forward, "viterbi": hsmm.viterbi}[name], layout=PUBLIC_LAYOUT)
+
+
 def _jitted(name: str):
-    fn = {"forward": hsmm.forward, "posterior": hsmm.posterior, "viterbi": hsmm.viterbi}[name]
+    fn = _public(name)
     return jax.jit(lambda p, x: fn(p, x))
 
 
@@ -150,7 +162,7 @@ def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
                         n_runs=n_runs if not big else n_runs // 2, n_warmup=3, sizes=sizes, layout=layout, unroll=u)
             records.append(bench.add_ratio(rec, base[name], key="speedup_vs_numpy_explicit"))
         # the public call as users make it: validation of concrete inputs, then the jitted kernel
-        records.append(_time("forward public call (validation + kernel)", hsmm.forward, params, log_lik,
+        records.append(_time("forward public call (validation + kernel)", _public("forward"), params, log_lik,
                                      jit=False, n_runs=n_runs, n_warmup=3, sizes=sizes))
     return records
 
@@ -212,9 +224,7 @@ def measure_ceilings(n: int = 1 << 27) -> dict[str, float]:
 def _kernel(name: str, layout: str | None = None, unroll: int | None = None):
     """The public kernel, or (with a layout) the jitted forward / Viterbi kernel of that layout."""
     if layout is None:
-        return {"forward": hsmm.forward, "posterior": hsmm.posterior, "viterbi": hsmm.viterbi}[name]
-    from hsmm import inference
-
+        return _public(name)
     k = {"forward": inference._forward_kernel, "viterbi": inference._viterbi_kernel}[name]
     return lambda p, x, m=None, n=None: k(p, x, jnp.ones(x.shape[0], bool) if m is None else m,
                                           x.shape[0] if n is None else n, censored=False, layout=layout, unroll=unroll)
@@ -238,8 +248,6 @@ def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
     ceilings = measure_ceilings(ceiling_n)
     records: list[dict[str, Any]] = []
     rng = np.random.default_rng(1)
-    from hsmm import inference
-
     cases = [(name, f"{name} vmap", None, None, B)
              for name, batches in (batches_by_kernel or GPU_BATCHES).items() for B in batches]
     cases += [(name, label, layout, u, B) for name, label, layout, u in _layout_cases(unrolls) for B in layout_batches]
@@ -258,7 +266,7 @@ def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
                             "device": bench.device_info(), "median_s": float("nan"), "iqr_s": float("nan"),
                             "compile_s": None})
             continue
-        layout_used = layout or (inference._LAYOUT if name != "posterior" else "shifted")
+        layout_used = layout or (PUBLIC_LAYOUT if name != "posterior" else "shifted")
         if layout_used == "auto":  # what `_segment_scan` picks on this platform
             layout_used = inference._auto_layout(jax.default_backend())
         counts = _counts(name, T, K, D, B, layout=layout_used)

@@ -78,8 +78,7 @@ def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     from armdn import train as T
     from experiments.armdn_paper import Hyper, train_config
 
-    n_phi = int(np.asarray(ctx["demos"].phi).shape[-1])
-    tcfg = train_config("ac_lstm_mdn", n_phi, Hyper(hidden=config.hidden, n_steps=config.train_steps))
+    tcfg = train_config("ac_lstm_mdn", "reach", Hyper(hidden=config.hidden, n_steps=config.train_steps))
     data = T.data_from_demos(ctx["demos"], tcfg.model)
     result = jax.jit(T.make_train(tcfg))(jax.random.key(config.seed), data)
     loss = np.asarray(result.metrics["loss"])
@@ -139,15 +138,16 @@ def stage_hsmm(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 def stage_hsmm_scene(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """TP-HSMM skills of pick_place from expert demos, sequenced and executed at unseen poses."""
     from experiments import hsmm_scenes as H
+    from hsmm import scene_planner, scenes
 
     demos = H.load_demos("pick_place", "", config.hsmm_demos, seed=config.seed)
-    model = H.learn_skills("pick_place", demos, H.Config.n_states, n_iter=H.Config.n_iter, n_init=H.Config.n_init,
+    model = scenes.learn_skills("pick_place", demos, H.Config.n_states, n_iter=H.Config.n_iter, n_init=H.Config.n_init,
                            key=jax.random.key(config.seed))
     batch = min(32, config.hsmm_eval)
-    env = H.make_env("pick_place", batch, config.backend)
+    env = scene_planner.make_env("pick_place", batch, config.backend)
     keys = jax.random.split(jax.random.key(config.seed + 1), config.hsmm_eval)  # not the demos' seed
-    ev = H.evaluate(env, model, keys, "plan", batch=batch)
-    init = H.initial_conditions(env, keys[:4])
+    ev = scene_planner.evaluate(env, model, keys, "plan", batch=batch)
+    init = scene_planner.initial_conditions(env, keys[:4])
     png = H.plot_paths(run_dir / "hsmm_pick_place_paths.png", "pick_place", init, {"plan": ev}, 4)
     return {"demos": config.hsmm_demos, "episodes": config.hsmm_eval, "success_rate": float(np.mean(ev.success)),
             "final_dist_mm_median": float(1e3 * np.median(ev.final_dist)), "plot": str(png)}

@@ -4,7 +4,7 @@
 
 Trains the armdn variant (`--variant`, default the best of the reach sweep) on the scene's
 demonstrations and rolls it out closed loop in the episodes `env.reset(k)` for k in
-split(key(--seed), --episodes), the same episodes (`experiments.hsmm_scenes.evaluate`) on
+split(key(--seed), --episodes), the same episodes (`hsmm.scene_planner.evaluate`) on
 which the TP-HSMM plans are executed. No target change (the hsmm plan is made once at reset).
 Writes side_by_side_<scene>.json with both methods' success (95% Wilson interval) and final
 block distances; the hsmm numbers are read from --hsmm-results (made by `hsmm-scenes` with
@@ -49,9 +49,9 @@ class Config:
 def armdn_episodes(tcfg, state, scene: str, reset_keys, batch: int):
     """(success [n], final_dist [n]) of the armdn policy in the episodes of reset_keys."""
     from armdn.policy import make_policy, policy_params
-    from experiments import hsmm_scenes as H
+    from hsmm import scene_planner
 
-    env = H.make_env(scene, batch)
+    env = scene_planner.make_env(scene, batch)
     pol = make_policy(tcfg.model, how="mean")
     params = policy_params(state.params, state.norm)
     n = int(reset_keys.shape[0])
@@ -62,7 +62,7 @@ def armdn_episodes(tcfg, state, scene: str, reset_keys, batch: int):
         if m < batch and n > batch:
             keys = jax.numpy.concatenate([keys, reset_keys[:batch - m]])
         tiled = jax.tree.map(lambda x: jax.numpy.broadcast_to(x, (keys.shape[0],) + x.shape), params)
-        ep = H.run_episodes(env, pol, tiled, keys)
+        ep = scene_planner.run_episodes(env, pol, tiled, keys)
         succ.append(np.asarray(ep.success)[:m])
         dist.append(np.asarray(ep.final_dist)[:m])
     return np.concatenate(succ), np.concatenate(dist)
@@ -73,7 +73,7 @@ def run(config: Config) -> dict[str, Any]:
 
     console = Console()
     demos, n = A.load_demos(config.scene, config.demos, 50)
-    tcfg = A.train_config(config.variant, int(np.asarray(demos.phi).shape[-1]))
+    tcfg = A.train_config(config.variant, config.scene)
     tcfg = dataclasses.replace(tcfg, n_steps=config.n_steps)
     t0 = time.perf_counter()
     with console.status(f"training armdn {config.variant} on {n} {config.scene} demonstrations ..."):

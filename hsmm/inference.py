@@ -1,6 +1,6 @@
 """HSMM inference kernels: forward, Viterbi and forward-backward as `lax.scan` recursions.
 
-Definitions follow `HSMM_SPEC.md` (segmentations, complete vs censored ending, masks, padding
+Definitions follow `hsmm/SPEC.md` (segmentations, complete vs censored ending, masks, padding
 with `length`). A segmentation (k_1, d_1) ... (k_n, d_n) of steps 0..L-1 has probability
 
     P = pi_{k_1} p_{k_1}(d_1) prod_{i>=2} a_{k_{i-1} k_i} p_{k_i}(d_i) prod_{t observed} b_{s_t}(xi_t),
@@ -32,8 +32,9 @@ How the recursions run (one `lax.scan` step per time step, O(K (D + K)) work eac
   log-likelihoods) and predecessor.
 * Layouts. The forward and Viterbi recursions run with the messages either shifted by one
   slot per step (`_shifted_scan`) or in a ring buffer written one row per step (`_ring_scan`);
-  `_LAYOUT` picks one ("auto": shifted on CPUs, the ring on GPUs), both are tested, and
-  `experiments/bench_hsmm.py` times both.
+  the `layout` argument of `forward` and `viterbi` picks one ("auto", the default: shifted on
+  CPUs, the ring on GPUs); both give the same results (tested) and `experiments/bench_hsmm.py`
+  times both.
 
 -inf is handled without NaN (never -inf - -inf, guarded log-sum-exp), also in gradients: the
 kernels are differentiable in the parameters and in `log_lik`.
@@ -58,9 +59,9 @@ NORMALISATION_TOL = 1e-3
 # Partial unroll of the forward and Viterbi time scans (fewer loop iterations, compile size
 # independent of T); the posterior's scans, which stack [D, K] messages, run faster without.
 _UNROLL = 2
-# How the forward and Viterbi kernels lay out the in-progress segment messages ("ring",
-# "shifted" or "auto", see `_segment_scan`); the posterior always shifts (it keeps them).
-_LAYOUT = "auto"
+# How the forward and Viterbi kernels may lay out the in-progress segment messages (the `layout`
+# argument, see `_segment_scan`); the posterior always shifts (it keeps them).
+LAYOUTS = ("auto", "shifted", "ring")
 
 
 class HSMMParams(NamedTuple):
@@ -325,9 +326,7 @@ def _segment_scan(p: _Prepared, weights: Array, reduce: Reduce, layout: str, unr
              "shifted": lambda p, w: _shifted_scan(p, w, reduce, unroll=unroll)}
     if layout == "auto":
         return lax.platform_dependent(p, weights, cpu=scans[_auto_layout("cpu")], default=scans[_auto_layout("gpu")])
-    if layout not in scans:
-        raise ValueError(f"layout: expected 'auto', 'ring' or 'shifted', got {layout!r}")
-    return scans[layout](p, weights)
+    return scans[_check_layout(layout)](p, weights)
 
 
 def _max(x: Array, axis: int) -> Array:
@@ -487,6 +486,12 @@ def _check_log_probs(name: str, x: np.ndarray, axis: int, allow_zero_rows: bool 
                          f"expected 1 (within {NORMALISATION_TOL})")
 
 
+def _check_layout(layout: str) -> str:
+    if not isinstance(layout, str) or layout not in LAYOUTS:
+        raise ValueError(f"layout: expected one of {LAYOUTS}, got {layout!r}")
+    return layout
+
+
 def _validate(params, log_lik, mask, length):
     if not isinstance(params, HSMMParams):
         if isinstance(params, tuple) and len(params) == 3:
@@ -539,7 +544,7 @@ def _validate(params, log_lik, mask, length):
 
 
 def forward(params: HSMMParams, log_lik: Array, mask: Array | None = None,
-            length: Array | int | None = None, censored: bool = False) -> ForwardResult:
+            length: Array | int | None = None, censored: bool = False, *, layout: str = "auto") -> ForwardResult:
     """HSMM forward recursion: alpha, occupancy and the log-likelihood of one sequence.
 
     alpha_t(k) = sum_{d=1..D} start_{t-d+1}(k) p_k(d) prod_{u=t-d+1..t} b_k(xi_u), with
@@ -553,30 +558,37 @@ def forward(params: HSMMParams, log_lik: Array, mask: Array | None = None,
       mask: [T] bool, True where xi_t is observed (default all True).
       length: int (may be traced under vmap), 1 <= length <= T; steps >= length are padding.
       censored: if True the last segment may continue past length - 1 (survival S instead of p).
+      layout: how the in-progress segment messages [D, K] are kept from step to step, which
+        changes the speed, not the results: "shifted" (moved by one duration slot per step),
+        "ring" (a ring buffer, one row written per step: fewer bytes moved, faster on GPUs) or
+        "auto" (shifted on CPUs, the ring elsewhere, chosen when the kernel is lowered).
 
     Returns:
       ForwardResult(log_alpha [T, K], log_occupancy [T, K], log_likelihood []).
 
     Raises:
-      ValueError: on shapes that disagree, D < 1, a wrong mask, length outside [1, T], or (for
-        concrete arrays) probabilities that do not normalise, a finite diagonal of log_trans,
-        NaN or +inf at observed steps of log_lik.
+      ValueError: on shapes that disagree, D < 1, a wrong mask, length outside [1, T], a layout
+        other than "auto", "shifted" or "ring", or (for concrete arrays) probabilities that do
+        not normalise, a finite diagonal of log_trans, NaN or +inf at observed steps of log_lik.
     """
+    layout = _check_layout(layout)
     params, mask, length = _validate(params, log_lik, mask, length)
-    return _forward_kernel(params, log_lik, mask, length, censored=bool(censored), layout=_LAYOUT)
+    return _forward_kernel(params, log_lik, mask, length, censored=bool(censored), layout=layout)
 
 
 def viterbi(params: HSMMParams, log_lik: Array, mask: Array | None = None,
-            length: Array | int | None = None, censored: bool = False) -> ViterbiResult:
+            length: Array | int | None = None, censored: bool = False, *, layout: str = "auto") -> ViterbiResult:
     """Most probable segmentation (HSMM Viterbi): delta_t(k) = max_d max_h delta_{t-d}(h) a_hk
     p_k(d) prod_{u=t-d+1..t} b_k(xi_u), then backtracking.
 
     With mask True only at 0 and length - 1 this is the modified Viterbi of the sequencing paper
     (observations only at the start and the goal): the jointly most probable state sequence.
-    Arguments as in `forward`; returns ViterbiResult(states [T] int32, log_prob []).
+    Arguments as in `forward` (`layout`: "auto", "shifted" or "ring", the same results); returns
+    ViterbiResult(states [T] int32, log_prob []).
     """
+    layout = _check_layout(layout)
     params, mask, length = _validate(params, log_lik, mask, length)
-    return _viterbi_kernel(params, log_lik, mask, length, censored=bool(censored), layout=_LAYOUT)
+    return _viterbi_kernel(params, log_lik, mask, length, censored=bool(censored), layout=layout)
 
 
 def posterior(params: HSMMParams, log_lik: Array, mask: Array | None = None,

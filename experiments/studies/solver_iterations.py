@@ -36,7 +36,7 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 def row_actions(env, keys, checkpoint: str = "", skills: str = "") -> dict[str, np.ndarray]:
     """{row: actions [n, horizon, 8]} for the benchmark's rows in the episodes of `keys`."""
     from experiments import bench_closed_loop as CL
-    from experiments import hsmm_scenes as H
+    from hsmm import scenes
 
     n, horizon = int(keys.shape[0]), int(env.config.horizon)
     _, home = CL.hold_policy(env)
@@ -44,7 +44,7 @@ def row_actions(env, keys, checkpoint: str = "", skills: str = "") -> dict[str, 
     rows = {"raw MJX": np.broadcast_to(np.asarray(home), (n, horizon, 8)),
             "armdn": np.asarray(CL.make_run(env, pol, horizon, actions=True)(params, keys)[2])}
     if skills:  # the benchmark's planning (in chunks on the CPU)
-        rows["hsmm plan"] = np.asarray(CL.hsmm_plans(env, H.load_model(skills), keys, n_runs=1)[1])
+        rows["hsmm plan"] = np.asarray(CL.hsmm_plans(env, scenes.load_model(skills), keys, n_runs=1)[1])
     return rows
 
 

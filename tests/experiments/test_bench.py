@@ -132,11 +132,11 @@ def test_closed_loop_suite_runs_every_row_and_resumes_without_rerunning(tmp_path
     """The smoke suite in pick_place with learned skills: every row is measured once, the ratios
     are those of the medians, and --resume keeps the finished cases instead of timing them again."""
     from experiments import bench_closed_loop as CL
-    from experiments import hsmm_scenes as H
+    from hsmm import scenes
 
-    demos = H.load_demos("pick_place", str(EXAMPLE), n=4)
-    skills = H.save_model(tmp_path / "skills_pick_place.npz",
-                          H.learn_skills("pick_place", demos, (4, 2, 3, 2, 3), n_iter=3, n_init=1))
+    demos = scenes.load_demos("pick_place", str(EXAMPLE), n=4)
+    skills = scenes.save_model(tmp_path / "skills_pick_place.npz",
+                               scenes.learn_skills("pick_place", demos, (4, 2, 3, 2, 3), n_iter=3, n_init=1))
     recs = CL.run("smoke", tmp_path, scenes=("pick_place",), hsmm_skills={"pick_place": str(skills)})
     by = {r["policy"]: r for r in recs}
     assert set(by) == {"C MuJoCo fixed targets", "C MuJoCo + armdn (jitted JAX per step)", "hsmm plan (planning)",
@@ -166,14 +166,15 @@ def test_chunked_cpu_plans_are_the_plans_of_the_whole_batch(tmp_path, monkeypatc
     """On the CPU the benchmark plans in chunks (the last one padded): the same plans as one call."""
     import envs
     from experiments import bench_closed_loop as CL
-    from experiments import hsmm_scenes as H
+    from hsmm import scene_planner, scenes
 
-    model = H.learn_skills("pick_place", H.load_demos("pick_place", str(EXAMPLE), n=4), (4, 2, 3, 2, 3),
-                           n_iter=3, n_init=1)
+    model = scenes.learn_skills("pick_place", scenes.load_demos("pick_place", str(EXAMPLE), n=4), (4, 2, 3, 2, 3),
+                                n_iter=3, n_init=1)
     env = envs.make("pick_place", impl="warp", max_batch=3, horizon=5)
     keys = CL.episode_keys(3)
     monkeypatch.setattr(CL, "CPU_PLAN_CHUNK", 2)
     rec, acts = CL.hsmm_plans(env, model, keys, n_runs=1)
     assert rec["sizes"]["batch"] == 2 and acts.shape == (3, 5, 8)
-    init = H.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
-    np.testing.assert_allclose(np.asarray(acts), np.asarray(H.plan_batch(model, env, init).actions), atol=1e-5)
+    init = scene_planner.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
+    np.testing.assert_allclose(np.asarray(acts), np.asarray(scene_planner.plan_batch(model, env, init).actions),
+                               atol=1e-5)

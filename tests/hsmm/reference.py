@@ -1,4 +1,4 @@
-"""Independent numpy references for the HSMM kernels (float64, straight from HSMM_SPEC.md).
+"""Independent numpy references for the HSMM kernels (float64, straight from hsmm/SPEC.md).
 
 * `brute_force`: enumerates every segmentation of a tiny sequence and sums / maximises P.
 * `forward_ref`, `posterior_ref`, `viterbi_ref`: the explicit O(T K D) recursions over segment

@@ -18,10 +18,10 @@ FORWARD_FIELDS = ("log_alpha", "log_occupancy", "log_likelihood")
 POSTERIOR_FIELDS = ("log_gamma", "log_trans_counts", "log_dur_counts", "log_init_counts", "log_likelihood")
 
 
-@pytest.fixture(autouse=True, params=["shifted", "ring"])
-def layout(request, monkeypatch):
-    """Every test runs with both message layouts of the forward and Viterbi kernels."""
-    monkeypatch.setattr(hsmm.inference, "_LAYOUT", request.param)
+@pytest.fixture(params=["shifted", "ring"])
+def layout(request):
+    """The `layout` argument of `hsmm.forward` and `hsmm.viterbi`: a test that takes this fixture
+    runs with both message layouts and passes it to every forward / Viterbi call."""
     return request.param
 
 
@@ -69,7 +69,7 @@ def _check_viterbi(params, ll, mask, L, censored, res, expected_log_prob, rtol):
 @pytest.mark.parametrize("censored", [False, True])
 @pytest.mark.parametrize("mask_kind", ["all", "random", "first_last"])
 @pytest.mark.parametrize("L", [7, 5])
-def test_matches_brute_force(x64, censored, mask_kind, L):
+def test_matches_brute_force(x64, censored, mask_kind, L, layout):
     rng = np.random.default_rng(100 * L + 10 * censored + len(mask_kind))
     T, K, D = 7, 3, 3
     params = _params(rng, K, D)
@@ -78,9 +78,9 @@ def test_matches_brute_force(x64, censored, mask_kind, L):
     bf = ref.brute_force(params, ll, mask, L, censored)
     assert np.isfinite(bf["log_likelihood"])
 
-    fw = hsmm.forward(params, ll, mask, L, censored)
+    fw = hsmm.forward(params, ll, mask, L, censored, layout=layout)
     po = hsmm.posterior(params, ll, mask, L, censored)
-    vi = hsmm.viterbi(params, ll, mask, L, censored)
+    vi = hsmm.viterbi(params, ll, mask, L, censored, layout=layout)
     tol = dict(rtol=1e-9, atol=1e-9)
     assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: bf[f] for f in FORWARD_FIELDS}, **tol)
     assert_trees_close({f: getattr(po, f) for f in POSTERIOR_FIELDS}, {f: bf[f] for f in POSTERIOR_FIELDS}, **tol)
@@ -89,13 +89,13 @@ def test_matches_brute_force(x64, censored, mask_kind, L):
     # and alpha / occupancy do not depend on `censored`.
     np.testing.assert_allclose(logsumexp(np.asarray(fw.log_occupancy)[L - 1]),
                                ref.brute_force(params, ll, mask, L, True)["log_likelihood"], rtol=1e-9)
-    other = hsmm.forward(params, ll, mask, L, not censored)
+    other = hsmm.forward(params, ll, mask, L, not censored, layout=layout)
     assert_trees_close(other.log_alpha, fw.log_alpha, rtol=0, atol=0)
     assert_trees_close(other.log_occupancy, fw.log_occupancy, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("K,D,T", [(2, 1, 5), (3, 5, 4), (1, 4, 4)])
-def test_brute_force_edge_sizes(x64, K, D, T):
+def test_brute_force_edge_sizes(x64, K, D, T, layout):
     """D = 1 (a forced alternation), D > T (also censored), a single state (one segment)."""
     rng = np.random.default_rng(K * 100 + D * 10 + T)
     params = _params(rng, K, D, zeros=False)
@@ -103,37 +103,38 @@ def test_brute_force_edge_sizes(x64, K, D, T):
     mask = np.ones(T, bool)
     for censored in (False, True) if D > T else (False,):
         bf = ref.brute_force(params, ll, mask, T, censored)
-        fw = hsmm.forward(params, ll, censored=censored)
+        fw = hsmm.forward(params, ll, censored=censored, layout=layout)
         po = hsmm.posterior(params, ll, censored=censored)
         assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: bf[f] for f in FORWARD_FIELDS},
                            rtol=1e-9, atol=1e-9)
         assert_trees_close({f: getattr(po, f) for f in POSTERIOR_FIELDS}, {f: bf[f] for f in POSTERIOR_FIELDS},
                            rtol=1e-9, atol=1e-9)
-        _check_viterbi(params, ll, mask, T, censored, hsmm.viterbi(params, ll, censored=censored),
-                       bf["viterbi_log_prob"], 1e-9)
+        _check_viterbi(params, ll, mask, T, censored,
+                       hsmm.viterbi(params, ll, censored=censored, layout=layout), bf["viterbi_log_prob"], 1e-9)
 
 
-def test_brute_force_float32():
+def test_brute_force_float32(layout):
     rng = np.random.default_rng(7)
     T, K, D, L = 7, 3, 3, 6
     params = _params(rng, K, D, np.float32)
     mask = _mask("random", T, L, rng)
     ll = _garbage((rng.normal(size=(T, K)) * 2).astype(np.float32), mask, L)
     bf = ref.brute_force(params, ll, mask, L, False)
-    fw = hsmm.forward(params, ll, mask, L)
+    fw = hsmm.forward(params, ll, mask, L, layout=layout)
     po = hsmm.posterior(params, ll, mask, L)
     assert fw.log_alpha.dtype == jnp.float32 and po.log_gamma.dtype == jnp.float32
     assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: bf[f] for f in FORWARD_FIELDS},
                        rtol=1e-5, atol=1e-5)
     assert_trees_close({f: getattr(po, f) for f in POSTERIOR_FIELDS}, {f: bf[f] for f in POSTERIOR_FIELDS},
                        rtol=1e-5, atol=1e-5)
-    _check_viterbi(params, ll, mask, L, False, hsmm.viterbi(params, ll, mask, L), bf["viterbi_log_prob"], 1e-5)
+    _check_viterbi(params, ll, mask, L, False, hsmm.viterbi(params, ll, mask, L, layout=layout),
+                   bf["viterbi_log_prob"], 1e-5)
 
 
 # ----------------------------------------------------------------------------------------------
 # -inf handling
 
-def test_zero_probability_parameters_give_no_nan(x64):
+def test_zero_probability_parameters_give_no_nan(x64, layout):
     """-inf rows of log_trans, zero initial and zero duration probabilities; a finite diagonal
     given under jit (no value checks there) is ignored as the spec says."""
     rng = np.random.default_rng(3)
@@ -144,34 +145,35 @@ def test_zero_probability_parameters_give_no_nan(x64):
     params = params._replace(log_trans=lt)
     ll = rng.normal(size=(T, K))
     bf = ref.brute_force(params, ll)
-    fw, po = hsmm.forward(params, ll), hsmm.posterior(params, ll)
+    fw, po = hsmm.forward(params, ll, layout=layout), hsmm.posterior(params, ll)
     assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: bf[f] for f in FORWARD_FIELDS},
                        rtol=1e-9, atol=1e-9)
     assert_trees_close({f: getattr(po, f) for f in POSTERIOR_FIELDS}, {f: bf[f] for f in POSTERIOR_FIELDS},
                        rtol=1e-9, atol=1e-9)
     finite_diag = params._replace(log_trans=np.where(np.eye(K, dtype=bool), 0.0, lt))
-    jitted = jax.jit(lambda p, x: (hsmm.forward(p, x), hsmm.posterior(p, x), hsmm.viterbi(p, x)))
+    jitted = jax.jit(lambda p, x: (hsmm.forward(p, x, layout=layout), hsmm.posterior(p, x),
+                                   hsmm.viterbi(p, x, layout=layout)))
     out = jitted(finite_diag, ll)
-    assert_trees_close(out, (fw, po, hsmm.viterbi(params, ll)), rtol=1e-12, atol=1e-12)
+    assert_trees_close(out, (fw, po, hsmm.viterbi(params, ll, layout=layout)), rtol=1e-12, atol=1e-12)
 
 
-def test_impossible_sequence_is_minus_inf_without_nan(x64):
+def test_impossible_sequence_is_minus_inf_without_nan(x64, layout):
     """Two states, D = 1, the first segment is in state 1 (pi_0 = 0), which has no successor:
     no segmentation of T = 4 steps has probability > 0."""
     params = HSMMParams(np.array([-np.inf, 0.0]), np.array([[-np.inf, 0.0], [-np.inf, -np.inf]]), np.zeros((2, 1)))
     ll = np.zeros((4, 2))
     assert not np.isfinite(ref.brute_force(params, ll)["log_likelihood"])
     for censored in (False, True):
-        fw = hsmm.forward(params, ll, censored=censored)
+        fw = hsmm.forward(params, ll, censored=censored, layout=layout)
         po = hsmm.posterior(params, ll, censored=censored)
-        vi = hsmm.viterbi(params, ll, censored=censored)
+        vi = hsmm.viterbi(params, ll, censored=censored, layout=layout)
         for leaf in jax.tree_util.tree_leaves((fw, po, vi)):
             assert not np.isnan(np.asarray(leaf)).any()
         assert fw.log_likelihood == -np.inf and po.log_likelihood == -np.inf and vi.log_prob == -np.inf
         assert np.all(np.asarray(po.log_gamma) == -np.inf)
 
 
-def test_minus_inf_emissions_at_observed_steps(x64):
+def test_minus_inf_emissions_at_observed_steps(x64, layout):
     """log b = -inf (a zero likelihood) at observed steps is allowed and means probability 0."""
     rng = np.random.default_rng(11)
     T, K, D = 6, 3, 3
@@ -183,14 +185,15 @@ def test_minus_inf_emissions_at_observed_steps(x64):
     assert_trees_close({f: getattr(po, f) for f in POSTERIOR_FIELDS}, {f: bf[f] for f in POSTERIOR_FIELDS},
                        rtol=1e-9, atol=1e-9)
     assert np.asarray(po.log_gamma)[2, 1] == -np.inf
-    fw = hsmm.forward(params, ll)
+    fw = hsmm.forward(params, ll, layout=layout)
     assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: bf[f] for f in FORWARD_FIELDS},
                        rtol=1e-9, atol=1e-9)
     mask = np.ones(T, bool)
-    _check_viterbi(params, ll, mask, T, False, hsmm.viterbi(params, ll), bf["viterbi_log_prob"], 1e-9)
+    _check_viterbi(params, ll, mask, T, False, hsmm.viterbi(params, ll, layout=layout), bf["viterbi_log_prob"],
+                   1e-9)
 
 
-def test_minus_inf_emissions_medium_size(x64):
+def test_minus_inf_emissions_medium_size(x64, layout):
     """-inf emissions scattered over T = 200 (segments of D = 40 cut short, in several chunks of
     the ring layout): forward and Viterbi agree with the explicit recursion."""
     rng = np.random.default_rng(12)
@@ -201,11 +204,11 @@ def test_minus_inf_emissions_medium_size(x64):
     mask = np.ones(T, bool)
     fr = ref.forward_ref(params, ll, mask, T, False)
     vr = ref.viterbi_ref(params, ll, mask, T, False)
-    fw = hsmm.forward(params, ll)
+    fw = hsmm.forward(params, ll, layout=layout)
     assert np.isfinite(fr["log_likelihood"])
     assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: fr[f] for f in FORWARD_FIELDS},
                        rtol=1e-8, atol=1e-8)
-    _check_viterbi(params, ll, mask, T, False, hsmm.viterbi(params, ll), vr["log_prob"], 1e-9)
+    _check_viterbi(params, ll, mask, T, False, hsmm.viterbi(params, ll, layout=layout), vr["log_prob"], 1e-9)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -213,7 +216,7 @@ def test_minus_inf_emissions_medium_size(x64):
 
 @pytest.mark.parametrize("censored,mask_kind,L", [(False, "random", 200), (True, "all", 173),
                                                   (False, "first_last", 150)])
-def test_matches_explicit_recursion(x64, censored, mask_kind, L):
+def test_matches_explicit_recursion(x64, censored, mask_kind, L, layout):
     rng = np.random.default_rng(L)
     T, K, D = 200, 10, 40
     params = _params(rng, K, D)
@@ -222,9 +225,9 @@ def test_matches_explicit_recursion(x64, censored, mask_kind, L):
     fr = ref.forward_ref(params, ll, mask, L, censored)
     pr = ref.posterior_ref(params, ll, mask, L, censored)
     vr = ref.viterbi_ref(params, ll, mask, L, censored)
-    fw = hsmm.forward(params, ll, mask, L, censored)
+    fw = hsmm.forward(params, ll, mask, L, censored, layout=layout)
     po = hsmm.posterior(params, ll, mask, L, censored)
-    vi = hsmm.viterbi(params, ll, mask, L, censored)
+    vi = hsmm.viterbi(params, ll, mask, L, censored, layout=layout)
     tol = dict(rtol=1e-8, atol=1e-8)
     assert_trees_close({f: getattr(fw, f) for f in FORWARD_FIELDS}, {f: fr[f] for f in FORWARD_FIELDS}, **tol)
     assert_trees_close({f: getattr(po, f) for f in POSTERIOR_FIELDS}, {f: pr[f] for f in POSTERIOR_FIELDS}, **tol)
@@ -242,7 +245,7 @@ def test_matches_explicit_recursion(x64, censored, mask_kind, L):
     assert abs(float(po32.log_likelihood) - pr["log_likelihood"]) < 1e-5 * abs(pr["log_likelihood"]) + 1e-3
 
 
-def test_modified_viterbi_left_right_chain():
+def test_modified_viterbi_left_right_chain(layout):
     """Only the start and the goal observed: a left-right chain must be traversed in order, with
     durations that maximise prod p_k(d_k) (checked by enumerating the duration splits)."""
     K, D, L = 4, 12, 20
@@ -256,7 +259,7 @@ def test_modified_viterbi_left_right_chain():
     ll[0] = [0.0, -30.0, -30.0, -30.0]  # start: state 0
     ll[L - 1] = [-30.0, -30.0, -30.0, 0.0]  # goal: state 3
     mask = np.isin(np.arange(L), [0, L - 1])
-    vi = hsmm.viterbi(params, ll, mask)
+    vi = hsmm.viterbi(params, ll, mask, layout=layout)
     best, best_split = -np.inf, None
     for d in np.ndindex(D, D, D):
         d4 = L - (np.array(d) + 1).sum()
@@ -273,7 +276,7 @@ def test_modified_viterbi_left_right_chain():
 # ----------------------------------------------------------------------------------------------
 # batching, tracing, gradients
 
-def test_vmap_over_padded_batch_equals_single_calls():
+def test_vmap_over_padded_batch_equals_single_calls(layout):
     rng = np.random.default_rng(5)
     T, K, D = 7, 3, 3  # the sizes of test_brute_force_float32, whose single-call kernels are compiled
     params = _params(rng, K, D, np.float32)
@@ -284,8 +287,9 @@ def test_vmap_over_padded_batch_equals_single_calls():
         def run(x, m, n):
             if censored:  # one kernel suffices to check that `censored` survives vmap
                 return hsmm.posterior(params, x, m, n, censored)
-            return (hsmm.forward(params, x, m, n, censored), hsmm.posterior(params, x, m, n, censored),
-                    hsmm.viterbi(params, x, m, n, censored))
+            return (hsmm.forward(params, x, m, n, censored, layout=layout),
+                    hsmm.posterior(params, x, m, n, censored),
+                    hsmm.viterbi(params, x, m, n, censored, layout=layout))
 
         batched = jax.vmap(run)(lls, masks, lengths)
         for b in range(len(lengths)):
@@ -293,17 +297,17 @@ def test_vmap_over_padded_batch_equals_single_calls():
             assert_trees_close(jax.tree_util.tree_map(lambda a: a[b], batched), single, rtol=1e-5, atol=1e-5)
 
 
-def test_traced_length_under_jit():
+def test_traced_length_under_jit(layout):
     rng = np.random.default_rng(8)
     params = _params(rng, 3, 4, np.float32)
     ll = rng.normal(size=(9, 3)).astype(np.float32)
-    f = jax.jit(lambda x, n: hsmm.forward(params, x, length=n).log_likelihood)
+    f = jax.jit(lambda x, n: hsmm.forward(params, x, length=n, layout=layout).log_likelihood)
     for n in (9, 4, 1):
         np.testing.assert_allclose(float(f(ll, n)), ref.forward_ref(params, ll, length=n)["log_likelihood"],
                                    rtol=1e-5)
 
 
-def test_gradient_matches_finite_differences(x64):
+def test_gradient_matches_finite_differences(x64, layout):
     """jax.grad of the log-likelihood (through the scan) equals central differences, and stays
     finite with -inf parameters and NaN in the ignored parts of log_lik."""
     rng = np.random.default_rng(21)
@@ -312,7 +316,7 @@ def test_gradient_matches_finite_differences(x64):
     mask = _mask("random", T, L, rng)
     ll = _garbage(rng.normal(size=(T, K)), mask, L)
     for censored in (False, True):
-        f = jax.jit(lambda p, x: hsmm.forward(p, x, mask, L, censored).log_likelihood)
+        f = jax.jit(lambda p, x: hsmm.forward(p, x, mask, L, censored, layout=layout).log_likelihood)
         grads = jax.grad(f, argnums=(0, 1))(params, ll)
         for g in jax.tree_util.tree_leaves(grads):
             assert np.all(np.isfinite(np.asarray(g)))
@@ -343,7 +347,7 @@ def _sample_hsmm(rng, log_init, log_trans, log_dur, T):
     return np.array(states[:T])
 
 
-def test_stability_long_sequence_float32():
+def test_stability_long_sequence_float32(layout):
     """T = 10,000, K = 50, float32: finite results, gamma rows sum to 1, and the float32
     log-likelihood, filtered occupancy and last smoothed marginal agree with a float64 run (no
     precision lost as T grows)."""
@@ -356,14 +360,16 @@ def test_stability_long_sequence_float32():
     ll64 = -0.5 * (x[:, None] - centres[None, :]) ** 2 - 0.5 * np.log(2 * np.pi)
     p32 = HSMMParams(*(np.asarray(a, np.float32) for a in params))
     ll32 = ll64.astype(np.float32)
-    fw, po, vi = hsmm.forward(p32, ll32), hsmm.posterior(p32, ll32), hsmm.viterbi(p32, ll32)
+    fw = hsmm.forward(p32, ll32, layout=layout)
+    po = hsmm.posterior(p32, ll32)
+    vi = hsmm.viterbi(p32, ll32, layout=layout)
     assert np.isfinite(float(fw.log_likelihood)) and np.isfinite(float(vi.log_prob))
     assert not np.isnan(np.asarray(fw.log_occupancy)).any() and not np.isnan(np.asarray(po.log_gamma)).any()
     np.testing.assert_allclose(logsumexp(np.asarray(po.log_gamma, np.float64), axis=1), 0.0, atol=1e-3)
     occ = np.asarray(fw.log_occupancy, np.float64)
     assert np.all(np.isfinite(logsumexp(occ, axis=1)))
     with enable_x64():
-        fw64 = hsmm.forward(params, ll64)
+        fw64 = hsmm.forward(params, ll64, layout=layout)
         ll_ref = float(fw64.log_likelihood)
         occ_ref = np.asarray(fw64.log_occupancy)
         alpha_last = np.asarray(fw64.log_alpha)[-1]
@@ -501,8 +507,6 @@ def test_benchmark_baselines_and_batched_suite_run():
 def test_auto_layout_matches_both_layouts(x64):
     """The default layout ("auto", chosen per platform when lowered) gives the results of both
     explicit layouts, also under vmap and in gradients."""
-    from hsmm import inference
-
     rng = np.random.default_rng(31)
     T, K, D = 30, 4, 6
     params = _params(rng, K, D)
@@ -511,12 +515,19 @@ def test_auto_layout_matches_both_layouts(x64):
     masks = np.ones((3, T), bool)
     out = {}
     for layout in ("auto", "shifted", "ring"):
-        fw = jax.vmap(lambda x, m, n, lay=layout: inference._forward_kernel(params, x, m, n, False, lay))(
-            lls, masks, lengths)
-        vi = jax.vmap(lambda x, m, n, lay=layout: inference._viterbi_kernel(params, x, m, n, False, lay))(
-            lls, masks, lengths)
-        g = jax.grad(lambda x, lay=layout: inference._forward_kernel(params, x, masks[0], 30, True, lay).log_likelihood)(
+        fw = jax.vmap(lambda x, m, n, lay=layout: hsmm.forward(params, x, m, n, layout=lay))(lls, masks, lengths)
+        vi = jax.vmap(lambda x, m, n, lay=layout: hsmm.viterbi(params, x, m, n, layout=lay))(lls, masks, lengths)
+        g = jax.grad(lambda x, lay=layout: hsmm.forward(params, x, masks[0], 30, True, layout=lay).log_likelihood)(
             lls[0])
         out[layout] = (fw, vi, g)
+    assert_trees_close(hsmm.forward(params, lls[0]), hsmm.forward(params, lls[0], layout="auto"), rtol=0)  # default
     for layout in ("shifted", "ring"):
         assert_trees_close(out["auto"], out[layout], rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("fn", [hsmm.forward, hsmm.viterbi], ids=["forward", "viterbi"])
+@pytest.mark.parametrize("bad", ["Ring", "", None, 1])
+def test_unknown_layout_is_a_value_error_naming_it(fn, bad):
+    p, ll = _valid()
+    with pytest.raises(ValueError, match=r"layout: expected one of \('auto', 'shifted', 'ring'\)"):
+        fn(p, ll, layout=bad)

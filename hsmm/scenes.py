@@ -1,0 +1,263 @@
+"""TP-HSMM skills of the MJX Sawyer scenes (pick_place, stack) learned from demonstrations.
+
+The skill learning of "Fast Learning and Sequencing of Object-centric Manipulation Skills"
+(Rozo, Guo et al.) in the scenes of `envs`:
+
+* Task space. A demonstration step is the point xi = (p [3], g, s): p the commanded
+  end-effector position (FK of the joint targets), g the gripper command, s in [0, 1] the
+  progress of the wrist rotation from the home orientation R_0 to the grasp orientation R_g
+  (s = angle(R_0, R) / angle(R_0, R_g)); `task_space`.
+* Frames. (A_p, b_p) from the demonstrations' frames_A / frames_b act on p and leave (g, s)
+  unchanged (`frames5`); each skill sees some of the scene's frames (`skill_frames`): reach,
+  grasp: (world, object); transport: (object, target); place, release: (target).
+* Segmentation. The expert's phase labels (reach, grasp, transport, place, release) cut every
+  demonstration into one segment per skill (`segment`).
+* Learning. Each skill is a TP-HSMM fitted to its segments only (`hsmm.learn.fit`, k-means
+  initialisation with restarts); `learn_skills` returns a `SceneModel`. The grasp has two modes
+  (from above, from the side): one reach and one release skill hold both modes (their paths
+  differ: descent from above or from the side, retreat up or back), and the grasp skill's two
+  modes lie 6 mm apart in position; each state is labelled by the fraction of side-grasp data it
+  explains (`SceneModel.side_fraction`), which the planner (`hsmm.scene_planner`) uses to keep a
+  plan in one mode.
+* Skill files. `save_model` / `load_model`: one .npz of arrays (no pickles) with a JSON `meta`.
+
+Planning, execution and evaluation of the learned skills in scene episodes:
+`hsmm.scene_planner`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import data, expert, sawyer
+from hsmm import gaussian, learn, tpgmm
+
+SCENES = ("pick_place", "stack")
+SKILL_NAMES = ("reach", "grasp", "transport", "place", "release")
+D_DATA = 5  # (x, y, z, gripper, rotation progress)
+ABOVE, SIDE = 0, 1
+MODE_SHARE = 0.25  # a state belongs to a grasp mode when at least this share of its data has that mode
+MAX_DEMOS = 50  # demonstrations per scene the skills are learned from, at most
+
+
+def check_scene(scene: str) -> str:
+    """Return `scene` if it is one of SCENES; ValueError naming `scene` otherwise."""
+    if scene not in SCENES:
+        raise ValueError(f"scene: expected one of {SCENES}, got {scene!r}")
+    return scene
+
+
+def check_n_demos(n: int) -> int:
+    """Return `n` as int if it lies in 1..MAX_DEMOS; ValueError naming `n` otherwise."""
+    if not 1 <= int(n) <= MAX_DEMOS:
+        raise ValueError(f"n: expected 1..{MAX_DEMOS} demonstrations, got {n}")
+    return int(n)
+
+
+# --------------------------------------------------------------------------- demonstrations
+
+
+def load_demos(scene: str, path: str | Path, n: int = MAX_DEMOS) -> data.Demos:
+    """The first n demonstrations of the scene's dataset at `path` (`envs.data.load`).
+
+    Raises:
+      ValueError: unknown scene, n outside 1..50, a missing / invalid file, a dataset of another
+        scene or with fewer than n demonstrations.
+    """
+    check_scene(scene)
+    n = check_n_demos(n)
+    demos = data.load(path)
+    if str(demos.task) != scene:
+        raise ValueError(f"{path}: expected a {scene} dataset, got task {str(demos.task)!r}")
+    if len(demos.lengths) < n:
+        raise ValueError(f"{path}: expected at least {n} demonstrations, got {len(demos.lengths)}")
+    return data.Demos(*(x[:n] if np.ndim(x) and x.shape[0] == len(demos.lengths) and k not in
+                        ("phase_names", "frame_names") else x for k, x in demos._asdict().items()))
+
+
+def rotation_angle(r0: jax.Array, r1: jax.Array) -> jax.Array:
+    """Geodesic angle between rotations: arccos((tr(R0^T R1) - 1) / 2)."""
+    return jnp.arccos(jnp.clip((jnp.trace(r0.T @ r1) - 1.0) / 2.0, -1.0, 1.0))
+
+
+def task_space(demos: data.Demos) -> np.ndarray:
+    """World data xi_t = (FK position of the joint targets [3], gripper command, rotation progress s) [N, T, 5].
+
+    s_t = angle(R_0, R_t) / angle(R_0, R_g) (clipped to [0, 1]), R_t the FK rotation of the
+    targets, R_0 the first, R_g the one at the first grasp-phase step: the fraction of the slerp
+    from the home orientation to the grasp orientation (the expert's rotation profile).
+    """
+    kin = sawyer.default_kinematics()
+    q = jnp.asarray(demos.action[..., :7])
+    pos, rot = jax.vmap(jax.vmap(lambda x: sawyer.fk(kin, x)))(q)
+    phase = np.asarray(demos.phase)
+    first_grasp = np.argmax(phase == 1, axis=1)
+    rg = rot[jnp.arange(q.shape[0]), first_grasp]
+    r0 = rot[:, 0]
+    ang = jax.vmap(jax.vmap(rotation_angle, (None, 0)))(r0, rot)
+    total = jax.vmap(rotation_angle)(r0, rg)
+    s = jnp.clip(ang / jnp.maximum(total, 1e-6)[:, None], 0.0, 1.0)
+    return np.concatenate([np.asarray(pos), np.asarray(demos.action[..., 7:8]), np.asarray(s)[..., None]],
+                          axis=-1).astype(np.float32)
+
+
+def skill_frames(scene: str) -> dict[str, tuple[str, ...]]:
+    """Frame names of each skill (the scene's names: world, object, target)."""
+    world, obj, tgt = expert.frame_names(check_scene(scene))
+    return {"reach": (world, obj), "grasp": (world, obj), "transport": (obj, tgt), "place": (tgt,),
+            "release": (tgt,)}
+
+
+def frames5(A3, b3) -> gaussian.Frames:
+    """Frames over xi = (p, g, s) from position frames: A = blockdiag(A3, I_2), b = (b3, 0, 0)."""
+    return gaussian.make_frames(A3, b3, n_extra=D_DATA - 3)
+
+
+def segment(x: np.ndarray, phase: np.ndarray, lengths: np.ndarray, label: int):
+    """The steps of each demo with phase == label, left-aligned and padded: ([N, T_j, d], lengths [N]).
+
+    Raises:
+      ValueError: a demo without that phase, or with it in more than one piece.
+    """
+    rows, lens = [], []
+    for n in range(len(lengths)):
+        idx = np.flatnonzero(phase[n, :lengths[n]] == label)
+        if idx.size == 0 or np.any(np.diff(idx) != 1):
+            raise ValueError(f"demos: demonstration {n} has phase {label} ({SKILL_NAMES[label]}) "
+                             f"{'missing' if idx.size == 0 else 'in several pieces'}")
+        rows.append(x[n, idx])
+        lens.append(idx.size)
+    T = max(lens)
+    out = np.zeros((len(rows), T, x.shape[-1]), np.float32)
+    for n, r in enumerate(rows):
+        out[n, :len(r)] = r
+        out[n, len(r):] = r[-1]
+    return out, np.asarray(lens, np.int32)
+
+
+# --------------------------------------------------------------------------- learning
+
+
+class SceneModel(NamedTuple):
+    """The learned skills of one scene.
+
+    Fields:
+      scene: "pick_place" or "stack".
+      skills: the 5 Skills in SKILL_NAMES order (frames `skill_frames(scene)`).
+      side_fraction: per skill, [K_j] the fraction of the data that state k explains (hard
+        assignment by emission likelihood) coming from side-grasp demonstrations.
+      log_likelihood: per skill, the EM log-likelihood trace [n_iter + 1].
+      frame_names: the scene's frame names (world, object, target).
+    """
+
+    scene: str
+    skills: tuple
+    side_fraction: tuple
+    log_likelihood: tuple
+    frame_names: tuple
+
+
+def learn_skills(scene: str, demos: data.Demos, n_states=(10, 3, 6, 3, 6), *, n_iter: int = 30, n_init: int = 4,
+                 reg: float = 1e-5, key: jax.Array | None = None) -> SceneModel:
+    """Learn the 5 skills separately (each from its phase's segments only) with `hsmm.learn.fit`."""
+    check_scene(scene)
+    key = jax.random.key(0) if key is None else key
+    x = task_space(demos)
+    lengths = np.asarray(demos.lengths)
+    phase = np.asarray(demos.phase)
+    modes = np.asarray(demos.grasp_mode)
+    names = tuple(str(n) for n in demos.frame_names)
+    frames = skill_frames(scene)
+    skills, side, lls = [], [], []
+    for j, name in enumerate(SKILL_NAMES):
+        xs, ls = segment(x, phase, lengths, j)
+        idx = [names.index(f) for f in frames[name]]
+        fr = frames5(np.asarray(demos.frames_A)[:, idx], np.asarray(demos.frames_b)[:, idx])
+        fit = learn.fit(xs, ls, fr, int(n_states[j]), frames[name], init="kmeans", n_iter=n_iter, n_init=n_init,
+                        reg=reg, key=jax.random.fold_in(key, j), time_weight=1.0)
+        skills.append(fit.skill)
+        lls.append(np.asarray(fit.log_likelihood))
+        side.append(_side_fraction(fit.skill, xs, ls, fr, modes))
+    return SceneModel(scene, tuple(skills), tuple(side), tuple(lls), names)
+
+
+def _side_fraction(skill, xs, ls, frames, modes) -> np.ndarray:
+    x_local = tpgmm.local_data(jnp.asarray(xs), frames)
+    ll = jax.vmap(lambda x: learn.demo_log_lik(skill.emissions, x))(x_local)  # [N, T, K]
+    k = np.asarray(jnp.argmax(ll, -1))
+    valid = np.arange(xs.shape[1])[None] < ls[:, None]
+    K = skill.n_states
+    side = np.zeros(K)
+    tot = np.zeros(K)
+    np.add.at(tot, k[valid], 1.0)
+    np.add.at(side, k[valid], np.broadcast_to((modes == SIDE)[:, None], k.shape)[valid].astype(float))
+    return np.where(tot > 0, side / np.maximum(tot, 1), 0.5)
+
+
+# --------------------------------------------------------------------------- skill files
+
+
+_SKILL_ARRAYS = ("log_init", "log_trans", "dur_mean", "dur_std", "log_start", "log_end", "log_exit", "mean_length")
+MODEL_FORMAT = 1
+
+
+def save_model(path: str | Path, model: SceneModel) -> Path:
+    """Write the learned skills to `path` (.npz, no pickles) atomically (temporary file + rename):
+    per skill j the arrays `j/<field>` (emissions, HSMM, side fraction, EM trace) and one JSON
+    `meta` (scene, frame names, each skill's static fields)."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"path: expected a .npz file name, got {str(path)!r}")
+    check_scene(model.scene)
+    arrays, statics = {}, []
+    for j, sk in enumerate(model.skills):
+        arrays |= {f"{j}/{f}": np.asarray(getattr(sk, f)) for f in _SKILL_ARRAYS}
+        arrays |= {f"{j}/emissions.{f}": np.asarray(getattr(sk.emissions, f)) for f in sk.emissions._fields}
+        arrays |= {f"{j}/side_fraction": np.asarray(model.side_fraction[j]),
+                   f"{j}/log_likelihood": np.asarray(model.log_likelihood[j])}
+        statics.append({"frame_names": list(sk.frame_names), "start_states": list(sk.start_states),
+                        "end_states": list(sk.end_states), "max_duration": int(sk.max_duration)})
+    meta = {"format": MODEL_FORMAT, "scene": model.scene, "frame_names": list(model.frame_names), "skills": statics}
+    return data.savez_atomic(path, {"meta": np.asarray(json.dumps(meta)), **arrays})
+
+
+def load_model(path: str | Path) -> SceneModel:
+    """Read skills written by `save_model`.
+
+    Raises:
+      ValueError: a missing, truncated or foreign file, another format version, or arrays whose
+        shapes disagree with the skill's number of states (the file names what is wrong).
+    """
+    arrays = data.load_npz(path, "skills")
+    try:
+        meta = json.loads(str(arrays.pop("meta")))
+        if meta.get("format") != MODEL_FORMAT:
+            raise ValueError(f"format {meta.get('format')!r}, expected {MODEL_FORMAT}")
+        check_scene(meta["scene"])
+        skills, side, lls = [], [], []
+        for j, st in enumerate(meta["skills"]):
+            em = tpgmm.TPGMMParams(*(jnp.asarray(arrays[f"{j}/emissions.{f}"]) for f in tpgmm.TPGMMParams._fields))
+            sk = learn.Skill(em, *(jnp.asarray(arrays[f"{j}/{f}"]) for f in _SKILL_ARRAYS),
+                             frame_names=tuple(st["frame_names"]), start_states=tuple(st["start_states"]),
+                             end_states=tuple(st["end_states"]), max_duration=int(st["max_duration"]))
+            k, p = sk.n_states, len(sk.frame_names)
+            want = {"log_trans": (k, k), "emissions.means": (k, p), "emissions.covs": (k, p), "side_fraction": (k,)}
+            got = {"log_trans": sk.log_trans.shape, "emissions.means": em.means.shape[:2],
+                   "emissions.covs": em.covs.shape[:2], "side_fraction": arrays[f"{j}/side_fraction"].shape}
+            bad = [f"{n} {got[n]} (expected {w})" for n, w in want.items() if tuple(got[n]) != w]
+            if bad or not all(bool(jnp.all(jnp.isfinite(a))) for a in (em.means, em.covs)):
+                raise ValueError(f"skill {j}: " + (", ".join(bad) or "non-finite emission means or covariances"))
+            skills.append(sk)
+            side.append(arrays[f"{j}/side_fraction"])
+            lls.append(arrays[f"{j}/log_likelihood"])
+        if len(skills) != len(SKILL_NAMES):
+            raise ValueError(f"{len(skills)} skills, expected {len(SKILL_NAMES)} ({SKILL_NAMES})")
+        return SceneModel(meta["scene"], tuple(skills), tuple(side), tuple(lls), tuple(meta["frame_names"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable skills file ({type(e).__name__}: {e})") from None
