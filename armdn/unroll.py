@@ -259,7 +259,9 @@ class Generated(NamedTuple):
     Fields:
       q: [horizon + 1, n_dq] joint positions, q_0 the start, q_{t+1} = q_t + delta q_{t+1}
         (open loop) or the measured position (closed loop).
-      targets: [horizon, n_dq] joint targets q_t + predicted delta q_{t+1} sent at step t.
+      targets: [horizon, n_dq] joint targets sent at step t: the previous target + the predicted
+        delta q_{t+1} (starting from q_0) for a model with `delta="commanded"`, q_t + delta q_{t+1}
+        for `delta="measured"` (the same in open loop, where q_t is the previous target).
       gripper: [horizon, n_gripper] predicted gripper commands, clipped to [0, 1].
       states: [horizon + 1, S] the (unnormalised) states s_0 .. s_horizon fed to the model.
     """
@@ -287,14 +289,19 @@ def generate(
     """Unroll the model from the start state s0 [S] (unnormalised) at joint position q0 [n_dq].
 
     Step t feeds s_t, predicts (delta q, gripper) of s_{t+1} (`how`: "sample", "mean", "mode")
-    and sends the joint target q_t + delta q. The next state's phi comes from `phi`: an array
-    [horizon, n_phi] (phi of s_1 .. s_horizon; a goal schedule), a callable phi(t, q_t) -> [n_phi]
-    evaluated for t = 1 .. horizon, or None (phi of s0 held). psi is held from s0.
+    and sends a joint target advanced by delta q (below). The next state's phi comes from `phi`:
+    an array [horizon, n_phi] (phi of s_1 .. s_horizon; a goal schedule), a callable
+    phi(t, q_t) -> [n_phi] evaluated for t = 1 .. horizon, or None (phi of s0 held). psi is held
+    from s0.
     Open loop (`robot_fn` None): q_{t+1} = target, and delta q comes from the model. Closed loop:
-    `robot_fn(robot_state, target, gripper) -> (robot_state, q_measured)` and the next state's
-    delta q is q_measured - q_t, the measured robot motion. phi is fed as given: for a model with
-    `phi_frame="ee"` supply it relative to the end effector (a callable computing the forward
-    kinematics of q_t, e.g. `envs.sawyer.fk`, does this).
+    `robot_fn(robot_state, target, gripper) -> (robot_state, q_measured)` gives q_{t+1}, and the
+    next state follows the model's layout (`ModelConfig.delta`, as `armdn.policy` with
+    `targets="integrate"`): with `"commanded"` its delta q is the predicted increment (the
+    command just sent) and the targets integrate the increments from q_0, target_t =
+    target_{t-1} + delta q, whatever the robot reached; with `"measured"` its delta q is
+    q_measured - q_t, the measured motion, and target_t = q_t + delta q. phi is fed as given: for
+    a model with `phi_frame="ee"` supply it relative to the end effector (a callable computing
+    the forward kinematics of q_t, e.g. `envs.sawyer.fk`, does this).
     """
     mcfg = params.config
     dims = {"S": mcfg.state_dim, "J": mcfg.n_dq}
@@ -315,26 +322,31 @@ def _generate(params, norm, key, s0, q0, horizon, phi, how, temperature, robot_f
     psi = s0[nq + ng + npf:]
     schedule = phi if isinstance(phi, (np.ndarray, jax.Array)) else jnp.zeros((horizon, npf), s0.dtype)
 
+    commanded = mcfg.delta == "commanded"
+
     def body(c, xs):
-        carry, s_t, q_t, rs = c
+        carry, s_t, q_t, prev_target, rs = c
         t, phi_sched = xs
         carry, out = M.step(params, carry, M.normalize(norm, s_t))
         pred = M.denormalize(norm, M.predict(params, out, jax.random.fold_in(key, t), how=how, temperature=temperature))
         dq, grip = pred[:nq], jnp.clip(pred[nq:nq + ng], 0.0, 1.0)
-        target = q_t + dq
+        # commanded layout: the commands integrate (the state's delta is the last command's
+        # increment); measured layout: each command is relative to where the arm is
+        target = (prev_target if commanded else q_t) + dq
         if robot_fn is None:
             q_next = target
         else:
             rs, q_next = robot_fn(rs, target, grip)
+        delta_next = dq if commanded else q_next - q_t
         if callable(phi):
             phi_next = phi(t + 1, q_next)
         elif phi is None:
             phi_next = s_t[nq + ng:nq + ng + npf]
         else:
             phi_next = phi_sched
-        s_next = jnp.concatenate([q_next - q_t, grip, phi_next, psi])
-        return (carry, s_next, q_next, rs), (q_next, target, grip, s_next)
+        s_next = jnp.concatenate([delta_next.astype(s_t.dtype), grip, phi_next, psi])
+        return (carry, s_next, q_next, target, rs), (q_next, target, grip, s_next)
 
-    c0 = (M.init_carry(mcfg, (), s0.dtype), s0, q0, robot_state)
+    c0 = (M.init_carry(mcfg, (), s0.dtype), s0, q0, q0, robot_state)
     _, (q, targets, grip, states) = jax.lax.scan(body, c0, (jnp.arange(horizon), schedule))
     return Generated(jnp.concatenate([q0[None], q]), targets, grip, jnp.concatenate([s0[None], states]))

@@ -6,9 +6,12 @@
 CPU suite: one sequence per call at (T, K, D) = (200, 10, 40) and (1000, 20, 100), the jitted
 kernels against the explicit numpy recursion of the tests (`tests/hsmm/reference.py`: Python
 loops over t and d, numpy over k, float64) and a vectorised numpy forward (a loop over t,
-numpy over [D, K]), all on the same inputs; compile time apart. It also records the published
-timings of a Cython/Eigen HSMM implementation measured on these 2-core machines
-(forward-backward messages 1.75 ms and 41 ms, Viterbi 3.2 ms and 28 ms) and the ratio to them.
+numpy over [D, K]), all on the same inputs; compile time apart. The JSON also holds, under
+"external_reference" and apart from the records this script measures, timings of a compiled
+Cython/Eigen HSMM implementation (forward-backward messages 1.75 ms and 41 ms, Viterbi 3.2 ms
+and 28 ms) that were measured elsewhere, on a 2-core machine of the kind the CPU suite runs on,
+and are typed into this script (`REFERENCE_MS`), with the ratio of this run's jitted kernels
+to them.
 
 GPU suite: `jax.jit(jax.vmap(kernel))` over B padded sequences at (500, 20, 100), B in
 {1, 256, 4096} (posterior: {1, 256, 1024}, its O(T K D) memory per sequence), as sequences/s;
@@ -35,9 +38,20 @@ from experiments import bench
 from hsmm import inference
 
 CPU_SIZES = ((200, 10, 40), (1000, 20, 100))
-# Cython/Eigen HSMM (forward-backward messages, Viterbi), ms, measured on these 2-core machines.
+# A compiled Cython/Eigen HSMM's timings (forward-backward messages, Viterbi), ms: measured
+# outside this script, on a 2-core CPU machine of the kind the CPU suite runs on; copied here.
 REFERENCE_MS = {(200, 10, 40): {"posterior": 1.75, "viterbi": 3.2},
                 (1000, 20, 100): {"posterior": 41.0, "viterbi": 28.0}}
+# What is known of that measurement (written to the JSON with the timings).
+REFERENCE_SOURCE = {
+    "library": "a compiled Cython/Eigen HSMM implementation (forward-backward messages, Viterbi); "
+               "its name is not recorded",
+    "version": None,
+    "machine": "a 2-core CPU machine of the kind the CPU suite runs on (not this run's host; not recorded further)",
+    "measured_by_this_script": False,
+    "note": "constants typed into experiments/bench_hsmm.py (REFERENCE_MS); the ratios divide them by this "
+            "run's medians, so they mix two machines and two measurement procedures",
+}
 GPU_SIZE = (500, 20, 100)
 GPU_BATCHES = {"forward": (1, 256, 4096), "viterbi": (1, 256, 4096), "posterior": (1, 256, 1024)}
 # The layout study: the forward and Viterbi kernels with each message layout and scan unroll.
@@ -151,10 +165,6 @@ def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
             bench.add_ratio(rec, base[name], key="speedup_vs_numpy_explicit")
             if name == "forward":
                 rec["speedup_vs_numpy_vectorised"] = vec["median_s"] / rec["median_s"]
-            ref_ms = REFERENCE_MS[(T, K, D)].get(name)
-            if ref_ms is not None:
-                rec["cython_eigen_reference_ms"] = ref_ms
-                rec["speedup_vs_cython_eigen"] = 1e-3 * ref_ms / rec["median_s"]
             records.append(rec)
         for name, label, layout, u in _layout_cases(CPU_UNROLLS):
             fn = _kernel(name, layout, u)
@@ -165,6 +175,43 @@ def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
         records.append(_time("forward public call (validation + kernel)", _public("forward"), params, log_lik,
                                      jit=False, n_runs=n_runs, n_warmup=3, sizes=sizes))
     return records
+
+
+def external_reference(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The JSON's "external_reference": the Cython/Eigen timings of `REFERENCE_MS` with what is
+    known of them (`REFERENCE_SOURCE`: not measured by this script), and the ratio of each to
+    the median of this run's jitted kernel of the same name and sizes (`records`, those named
+    "<kernel> jit"; None where the run has no such record)."""
+    measured = {(r.get("name"), tuple(r.get("sizes", {}).get(k) for k in "TKD")): r for r in records}
+    timings, ratios = [], []
+    for (T, K, D), by_kernel in REFERENCE_MS.items():
+        sizes = {"T": T, "K": K, "D": D}
+        timings.append({"sizes": sizes, **{f"{k}_ms": v for k, v in by_kernel.items()}})
+        for kernel, ms in by_kernel.items():
+            rec = measured.get((f"{kernel} jit", (T, K, D)))
+            median = rec.get("median_s") if rec is not None and "error" not in rec else None
+            ratios.append({"sizes": sizes, "kernel": kernel, "reference_ms": ms,
+                           "this_run_median_ms": None if median is None else 1e3 * median,
+                           "reference_over_this_run": None if not median else 1e-3 * ms / median})
+    return {**REFERENCE_SOURCE, "timings_ms": timings, "ratio_to_this_run": ratios}
+
+
+def write_results(suite: str, records: Sequence[dict[str, Any]], out_dir: str | None = None):
+    """`bench.write_json`'s document (bench, created, device, records), plus for the CPU suite
+    the "external_reference" (`external_reference`), written atomically."""
+    path = bench.write_json(f"hsmm_kernels_{suite}", records, out_dir)
+    if suite != "cpu":
+        return path
+    import json
+    import tempfile
+
+    doc = json.loads(path.read_text())
+    doc["external_reference"] = external_reference(records)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".json")
+    with os.fdopen(fd, "w") as f:
+        json.dump(doc, f, indent=1, default=float)
+    os.replace(tmp, path)
+    return path
 
 
 def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4,
@@ -291,7 +338,7 @@ def run(suite: str = "cpu", out_dir: str | None = None) -> list[dict[str, Any]]:
     if suite not in ("cpu", "gpu"):
         raise ValueError(f"suite: expected 'cpu' or 'gpu', got {suite!r}")
     # the JSON is rewritten after each GPU case, so a run cut short keeps what it measured
-    save = lambda recs: bench.write_json(f"hsmm_kernels_{suite}", recs, out_dir)
+    save = lambda recs: write_results(suite, recs, out_dir)
     records = run_cpu() if suite == "cpu" else run_gpu(on_record=save)
     path = save(records)
     print(bench.markdown_table([r for r in records if "error" not in r]))
@@ -301,6 +348,10 @@ def run(suite: str = "cpu", out_dir: str | None = None) -> list[dict[str, Any]]:
             print(f"{r['name']} {r['sizes']}: {extra}")
         if "error" in r:
             print(f"{r['name']} {r['sizes']}: {r['error']}")
+    if suite == "cpu":
+        for r in external_reference(records)["ratio_to_this_run"]:
+            print(f"external Cython/Eigen {r['kernel']} {r['sizes']} (not measured here): {r['reference_ms']} ms; "
+                  f"this run's jit {r['this_run_median_ms']} ms")
     print(f"wrote {path}")
     return records
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -186,9 +188,11 @@ def test_generate_open_loop_and_goal_schedule():
         q = q + dq
         s = jnp.concatenate([dq, gr, phi[t], s0[-3:]])
     np.testing.assert_allclose(np.asarray(g.q[-1]), np.asarray(q), rtol=1e-4, atol=1e-5)
-    # a callable phi and a closed loop with a robot that only moves half way
-    g2 = U.generate(p, norm, jax.random.key(0), s0, q0, H, lambda t, q: jnp.full(3, t * 0.1), how="mean",
-                    robot_fn=lambda rs, target, grip: (rs + 1, 0.5 * target), robot_state=jnp.zeros(()))
+    # a callable phi and a closed loop with a robot that only moves half way; a model of measured
+    # deltas is fed the measured motion and commands targets relative to where the arm is
+    cfg_m = dataclasses.replace(CFG, delta="measured")
+    g2 = U.generate(_params(cfg_m), norm, jax.random.key(0), s0, q0, H, lambda t, q: jnp.full(3, t * 0.1),
+                    how="mean", robot_fn=lambda rs, target, grip: (rs + 1, 0.5 * target), robot_state=jnp.zeros(()))
     np.testing.assert_allclose(np.asarray(g2.q[1:]), 0.5 * np.asarray(g2.targets), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(g2.states[1:, :7]), np.asarray(g2.q[1:] - g2.q[:-1]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(g2.states[1:, 8]), 0.1 * np.arange(1, H + 1), rtol=1e-5)
@@ -196,6 +200,45 @@ def test_generate_open_loop_and_goal_schedule():
         U.generate(p, norm, jax.random.key(0), s0, q0, H, jnp.zeros((H - 1, 3)))
     with pytest.raises(ValueError, match="s0"):
         U.generate(p, norm, jax.random.key(0), s0[:5], q0, H)
+
+
+def test_generate_closed_loop_follows_the_commanded_layout():
+    """A model of commanded deltas (CFG's default layout) in closed loop with a lagging robot is fed
+    the predicted increments, its targets integrate them, and it steps exactly as `armdn.policy`
+    (targets="integrate") does on the same robot."""
+    from armdn import policy as P
+
+    assert CFG.delta == "commanded"
+    p = _params()
+    norm = M.Normalizer(jnp.linspace(-0.1, 0.1, CFG.state_dim), jnp.linspace(0.5, 1.5, CFG.state_dim))
+    psi = jnp.array([0.0, 0.0, 1.0])
+    phi = lambda t, q: jnp.stack([0.3 + 0.01 * t, -0.2, 0.1 * jnp.sum(q)])  # noqa: E731
+    q0 = jnp.arange(7.0) * 0.1
+    s0 = jnp.concatenate([jnp.zeros(8), phi(0, q0), psi])
+    H = 12
+
+    def robot(q, target, grip):  # a position servo that covers 40% of the error per step
+        q = q + 0.4 * (target - q)
+        return q, q
+
+    g = U.generate(p, norm, jax.random.key(0), s0, q0, H, phi, how="mean", robot_fn=robot, robot_state=q0)
+    # the states' deltas are the increments of the commanded targets, not the measured motion
+    increments = np.diff(np.concatenate([np.asarray(q0)[None], np.asarray(g.targets)]), axis=0)
+    np.testing.assert_allclose(np.asarray(g.states[1:, :7]), increments, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(np.asarray(g.states[1:, :7]), np.asarray(g.q[1:] - g.q[:-1]), atol=1e-4)
+    # the policy on the same robot
+    pol = P.make_policy(CFG, how="mean", targets="integrate")
+    params = P.policy_params(p, norm)
+    obs = lambda t, q: {"qpos": q, "phi": phi(t, q), "ee_pos": jnp.zeros(3), "psi": psi}  # noqa: E731
+    carry, q = pol.init(params, obs(0, q0), jax.random.key(0)), q0
+    apply = jax.jit(pol.apply)
+    for t in range(H):
+        action, carry = apply(params, obs(t, q), carry, jax.random.key(0))
+        np.testing.assert_allclose(np.asarray(g.targets[t]), np.asarray(action[:7]), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(g.gripper[t]), np.asarray(action[7:]), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(g.states[t + 1, :7]), np.asarray(carry.delta), rtol=1e-5, atol=1e-6)
+        q, _ = robot(q, action[:7], action[7:])
+        np.testing.assert_allclose(np.asarray(g.q[t + 1]), np.asarray(q), rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("layers", [3])
