@@ -45,6 +45,10 @@ class TrainConfig:
     learning_rate: float = dataclasses.field(default=1e-3, metadata={"help": "Adam learning rate"})
     clip_norm: float = dataclasses.field(default=1.0, metadata={"help": "global gradient-norm clip"})
     min_std: float = dataclasses.field(default=1e-3, metadata={"help": "floor on normalisation std"})
+    min_std_unit: float = dataclasses.field(default=0.1, metadata={
+        "help": "floor on the normalisation std of phi's entries after its points (unit-scale features such as "
+                "cos / sin of a block's yaw): one that barely varies in the demonstrations (a preset block's yaw) "
+                "is not magnified into large inputs by the small rotations of a closed loop"})
     nll_beta: float = dataclasses.field(default=0.0, metadata={
         "help": "beta-NLL (MDN heads): weight each pair's NLL by stop_gradient(sum_i alpha_i sigma_i^2)^beta; "
                 "0 is the plain NLL e_MDN, 1 gives the mean the gradient of the squared error"})
@@ -54,7 +58,7 @@ class TrainConfig:
         check_int("TrainConfig.n_steps", self.n_steps, low=0)
         if not 0.0 <= self.nll_beta <= 1.0:
             raise ValueError(f"TrainConfig.nll_beta: expected in [0, 1], got {self.nll_beta!r}")
-        for name in ("learning_rate", "clip_norm", "min_std"):
+        for name in ("learning_rate", "clip_norm", "min_std", "min_std_unit"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)!r}")
 
@@ -188,16 +192,28 @@ def valid_mask(lengths: jax.Array, T: int) -> jax.Array:
     return jnp.arange(T)[None, :] < lengths[:, None]
 
 
-def fit_normalizer(data: TrainData, min_std: float = 1e-3) -> M.Normalizer:
-    """Mean and std of each state entry over the valid steps; std floored at `min_std`, and set
-    to 1 where an entry is (nearly) constant, so one-hot task descriptions stay as they are."""
+def fit_normalizer(data: TrainData, min_std: float | jax.Array = 1e-3) -> M.Normalizer:
+    """Mean and std of each state entry over the valid steps; std floored at `min_std` (a
+    scalar, or [S] per entry), and set to 1 where an entry is (nearly) constant, so one-hot task
+    descriptions stay as they are."""
     w = valid_mask(data.lengths, data.states.shape[1]).astype(data.states.dtype)[..., None]
     n = jnp.sum(w)
     mean = jnp.sum(w * data.states, axis=(0, 1)) / n
     var = jnp.sum(w * (data.states - mean) ** 2, axis=(0, 1)) / n
     std = jnp.sqrt(var)
+    min_std = jnp.asarray(min_std, std.dtype)
     std = jnp.where(std < min_std * 1e-3, 1.0, jnp.maximum(std, min_std))
     return M.Normalizer(mean, std)
+
+
+def std_floor(config: TrainConfig) -> np.ndarray:
+    """[S] floor of each state entry's normalisation std: `min_std`, and `min_std_unit` on
+    phi's entries after its xyz points."""
+    m = config.model
+    floor = np.full((m.state_dim,), config.min_std, np.float64)
+    start = m.n_dq + m.n_gripper
+    floor[start + 3 * m.phi_points:start + m.n_phi] = max(config.min_std, config.min_std_unit)
+    return floor
 
 
 def sequence_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
@@ -235,7 +251,7 @@ def init_state(key: jax.Array, data: TrainData, config: TrainConfig) -> TrainSta
     """Fresh parameters, optimiser state, step 0 and the normaliser fitted on `data`."""
     params = M.init(key, config.model, data.states.dtype)
     return TrainState(params, make_optimizer(config).init(params), jnp.zeros((), jnp.int32),
-                      fit_normalizer(data, config.min_std))
+                      fit_normalizer(data, std_floor(config)))
 
 
 def _global_norm(tree) -> jax.Array:

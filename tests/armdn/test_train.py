@@ -308,3 +308,25 @@ def test_beta_nll_weights_each_pair_by_the_predicted_variance():
     np.testing.assert_allclose(np.asarray(g[0]), np.asarray(mix.means[0] - target), rtol=1e-5)
     with pytest.raises(ValueError, match="nll_beta"):
         T.TrainConfig(nll_beta=2.0)
+
+
+def test_unit_features_after_phi_points_keep_a_std_floor():
+    # phi = one xyz point + (cos, sin) of a yaw that barely varies: its std must not magnify
+    rng = np.random.default_rng(0)
+    N, Tn = 4, 12
+    model = M.ModelConfig(n_phi=5, n_phi_points=1, n_psi=2, hidden=4, n_components=2)
+    states = rng.normal(size=(N, Tn, model.state_dim)).astype(np.float32)
+    yaw = 1e-3 * rng.normal(size=(N, Tn))
+    start = model.n_dq + model.n_gripper
+    states[..., start + 3] = np.cos(yaw)
+    states[..., start + 4] = np.sin(yaw)
+    states[..., -2:] = [0.0, 1.0]  # a constant one-hot psi
+    data = T.prepare_data(states, np.full((N,), Tn, np.int32))
+    cfg = T.TrainConfig(model=model)
+    norm = T.init_state(jax.random.key(0), data, cfg).norm
+    std = np.asarray(norm.std)
+    raw = states.reshape(-1, model.state_dim).std(axis=0)
+    assert std[start + 4] == pytest.approx(cfg.min_std_unit) and raw[start + 4] < 1e-2
+    np.testing.assert_allclose(std[:start + 3], raw[:start + 3], rtol=1e-4)  # deltas, gripper and the point
+    np.testing.assert_allclose(std[-2:], 1.0)
+    np.testing.assert_allclose(T.std_floor(cfg)[start:start + 5], [1e-3, 1e-3, 1e-3, 0.1, 0.1])
