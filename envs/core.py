@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -51,6 +52,22 @@ def resolve_impl(impl: str) -> str:
     if impl not in ("jax", "warp"):
         raise ValueError(f"impl: expected 'auto', 'jax' or 'warp', got {impl!r}")
     return impl
+
+
+def quiet_warp() -> None:
+    """Turn off Warp's info messages (its init banner, one "Module ... load on device ... took ...
+    ms" line per kernel module); its warnings and errors still show. Leaves Warp as it is when the
+    environment variable LFD_SKILLS_VERBOSE is set to anything but "" or "0" (`python -m
+    experiments --verbose` sets it). Applies to messages after the call: call it before Warp
+    initialises (`mjx.put_model(..., impl="warp")` does)."""
+    import warp  # only where the Warp backend is used
+
+    if os.environ.get("LFD_SKILLS_VERBOSE", "") not in ("", "0"):
+        return
+    if hasattr(warp, "LOG_WARNING"):  # Warp with log levels (warp.config.quiet is gone or deprecated)
+        warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
+    else:  # Warp before log levels
+        warp.config.quiet = True
 
 
 @struct.dataclass
@@ -222,9 +239,7 @@ class Env:
         m = sawyer.load_model(self.name)
         m.opt.timestep = config.sim_dt
         if self.impl == "warp":
-            import warp
-
-            warp.config.quiet = True  # no per-kernel "Module ... load" lines
+            quiet_warp()  # before put_model, which initialises Warp
         self.mj_model = m
         self.mjx_model = mjx.put_model(m, impl=self.impl)
         self.kin = sawyer.default_kinematics()

@@ -1,7 +1,10 @@
 """`python -m experiments <subcommand> [flags]`: the project's command-line entry point.
 
 Each subcommand is a module with a frozen `Config` dataclass and `run(config)`; flags map one to
-one onto the config's fields.
+one onto the config's fields. Third-party output is quiet (`experiments.logs`): no Warp banner or
+per-kernel "Module ... load" lines, and MJX-Warp's solver / line-search iteration-limit warnings
+counted and reported once at the end instead of printed one by one; `--verbose` (before or after
+the subcommand) shows them all.
 """
 
 from __future__ import annotations
@@ -9,7 +12,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import textwrap
 
+from experiments import logs
 from experiments.cli import add_config_arguments, config_from_args
 
 # subcommand -> (module, one-line description)
@@ -28,18 +33,25 @@ SUBCOMMANDS = {
 }
 
 
+VERBOSE_HELP = ("show third-party output in full: Warp's banner and its per-kernel 'Module ... load' lines, "
+                "and each of MJX-Warp's solver / line-search iteration-limit warnings (by default they are "
+                "counted and reported once)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m experiments",
         description="Learning manipulation skills from demonstrations: auto-conditioned recurrent MDNs (armdn) "
                     "and task-parameterised HSMMs (hsmm) in batched MJX Sawyer scenes (envs).",
     )
+    parser.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND", required=True)
     for name, (module_name, text) in SUBCOMMANDS.items():
         module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=text, description=(module.__doc__ or text).strip(),
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         add_config_arguments(p, module.Config)
+        p.add_argument("--verbose", action="store_true", default=argparse.SUPPRESS, help=VERBOSE_HELP)
         p.set_defaults(_module=module)
     return parser
 
@@ -52,7 +64,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    module.run(config)
+    verbose = bool(getattr(args, "verbose", False)) or logs.verbose()
+    logs.quiet_third_party(show_all=verbose)
+    with logs.filtering(show_all=verbose) as stdout_filter:
+        module.run(config)
+        hits = stdout_filter.take()  # what the command did not report itself
+    if hits:
+        print(textwrap.fill(logs.describe(hits, args.command), width=100))
+        print(textwrap.fill("Note on solver limits: " + logs.NOTE, width=100))
     return 0
 
 

@@ -14,7 +14,9 @@
    IK at unseen block and target poses; success rate and the block's final distance to the target.
 
 Prints a results table and the paths of the plots; writes config.json, metrics.json and the
-plots to a new run folder.
+plots to a new run folder. On the Warp backend, each stage also reports how often MJX-Warp's
+constraint solver and line search stopped at their iteration limits (`experiments.logs`; counted,
+not printed one by one; also in metrics.json as "mjx_warp_limit_hits").
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from experiments import logs
 from experiments.runs import make_run_dir, write_json_atomic
 
 
@@ -164,7 +167,16 @@ STAGES: list[tuple[str, Callable[[Config, Path, dict], dict[str, Any]]]] = [
 
 
 def run(config: Config) -> dict[str, Any]:
+    with logs.filtering() as stdout_filter:
+        return _run(config, stdout_filter)
+
+
+def _run(config: Config, stdout_filter: logs.StdoutFilter) -> dict[str, Any]:
+    from envs.core import resolve_impl
+
     console = Console()
+    warp = resolve_impl(config.backend) == "warp"
+    any_hits = False
     run_dir = make_run_dir(config.out, "quickstart")
     write_json_atomic(run_dir / "config.json", config)
     console.print(f"quickstart: JAX on {jax.default_backend()}, run folder {run_dir}")
@@ -174,17 +186,24 @@ def run(config: Config) -> dict[str, Any]:
     table.add_column("stage")
     table.add_column("result")
     table.add_column("time (s)", justify="right")
+    stdout_filter.take()  # count from the first stage on
     for i, (name, stage) in enumerate(STAGES):
         with console.status(f"[{i + 1}/{len(STAGES)}] {name} ..."):
             t0 = time.perf_counter()
             out = stage(config, run_dir, ctx)
             dt = time.perf_counter() - t0
+        hits = stdout_filter.take()
         console.print(f"[{i + 1}/{len(STAGES)}] {name}: done in {dt:.0f} s")
-        results[name] = {**out, "wall_s": dt}
+        if hits:
+            console.print(f"  {logs.describe(hits)}", highlight=False)
+            any_hits = True
+        results[name] = {**out, "wall_s": dt, **({"mjx_warp_limit_hits": hits.as_dict()} if warp else {})}
         table.add_row(name, ", ".join(f"{k}={_short(v)}" for k, v in out.items() if k not in ("plot", "dataset", "checkpoint")),
                       f"{dt:.0f}")
         write_json_atomic(run_dir / "metrics.json", results)
     console.print(table)
+    if any_hits:
+        console.print(f"Note on solver limits: {logs.NOTE}", highlight=False)
     for r in results.values():
         for k in ("plot", "dataset", "checkpoint"):
             if k in r:
