@@ -46,7 +46,15 @@ class Config:
 
 
 def key_of(cell: dict[str, Any]) -> tuple:
-    return (cell.get("protocol", "random"), cell["scene"], cell["variant"], cell["n_demos"])
+    """(protocol, scene, variant, demonstrations, training setting): one configuration."""
+    return (cell.get("protocol", "random"), cell["scene"], cell["variant"], cell["n_demos"], setting(cell))
+
+
+def setting(cell: dict[str, Any]) -> str:
+    """'3x64 LSTM, 1500 steps, lr 0.001': the size, length and learning rate a cell was trained with."""
+    h = cell.get("hyper") or {}
+    lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
+    return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps, lr {lr:.2g}"
 
 
 def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, Path]]:
@@ -58,11 +66,12 @@ def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, 
             if "cells" not in data:
                 continue
             for c in data["cells"]:
+                c = dict(c, device=data.get("device"), hyper=data.get("hyper"), eval_seed=data.get("eval_seed"))
                 k = key_of(c)
                 if k in where:
                     raise ValueError(f"cell {k} is in both {where[k]} and {res.parent}: keep one run of it")
                 where[k] = res.parent
-                cells.append(dict(c, device=data.get("device"), hyper=data.get("hyper"), eval_seed=data.get("eval_seed")))
+                cells.append(c)
     if not cells:
         raise ValueError(f"runs: no sweep results.json under {folders}")
     return cells, where
@@ -71,15 +80,16 @@ def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, 
 def markdown(cells: list[dict[str, Any]]) -> str:
     lines = []
     scenes = [s for s in A.SCENES if any(c["scene"] == s for c in cells)]
-    blocks = sorted({(c.get("protocol", "random"), c["n_demos"]) for c in cells}, key=lambda b: (b[0] != "paper", b[1]))
-    for proto, n in blocks:
-        lines += [f"**Protocol {proto}, {n} demonstrations per scene.** Cells: pooled success "
+    blocks = sorted({(c.get("protocol", "random"), c["n_demos"], setting(c), c.get("device")) for c in cells},
+                    key=lambda b: (b[0] != "paper", b[1], b[2], str(b[3])))
+    for proto, n, train, device in blocks:
+        lines += [f"**Protocol {proto}, {n} demonstrations per scene, {train}, {device}.** Cells: pooled success "
                   "[95% Wilson] {95% bootstrap over seeds and episodes} (per seed); the paper's rate after the slash.",
                   "", "| variant | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
         for v in A.VARIANTS:
             row = []
             for s in scenes:
-                c = next((c for c in cells if key_of(c) == (proto, s, v, n)), None)
+                c = next((c for c in cells if key_of(c) == (proto, s, v, n, train) and c.get("device") == device), None)
                 paper = PAPER[v][A.SCENES.index(s)]
                 if c is None:
                     row.append(f"– / {paper}%")
@@ -95,7 +105,8 @@ def markdown(cells: list[dict[str, Any]]) -> str:
     staged = [c for c in cells if c.get("stages")]
     if staged:
         lines += ["Task stages (`experiments.armdn_paper.task_stages`):", "",
-                  "| protocol | scene | variant | demos | " + " | ".join(A.STAGES) + " |", "|---|---|---|---|" + "---|" * len(A.STAGES)]
+                  "| protocol | scene | variant | demos | training | " + " | ".join(A.STAGES) + " |",
+                  "|---|---|---|---|---|" + "---|" * len(A.STAGES)]
         for c in sorted(staged, key=key_of):
             lines.append(f"| {' | '.join(str(x) for x in key_of(c))} | "
                          + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in A.STAGES) + " |")
@@ -106,7 +117,8 @@ def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     """Success against the number of demonstrations, one line per (protocol, scene, variant)."""
     groups: dict[tuple, list] = {}
     for c in cells:
-        groups.setdefault(key_of(c)[:3], []).append(c)
+        k = key_of(c)
+        groups.setdefault(k[:3] + k[4:], []).append(c)
     groups = {k: sorted(v, key=lambda c: c["n_demos"]) for k, v in groups.items() if len(v) > 1}
     if not groups:
         return None
@@ -116,12 +128,12 @@ def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for (proto, scene, variant), cs in sorted(groups.items()):
+    for (proto, scene, variant, train), cs in sorted(groups.items()):
         n = [c["n_demos"] for c in cs]
         r = np.array([100 * c["success"]["rate"] for c in cs])
         lo = r - np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[0] for c in cs])
         hi = np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[1] for c in cs]) - r
-        ax.errorbar(n, r, yerr=[lo, hi], marker="o", capsize=3, label=f"{scene} {variant} ({proto})")
+        ax.errorbar(n, r, yerr=np.maximum(0.0, [lo, hi]), marker="o", capsize=3, label=f"{scene} {variant} ({proto}, {train})")
     ax.set_xscale("log")
     ax.set_xlabel("demonstrations")
     ax.set_ylabel("success (%)")
@@ -147,7 +159,7 @@ def run(config: Config) -> dict[str, Any]:
     if curve is not None:
         written.append(curve)
     for c in cells:
-        proto, scene, variant, n = key_of(c)
+        proto, scene, variant, n, train = key_of(c)
         if variant != "ac_lstm_mdn" or scene == "reach":
             continue
         ex = where[key_of(c)] / f"examples_{S.cell_name(c)}.npz"
@@ -155,7 +167,7 @@ def run(config: Config) -> dict[str, Any]:
             with np.load(ex) as f:
                 written.append(plot_adaptation(
                     f["ee_pos"], f["goal"], out / f"adaptation_{scene}_{proto}_n{n}.png",
-                    title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos): gripper path",
+                    title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos, {train}): gripper path",
                     longest_demo=c["longest_demo"]))
     print(markdown(cells))
     for p in written:

@@ -174,7 +174,7 @@ def plot_success(results: dict[str, Any], path: Path) -> Path:
             ys.append(100 * c["success"]["rate"])
             lo.append(ys[-1] - 100 * c["success"]["ci95"][0])
             hi.append(100 * c["success"]["ci95"][1] - ys[-1])
-        ax.bar(xs, ys, w, yerr=[lo, hi], capsize=3, label=v)
+        ax.bar(xs, ys, w, yerr=np.maximum(0.0, [lo, hi]), capsize=3, label=v)  # rounding can put a bound past the rate
     ax.set_xticks(range(len(scenes)), scenes)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 100)

@@ -49,9 +49,10 @@ def test_table_gathers_cells_and_refuses_duplicates(tmp_path):
     assert res["cells"] == 3
     table = json.loads((out / "paper_table.json").read_text())
     keys = [P.key_of(c) for c in table["cells"]]
-    assert ("paper", "pick_place", "ac_lstm_mdn", 200) in keys and all(c["device"] == "1 x test" for c in table["cells"])
+    assert ("paper", "pick_place", "ac_lstm_mdn", 200, "3x8 LSTM, ? steps, lr nan") in keys
+    assert all(c["device"] == "1 x test" for c in table["cells"])
     md = (out / "paper_table.md").read_text()
-    assert "Protocol paper, 200 demonstrations" in md and "Protocol random, 50 demonstrations" in md
+    assert "Protocol paper, 200 demonstrations per scene, 3x8 LSTM" in md and "Protocol random, 50 demonstrations" in md
     assert "/ 100%" in md  # the paper's rate beside the measured one
     _write(tmp_path / "c" / "sweep-3", [_cell("paper", "stack", "ac_lstm", 200, [0.5])])
     with pytest.raises(ValueError, match="both"):

@@ -24,6 +24,7 @@ if [ -d .whl ]; then
 fi
 export XLA_FLAGS=--xla_gpu_deterministic_ops=true XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 D=/tmp/demos; R=/tmp/runs; L=$OUT/logs
+rm -rf "$R" /tmp/pack  # a warm machine keeps /tmp between calls: pack only this call's cells
 mkdir -p "$D" "$R" "$L"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$L/device.txt" 2>&1
 
