@@ -114,11 +114,12 @@ def markdown(cells: list[dict[str, Any]]) -> str:
 
 
 def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
-    """Success against the number of demonstrations, one line per (protocol, scene, variant)."""
+    """Success against the number of demonstrations, one line per (protocol, scene, variant,
+    training setting, device)."""
     groups: dict[tuple, list] = {}
     for c in cells:
         k = key_of(c)
-        groups.setdefault(k[:3] + k[4:], []).append(c)
+        groups.setdefault(k[:3] + k[4:] + (str(c.get("device")),), []).append(c)
     groups = {k: sorted(v, key=lambda c: c["n_demos"]) for k, v in groups.items() if len(v) > 1}
     if not groups:
         return None
@@ -128,7 +129,7 @@ def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for (proto, scene, variant, train), cs in sorted(groups.items()):
+    for (proto, scene, variant, train, _), cs in sorted(groups.items()):
         n = [c["n_demos"] for c in cs]
         r = np.array([100 * c["success"]["rate"] for c in cs])
         lo = r - np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[0] for c in cs])
