@@ -1,4 +1,4 @@
-"""Shared test configuration: markers, the float64 fixture, GPU skipping."""
+"""Shared test configuration: markers, the float64 fixture, GPU skipping, compiled programs released per module."""
 
 from __future__ import annotations
 
@@ -29,3 +29,13 @@ def x64():
 
     with enable_x64():
         yield
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module. Every CPU executable keeps a few
+    memory mappings (about six), and the whole suite compiles enough programs to pass the
+    kernel's limit on mappings per process (vm.max_map_count, 65530 by default), where the
+    next compilation crashes; programs a later module needs are compiled again."""
+    yield
+    jax.clear_caches()
