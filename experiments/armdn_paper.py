@@ -20,6 +20,7 @@ a bootstrap interval over seeds and episodes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import math
 from collections.abc import Callable, Sequence
@@ -34,6 +35,7 @@ from armdn import model as M
 from armdn import train as T
 from armdn.policy import make_policy, policy_params
 from armdn.unroll import UnrollConfig
+from envs.core import episode
 from envs.data import PER_STEP
 
 VARIANTS: dict[str, tuple[str, bool]] = {  # name -> (head, auto-conditioned)
@@ -238,48 +240,59 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
              progress: Callable[[int], None] | None = None, keep: int = 0, mesh=None) -> tuple[EvalResult, dict]:
     """Roll every seed's policy out on the same `n_episodes` episodes, in chunks of `batch`.
 
-    With several devices (or a given `mesh` with a 'sweep' axis) each chunk's episodes are
-    sharded over the devices (`rollout_chunk`); the episodes and results are the same as on one.
+    On one device every chunk runs all S seeds in one program (`rollout_seeds`: S x batch
+    episodes side by side). With several devices (or a given `mesh` with a 'sweep' axis) each
+    chunk's episodes are sharded over the devices (`rollout_chunk`), one seed at a time; the
+    episodes and results are the same either way.
 
     Episodes are `envs.rollout` episodes of key(seed) chunk by chunk (chunk c uses
     fold_in(key(seed), c)), so every seed and method sees the same resets and schedules.
-    `keep` > 0 returns the first `keep` trajectories of seed 0 (for plots) in the second output.
+    `keep` > 0 returns the first `keep` trajectories of every seed (for plots; leading axes
+    [S, keep]) in the second output.
     """
     if n_episodes < 1 or batch < 1:
         raise ValueError(f"n_episodes, batch: expected >= 1, got {n_episodes}, {batch}")
     n_seeds = int(jax.tree.leaves(states.step)[0].shape[0])
     batch = min(batch, n_episodes)
-    env = make_env(scene, protocol=protocol, backend=backend, batch=batch, horizon=horizon)
-    policy = make_policy(config.model, how=how)
     mesh = None if mesh is None and jax.device_count() == 1 else mesh
     if mesh is None and jax.device_count() > 1:
         from experiments.sharding import sweep_mesh
 
         mesh = sweep_mesh()
+    together = mesh is None
+    env = make_env(scene, protocol=protocol, backend=backend, batch=batch * (n_seeds if together else 1),
+                   horizon=horizon)
+    policy = make_policy(config.model, how=how)
+    all_params = policy_params(states.params, states.norm)
     n_chunks = math.ceil(n_episodes / batch)
     succ = np.zeros((n_seeds, n_chunks * batch), bool)
     dist = np.zeros((n_seeds, n_chunks * batch))
     kept: dict[str, Any] = {}
     stages: dict[str, np.ndarray] = {}
-    for s in range(n_seeds):
-        st = seed_state(states, s)
-        params = policy_params(st.params, st.norm)
-        for c in range(n_chunks):
-            traj = rollout_chunk(env, policy, params, jax.random.fold_in(jax.random.key(seed), c), batch, mesh)
-            sl = slice(c * batch, (c + 1) * batch)
-            succ[s, sl] = np.asarray(traj.success[:, -1])
-            dist[s, sl] = final_distance(scene, traj.final_obs, np.asarray(traj.goal[:, -1]))
+    for c in range(n_chunks):
+        key = jax.random.fold_in(jax.random.key(seed), c)
+        if together:
+            trajs = rollout_seeds(env, policy, all_params, key, batch)
+        else:
+            per_seed = [rollout_chunk(env, policy, jax.tree.map(lambda x: jnp.asarray(x[s]), all_params), key,
+                                      batch, mesh) for s in range(n_seeds)]
+            trajs = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *per_seed)
+        sl = slice(c * batch, (c + 1) * batch)
+        for s in range(n_seeds):
+            traj = jax.tree.map(lambda x: np.asarray(x[s]), trajs)
+            succ[s, sl] = traj.success[:, -1]
+            dist[s, sl] = final_distance(scene, traj.final_obs, traj.goal[:, -1])
             if scene in PLACE_TOL:
-                phi = np.concatenate([np.asarray(traj.obs["phi"]), np.asarray(traj.final_obs["phi"])[:, None]], 1)
-                for k, v in task_stages(scene, phi, np.asarray(traj.final_obs["gripper"])[:, 0],
-                                        succ[s, sl]).items():
+                phi = np.concatenate([traj.obs["phi"], traj.final_obs["phi"][:, None]], 1)
+                for k, v in task_stages(scene, phi, traj.final_obs["gripper"][:, 0], succ[s, sl]).items():
                     stages.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
-            if s == 0 and c == 0 and keep:
-                kept = {"ee_pos": np.asarray(traj.obs["ee_pos"][:keep]), "goal": np.asarray(traj.goal[:keep]),
-                        "phi": np.asarray(traj.obs["phi"][:keep]), "qpos": np.asarray(traj.obs["qpos"][:keep]),
-                        "gripper": np.asarray(traj.action[:keep, :, 7])}
-            if progress is not None:
-                progress(batch)
+        if c == 0 and keep:
+            kept = {"ee_pos": trajs.obs["ee_pos"][:, :keep], "goal": trajs.goal[:, :keep],
+                    "phi": trajs.obs["phi"][:, :keep], "qpos": trajs.obs["qpos"][:, :keep],
+                    "gripper": trajs.action[:, :keep, :, 7]}
+            kept = {k: np.asarray(v) for k, v in kept.items()}
+        if progress is not None:
+            progress(batch * n_seeds)
     return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon,
                       {k: v[:, :n_episodes] for k, v in stages.items()}), kept
 
@@ -304,12 +317,33 @@ def stage_line(summary: dict[str, Any]) -> str:
     return line + ("" if err is None else f"; grasped blocks end {err:.1f} cm (median, xy) from the goal")
 
 
+@functools.lru_cache(maxsize=8)
+def _seeds_rollout(env, policy, n: int):
+    horizon = env.config.horizon
+
+    def run(params, key):
+        keys = jax.random.split(key, n)
+        return jax.vmap(lambda p: jax.vmap(lambda k: episode(env, policy, p, k, horizon))(keys))(params)
+
+    return jax.jit(run)
+
+
+def rollout_seeds(env, policy, params, key: jax.Array, n: int):
+    """The `n` episodes of `envs.rollout(env, policy, params_s, key, n)` for every seed s of
+    `params` (leaves with a leading seed axis S) in one jit(vmap(vmap(episode))): a Trajectory
+    with leading axes [S, n] (numpy). Episode i starts from split(key, n)[i] for every seed.
+    The env must hold S * n worlds (`max_batch`, for the Warp backend's contact buffer)."""
+    n_seeds = int(jax.tree.leaves(params)[0].shape[0])
+    if env.impl == "warp" and n_seeds * n * env.contacts_per_env > env.naconmax:
+        raise ValueError(f"n: {n_seeds} seeds x {n} episodes need naconmax >= "
+                         f"{n_seeds * n * env.contacts_per_env}, the env has {env.naconmax}")
+    return jax.tree.map(np.asarray, _seeds_rollout(env, policy, int(n))(params, key))
+
+
 def rollout_chunk(env, policy, params, key: jax.Array, n: int, mesh=None):
     """The `n` episodes of `envs.rollout(env, policy, params, key, n)` (episode i starts from
     split(key, n)[i]); with a mesh, the episodes are sharded over its 'sweep' axis
     (`experiments.sharding.run_sweep`, params replicated) and gathered as numpy arrays."""
-    from envs.core import episode
-
     if mesh is None:
         return envs.rollout(env, policy, params, key, n, env.config.horizon)[0]
     from experiments.sharding import run_sweep

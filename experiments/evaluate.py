@@ -87,7 +87,7 @@ def run(config: Config) -> dict[str, Any]:
     np.savez_compressed(run_dir / "examples.npz", horizon=ev.horizon, **kept)
     png = plot_adaptation(kept["ee_pos"], kept["goal"], run_dir / "adaptation.png",
                           title=f"{scene} {train_cfg['variant']}: gripper path, goal changed mid-episode",
-                          longest_demo=summary["longest_demo"])
+                          longest_demo=summary["longest_demo"], gripper=kept["gripper"])
     s = summary["success"]
     console.print(f"{scene} {train_cfg['variant']}: success {100 * s['rate']:.1f}% [{100 * s['ci95'][0]:.1f}, "
                   f"{100 * s['ci95'][1]:.1f}] over {s['n_episodes']} episodes ({n_seeds} seeds), per seed "

@@ -169,7 +169,7 @@ def run(config: Config) -> dict[str, Any]:
                 written.append(plot_adaptation(
                     f["ee_pos"], f["goal"], out / f"adaptation_{scene}_{proto}_n{n}.png",
                     title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos, {train}): gripper path",
-                    longest_demo=c["longest_demo"]))
+                    longest_demo=c["longest_demo"], gripper=f["gripper"] if "gripper" in f else None))
     print(markdown(cells))
     for p in written:
         print(f"wrote {p}")

@@ -119,6 +119,28 @@ def test_configs_reject_bad_input(tmp_path):
         PL.Config(run=str(tmp_path / "nope"))
 
 
+def test_all_seeds_in_one_rollout_equal_one_rollout_per_seed():
+    """rollout_seeds (S seeds x n episodes in one program) gives each seed's envs.rollout episodes."""
+    import envs
+    from armdn import model as M
+    from armdn.policy import make_policy, policy_params
+
+    cfg = A.train_config("ac_lstm_mdn", "pick_place", A.Hyper(hidden=8, n_components=2)).model
+    params = [policy_params(M.init(jax.random.key(s), cfg), M.identity_normalizer(cfg)) for s in range(2)]
+    stacked = jax.tree.map(lambda *x: np.stack(x), *params)
+    env = A.make_env("pick_place", batch=6, horizon=4)
+    pol = make_policy(cfg, how="sample")
+    key = jax.random.key(3)
+    together = A.rollout_seeds(env, pol, stacked, key, 3)
+    assert together.action.shape == (2, 3, 4, 8)
+    for s in range(2):
+        alone = envs.rollout(env, pol, params[s], key, 3)[0]
+        assert_trees_close(jax.tree.map(lambda x: x[s], together), alone, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(together.action[0], together.action[1])  # the seeds' policies differ
+    with pytest.raises(ValueError, match="naconmax"):
+        A.rollout_seeds(A.make_env("pick_place", batch=2, horizon=4, backend="warp"), pol, stacked, key, 3)
+
+
 @pytest.fixture(scope="module")
 def reach_demos(tmp_path_factory):
     from envs import data
@@ -161,5 +183,5 @@ def test_train_then_eval_commands(reach_demos, tmp_path):
     summary = E.run(E.Config(run=str(run_dir), episodes=2, batch=2, horizon=12))
     assert summary["success"]["n_episodes"] == 4 and summary["horizon"] == 12
     with np.load(run_dir / "examples.npz") as f:
-        assert f["ee_pos"].shape == (2, 12, 3)
+        assert f["ee_pos"].shape == (2, 2, 12, 3) and f["gripper"].shape == (2, 2, 12)  # seeds, episodes
     assert (run_dir / "adaptation.png").stat().st_size > 0
