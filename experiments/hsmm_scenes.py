@@ -4,7 +4,8 @@ The pipeline of "Fast Learning and Sequencing of Object-centric Manipulation Ski
 et al.) in the Sawyer scenes, with `experiments/hsmm_skills_demo.py`'s structure:
 
 1. Demonstrations: an `envs.data` dataset per scene (`--pick-place-demos PATH`, `--stack-demos
-   PATH`) or fresh ones from the scripted expert (`experiments.demos.generate`); at most 50.
+   PATH`) or fresh ones from the scripted expert under the command's protocol
+   (`experiments.demos.generate`); at most 50.
 2. Skills, learned separately from the expert's phase labels (reach, grasp, transport, place,
    release), each a TP-HSMM (`hsmm.learn.fit`, k-means initialisation with restarts) over the
    task-space point xi = (p [3], g, s): p the commanded end-effector position (FK of the joint
@@ -15,29 +16,38 @@ et al.) in the Sawyer scenes, with `experiments/hsmm_skills_demo.py`'s structure
    The grasp has two modes (from above, from the side): one reach and one release skill hold
    both modes (their paths differ: descent from above or from the side, retreat up or back),
    the grasp skill itself is one skill whose two modes lie 6 mm apart in position; each state
-   is labelled by the fraction of side-grasp data it explains (`hsmm.scenes.learn_skills`).
+   is labelled by the fraction of side-grasp data it explains (`hsmm.scenes.learn_skills`). The
+   grasp orientation of each mode is learned in the object's frame, R_rel = A_obj^T R_g (a robust
+   mean over that mode's demonstrations, `hsmm.scenes.grasp_rotations`).
 3. Sequencing: `hsmm.cascade` (KL transitions, pair normalisation), the modified Viterbi
    (`hsmm.plan`) from the robot's start xi_0 = (p_home, 0, 0) to a goal with the gripper open
    and the wrist turned (g = 0, s = 1, last state an end state of release) at the episode's
-   object / target poses, once per grasp mode over the states that mode's data explains
-   (`allowed`; a state whose data is at least 25% of a mode belongs to it) and the more probable
-   plan kept, LQT (`hsmm.lqt.track`) for a smooth path, the expert's grasp orientation for that mode
-   (`envs.expert.grasp_rotation`, slerped from R_0 by s), IK (`envs.sawyer.ik_path`), and an
-   open-loop replay of the joint targets + gripper commands by step index
-   (`hsmm.scene_planner.plan_batch`, `hsmm.scene_planner.run_episodes`).
+   object / target poses, over the states of the grasp mode the episode's task asks for
+   (`info["grasp_mode"]`, the mode the expert and armdn's psi get; `allowed`: a state whose data is
+   at least 25% of a mode belongs to it), LQT (`hsmm.lqt.track`) for a smooth path, the learned
+   grasp orientation of that mode at the episode's object frame (A_obj R_rel, slerped from R_0
+   by s), IK (`envs.sawyer.ik_path`), and an open-loop replay of the joint targets + gripper
+   commands by step index (`hsmm.scene_planner.plan_batch`, `hsmm.scene_planner.run_episodes`).
+   When the target moves mid-episode (`--protocol paper`: in every episode, once the block is
+   lifted 2 cm; `--goal-change-prob P`: at a random time), the skills after the grasp are
+   planned again from the episode's state at the moved target (`--replan true`, the default;
+   `hsmm.scene_replan`).
 4. Baseline: the same skills executed independently (`hsmm.independent`: each skill's
-   forward-variable reproduction from where the previous one ended), executed the same way.
+   forward-variable reproduction from where the previous one ended), executed (and replanned)
+   the same way.
 5. Metrics over fresh episodes (reset keys `jax.random.split(jax.random.key(seed), n)`, a seed
    the demonstrations did not use): success rate with a 95% Wilson interval and the final
    distance of the block to the target, for the plan, the independent skills and the expert on
-   the same episodes (`hsmm.scene_planner.evaluate`). Writes results.json and a top/side-view
-   plot of gripper paths.
+   the same episodes (`hsmm.scene_planner.evaluate`), and how many episodes were replanned.
+   Writes results.json (with the protocol, the goal-change settings and the replanning) and a
+   top/side-view plot of gripper paths.
 
 The learned skills are saved as `<out>/skills_<scene>.npz` (`hsmm.scenes.save_model`; read back
 with `hsmm.scenes.load_model`).
 
-The episodes have no mid-episode target change (`--goal-change-prob 0`): the plan is computed
-once, before the rollout, from the poses at reset, and replayed open loop.
+Scenes are made by `envs.make(scene, protocol=--protocol)`. Under "random" the evaluation
+episodes have no target change unless `--goal-change-prob` asks for one; under "paper" the
+protocol's own (every episode, lift trigger) applies unless `--goal-change-prob` overrides it.
 """
 
 from __future__ import annotations
@@ -74,6 +84,10 @@ class Config:
         "help": "pick_place dataset (.npz, envs.data); empty: generate with the expert (seed --demo-seed)"})
     stack_demos: str = dataclasses.field(default="", metadata={
         "help": "stack dataset (.npz, envs.data); empty: generate with the expert (seed --demo-seed)"})
+    protocol: str = dataclasses.field(default="random", metadata={
+        "help": "scene protocol (envs.make) of the evaluation episodes and of generated demonstrations: random "
+                "(randomised poses and grasp modes) or paper (preset block, top grasps, target moved after the grasp)",
+        "choices": ("random", "paper")})
     n_demos: int = dataclasses.field(default=50, metadata={"help": "demonstrations per scene (at most 50)"})
     demo_seed: int = dataclasses.field(default=0, metadata={"help": "PRNG seed of generated demonstrations"})
     n_states: tuple[int, ...] = dataclasses.field(default=(10, 3, 6, 3, 6), metadata={
@@ -89,8 +103,11 @@ class Config:
     seed: int = dataclasses.field(default=1, metadata={"help": "PRNG seed of the evaluation episodes' reset keys"})
     n_expert: int = dataclasses.field(default=250, metadata={
         "help": "episodes (the first ones) also run by the scripted expert, as a reference (0: none)"})
-    goal_change_prob: float = dataclasses.field(default=0.0, metadata={
-        "help": "probability of a mid-episode target change in the evaluation episodes (open-loop plans: 0)"})
+    goal_change_prob: float = dataclasses.field(default=-1.0, metadata={
+        "help": "probability of a mid-episode target change in the evaluation episodes; negative: the protocol's "
+                "for this command (random: 0; paper: 1, once the block is lifted)"})
+    replan: bool = dataclasses.field(default=True, metadata={
+        "help": "replan the skills after the grasp when the target moves (false: follow the reset plan)"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend: auto (warp on CPU, jax on GPU), jax or warp", "choices": ("auto", "jax", "warp")})
     n_plot: int = dataclasses.field(default=4, metadata={"help": "episodes drawn in the path plot"})
@@ -110,16 +127,26 @@ class Config:
         if self.seed == self.demo_seed and not (self.pick_place_demos and self.stack_demos):
             raise ValueError(f"seed: the evaluation seed must differ from the demonstrations' (demo_seed = "
                              f"{self.demo_seed}), got {self.seed}")
-        if not 0.0 <= self.goal_change_prob <= 1.0:
-            raise ValueError(f"goal_change_prob: expected in [0, 1], got {self.goal_change_prob}")
+        if not self.goal_change_prob <= 1.0:
+            raise ValueError(f"goal_change_prob: expected <= 1 (negative: the protocol's), got {self.goal_change_prob}")
+        if self.protocol not in ("random", "paper"):
+            raise ValueError(f"protocol: expected 'random' or 'paper', got {self.protocol!r}")
+
+    def env_goal_change_prob(self) -> float | None:
+        """What `hsmm.scene_planner.make_env` gets: the flag, or for a negative flag 0 under
+        "random" and None (the protocol's) under "paper"."""
+        if self.goal_change_prob >= 0:
+            return self.goal_change_prob
+        return None if self.protocol == "paper" else 0.0
 
 
 # --------------------------------------------------------------------------- demonstrations
 
 
-def load_demos(scene: str, path: str = "", n: int = 50, seed: int = 0) -> data.Demos:
+def load_demos(scene: str, path: str = "", n: int = 50, seed: int = 0, protocol: str = "random") -> data.Demos:
     """The scene's demonstrations: the first n of the dataset at `path` (`hsmm.scenes.load_demos`)
-    or, with no path, n fresh expert demonstrations (`experiments.demos.generate`, PRNG seed `seed`).
+    or, with no path, n fresh expert demonstrations under `protocol` (`experiments.demos.generate`,
+    PRNG seed `seed`).
 
     Raises:
       ValueError: unknown scene, a missing / invalid file, a dataset of another scene, n outside 1..50.
@@ -128,8 +155,8 @@ def load_demos(scene: str, path: str = "", n: int = 50, seed: int = 0) -> data.D
         return scenes.load_demos(scene, path, n)
     scenes.check_scene(scene)
     n = scenes.check_n_demos(n)
-    out, _ = demos_cmd.generate(demos_cmd.Config(task=scene, n=n, seed=int(seed), batch=min(64, n), plot=0,
-                                                 out="unused.npz"))
+    out, _ = demos_cmd.generate(demos_cmd.Config(task=scene, protocol=protocol, n=n, seed=int(seed),
+                                                 batch=min(64, n), plot=0, out="unused.npz"))
     return out
 
 
@@ -149,6 +176,11 @@ def summarize(ev: Evaluation) -> dict[str, Any]:
     out = {"episodes": n, "successes": k, "success_rate": k / n, "success_ci95": [lo, hi],
            "final_dist_mean": float(np.mean(d)), "final_dist_median": float(np.median(d)),
            "final_dist_p90": float(np.quantile(d, 0.9))}
+    if ev.replanned is not None and np.all(ev.mode >= 0):  # the hsmm methods (the expert follows its own schedule)
+        r = np.asarray(ev.replanned, bool)
+        out["replanned"] = int(np.sum(r))
+        out["success_rate_replanned"] = float(np.mean(ev.success[r])) if np.any(r) else None
+        out["final_dist_mean_replanned"] = float(np.mean(d[r])) if np.any(r) else None
     if np.all(ev.mode >= 0):
         out["side_grasp_fraction"] = float(np.mean(ev.mode == SIDE))
         out["success_by_mode"] = {m: (float(np.mean(ev.success[ev.mode == i])) if np.any(ev.mode == i) else None)
@@ -159,7 +191,10 @@ def summarize(ev: Evaluation) -> dict[str, Any]:
 # --------------------------------------------------------------------------- plot
 
 
-def plot_paths(out: Path, scene: str, init: dict, evals: dict[str, Evaluation], n: int) -> Path:
+def plot_paths(out: Path, scene: str, init: dict, evals: dict[str, Evaluation], n: int,
+               moved_to: np.ndarray | None = None) -> Path:
+    """Top and side views of the executed gripper paths of the first n episodes; moved_to [n, 3]:
+    where each episode's target moves (NaN rows: it stays)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -180,6 +215,8 @@ def plot_paths(out: Path, scene: str, init: dict, evals: dict[str, Evaluation], 
                 ax.plot(p[:, a], p[:, b], ls, color=c, lw=1.5, label=f"{name}{extra}")
             ax.plot(blk[a], blk[b], "s", color="tab:blue", ms=8, label="block")
             ax.plot(tgt[a], tgt[b], "*", color="tab:green", ms=12, label="target" if scene == "pick_place" else "base")
+            if moved_to is not None and np.all(np.isfinite(moved_to[i])):
+                ax.plot(moved_to[i, a], moved_to[i, b], "*", color="tab:orange", ms=12, label="moved target")
             ax.set_xlabel("x (m)")
             ax.set_ylabel(f"{lab} (m)")
             ax.set_aspect("equal")
@@ -202,7 +239,7 @@ def plot_paths(out: Path, scene: str, init: dict, evals: dict[str, Evaluation], 
 def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]:
     path = {"pick_place": config.pick_place_demos, "stack": config.stack_demos}[scene]
     t0 = time.perf_counter()
-    demos = load_demos(scene, path, config.n_demos, config.demo_seed)
+    demos = load_demos(scene, path, config.n_demos, config.demo_seed, config.protocol)
     t_demos = time.perf_counter() - t0
     t0 = time.perf_counter()
     model = scenes.learn_skills(scene, demos, config.n_states, n_iter=config.n_iter, n_init=config.n_init,
@@ -210,7 +247,8 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
     t_learn = time.perf_counter() - t0
     # reusable: hsmm.scenes.load_model, the closed-loop benchmark
     skills_path = scenes.save_model(out / f"skills_{scene}.npz", model)
-    env = scene_planner.make_env(scene, config.batch, config.backend, config.goal_change_prob)
+    env = scene_planner.make_env(scene, config.batch, config.backend, config.env_goal_change_prob(), config.protocol)
+    replan = config.replan and env.config.goal_change_prob > 0
     keys = jax.random.split(jax.random.key(config.seed), config.n_episodes)
     evals, secs = {}, {}
     runs = [("plan", keys), ("independent", keys)]
@@ -220,14 +258,21 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
         task = bar.add_task(f"{scene}: {method}", total=len(ks)) if bar is not None else None
         t0 = time.perf_counter()
         evals[method] = scene_planner.evaluate(env, model, ks, method, batch=config.batch, alpha=config.alpha,
-                                               lqt_r=config.lqt_r, n_keep=config.n_plot,
+                                               lqt_r=config.lqt_r, n_keep=config.n_plot, replan=replan,
                                                progress=(lambda k, t=task: bar.update(t, completed=k)) if bar else None)
         secs[method] = time.perf_counter() - t0
     init = scene_planner.initial_conditions(env, keys[:config.n_plot])
-    png = plot_paths(out / f"{scene}_paths.png", scene, init, evals, config.n_plot)
+    reset = jax.jit(jax.vmap(env.reset))(keys[:config.n_plot])  # the target each episode's moves to, if it does
+    moved = np.where(np.asarray(reset.info["change_armed"])[:, None], np.asarray(reset.info["goal_1"]), np.nan)
+    png = plot_paths(out / f"{scene}_paths.png", scene, init, evals, config.n_plot, moved)
     n_same = min(config.n_expert, config.n_episodes)
     res = {
-        "demos": {"source": path or f"generated (seed {config.demo_seed})", "n": int(len(demos.lengths)),
+        "protocol": env.config.protocol,
+        "goal_change": {"prob": float(env.config.goal_change_prob), "trigger": env.config.goal_change_trigger,
+                        "time_s": list(env.config.goal_change_time), "lift_height_m": float(env.config.lift_height)},
+        "replan": replan,
+        "demos": {"source": path or f"generated (seed {config.demo_seed})", "protocol": str(demos.protocol),
+                  "n": int(len(demos.lengths)),
                   "grasp_modes": {str(m): int(c) for m, c in zip(*np.unique(demos.grasp_mode, return_counts=True))},
                   "seconds": t_demos},
         "skills": {name: {"frames": list(s.frame_names), "n_states": s.n_states, "start_states": list(s.start_states),
@@ -236,6 +281,8 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
                           "em_log_likelihood_first_last": [float(model.log_likelihood[j][0]),
                                                            float(model.log_likelihood[j][-1])]}
                    for j, (name, s) in enumerate(zip(SKILL_NAMES, model.skills))},
+        "grasp_rotation_in_object_frame": {m: np.round(model.grasp_rotation[i], 4).tolist()
+                                           for i, m in ((ABOVE, "above"), (SIDE, "side"))},
         "learn_seconds": t_learn, "plan_horizon": scene_planner.plan_horizon(model),
         "env_horizon": int(env.config.horizon),
         "backend": env.impl, "eval_seconds": secs,
@@ -246,7 +293,8 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
     if "expert" in evals:
         res["plan_on_expert_episodes"] = summarize(Evaluation(evals["plan"].success[:n_same],
                                                               evals["plan"].final_dist[:n_same],
-                                                              evals["plan"].mode[:n_same], np.zeros(0), np.zeros(0)))
+                                                              evals["plan"].mode[:n_same], np.zeros(0), np.zeros(0),
+                                                              evals["plan"].replanned[:n_same]))
     return res
 
 
@@ -254,7 +302,8 @@ def run(config: Config) -> dict[str, Any]:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     console = Console()
-    results: dict[str, Any] = {"config": dataclasses.asdict(config), "device": jax.devices()[0].device_kind,
+    results: dict[str, Any] = {"config": dataclasses.asdict(config), "protocol": config.protocol,
+                               "device": jax.devices()[0].device_kind,
                                "jax_backend": jax.default_backend(), "reset_keys":
                                f"jax.random.split(jax.random.key({config.seed}), {config.n_episodes})"}
     t0 = time.perf_counter()
@@ -265,15 +314,17 @@ def run(config: Config) -> dict[str, Any]:
             results[scene] = run_scene(config, scene, out, bar)
             results["seconds"] = time.perf_counter() - t0
             path = write_json_atomic(out / "results.json", results)  # after each scene
-    table = Table(title="TP-HSMM skills in the MJX scenes (success, 95% Wilson CI; mean final block distance)")
-    for col in ("scene", "method", "episodes", "success", "95% CI", "final dist (m)"):
+    table = Table(title=f"TP-HSMM skills in the MJX scenes, protocol {config.protocol} (success, 95% Wilson CI; "
+                        "mean final block distance; episodes replanned after the target moved)")
+    for col in ("scene", "method", "episodes", "success", "95% CI", "final dist (m)", "replanned"):
         table.add_column(col)
     for scene in config.scenes:
         for method in ("plan", "independent", "expert"):
             if method in results[scene]:
                 m = results[scene][method]
                 table.add_row(scene, method, str(m["episodes"]), f"{m['success_rate']:.1%}",
-                              f"[{m['success_ci95'][0]:.1%}, {m['success_ci95'][1]:.1%}]", f"{m['final_dist_mean']:.4f}")
+                              f"[{m['success_ci95'][0]:.1%}, {m['success_ci95'][1]:.1%}]", f"{m['final_dist_mean']:.4f}",
+                              str(m.get("replanned", "-")))
     console.print(table)
     console.print(f"wrote {path} and the plots in {out}")
     return results

@@ -7,7 +7,7 @@ like work as plain attributes.
 
 Scene pipelines (they import `envs`): `hsmm.scenes` (skills learned from the scenes'
 demonstrations, skill files) and `hsmm.scene_planner` (plans, execution and evaluation in
-episodes).
+episodes), `hsmm.scene_replan` (replanning when the target moves mid-episode).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ _ATTRIBUTES = {
     "plan": "hsmm.sequence",
     "reproduce": "hsmm.sequence",
 }
-_SUBMODULES = ("gaussian", "inference", "learn", "lqt", "scene_planner", "scenes", "sequence", "tpgmm", "validate")
+_SUBMODULES = ("gaussian", "inference", "learn", "lqt", "scene_planner", "scene_replan", "scenes", "sequence", "tpgmm", "validate")
 
 __all__ = [
     "ForwardResult",

@@ -6,7 +6,11 @@ The skill learning of "Fast Learning and Sequencing of Object-centric Manipulati
 * Task space. A demonstration step is the point xi = (p [3], g, s): p the commanded
   end-effector position (FK of the joint targets), g the gripper command, s in [0, 1] the
   progress of the wrist rotation from the home orientation R_0 to the grasp orientation R_g
-  (s = angle(R_0, R) / angle(R_0, R_g)); `task_space`.
+  (s = angle(R_0, R) / angle(R_0, R_g), both read off the demonstration); `task_space`.
+* Grasp orientation. Per grasp mode, the end-effector rotation at the grasp seen from the
+  object's frame, R_rel = A_obj^T R_g, is the same for every block pose; it is learned from the
+  demonstrations of that mode (`grasp_rotations`: a robust mean over them) and gives the grasp
+  orientation at new task parameters, R_g = A_obj R_rel, and the wrist R(s) = slerp(R_0, R_g, s).
 * Frames. (A_p, b_p) from the demonstrations' frames_A / frames_b act on p and leave (g, s)
   unchanged (`frames5`); each skill sees some of the scene's frames (`skill_frames`): reach,
   grasp: (world, object); transport: (object, target); place, release: (target).
@@ -18,7 +22,7 @@ The skill learning of "Fast Learning and Sequencing of Object-centric Manipulati
   differ: descent from above or from the side, retreat up or back), and the grasp skill's two
   modes lie 6 mm apart in position; each state is labelled by the fraction of side-grasp data it
   explains (`SceneModel.side_fraction`), which the planner (`hsmm.scene_planner`) uses to keep a
-  plan in one mode.
+  plan in the mode the task asks for.
 * Skill files. `save_model` / `load_model`: one .npz of arrays (no pickles) with a JSON `meta`.
 
 Planning, execution and evaluation of the learned skills in scene episodes:
@@ -44,6 +48,7 @@ D_DATA = 5  # (x, y, z, gripper, rotation progress)
 ABOVE, SIDE = 0, 1
 MODE_SHARE = 0.25  # a state belongs to a grasp mode when at least this share of its data has that mode
 MAX_DEMOS = 50  # demonstrations per scene the skills are learned from, at most
+INLIER_ANGLE = 0.25  # rad: demonstrations' grasp rotations this close to their medoid enter its mean
 
 
 def check_scene(scene: str) -> str:
@@ -107,6 +112,44 @@ def task_space(demos: data.Demos) -> np.ndarray:
                           axis=-1).astype(np.float32)
 
 
+def _project_rotation(m: np.ndarray) -> np.ndarray:
+    """The rotation nearest m [3, 3] in the Frobenius norm (SVD, det +1)."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def grasp_rotations(demos: data.Demos) -> np.ndarray:
+    """[2, 3, 3] the learned grasp orientation of each grasp mode (ABOVE, SIDE) in the object's frame.
+
+    Per demonstration of a mode, R_rel = A_obj^T R_g: R_g the FK rotation of the joint targets at
+    its first grasp-phase step, A_obj the rotation of its object frame (frame 1). Their mean: the
+    medoid (least summed geodesic angle to the others), then the chordal mean of those within
+    INLIER_ANGLE of it projected on SO(3), so that a demonstration grasping another face does not
+    bend it. A mode without demonstrations gets the other mode's (a model without that mode's
+    data has no states of it either).
+    """
+    kin = sawyer.default_kinematics()
+    n = len(demos.lengths)
+    first_grasp = np.argmax(np.asarray(demos.phase) == 1, axis=1)
+    q = jnp.asarray(np.asarray(demos.action)[np.arange(n), first_grasp, :7])
+    rg = np.asarray(jax.vmap(lambda x: sawyer.fk(kin, x)[1])(q), np.float64)
+    rel = np.einsum("nji,njk->nik", np.asarray(demos.frames_A, np.float64)[:, 1], rg)
+    modes = np.asarray(demos.grasp_mode)
+    out = {}
+    for mode in (ABOVE, SIDE):
+        r = rel[modes == mode]
+        if len(r) == 0:
+            continue
+        cos = (np.einsum("aji,bji->ab", r, r) - 1.0) / 2.0  # (tr(R_a^T R_b) - 1) / 2
+        ang = np.arccos(np.clip(cos, -1.0, 1.0))
+        medoid = int(np.argmin(ang.sum(axis=1)))
+        out[mode] = _project_rotation(r[ang[medoid] <= INLIER_ANGLE].mean(axis=0))
+    if not out:
+        raise ValueError("demos: no demonstration of either grasp mode (grasp_mode 0 or 1)")
+    return np.stack([out.get(m, out.get(1 - m)) for m in (ABOVE, SIDE)]).astype(np.float32)
+
+
 def skill_frames(scene: str) -> dict[str, tuple[str, ...]]:
     """Frame names of each skill (the scene's names: world, object, target)."""
     world, obj, tgt = expert.frame_names(check_scene(scene))
@@ -154,6 +197,8 @@ class SceneModel(NamedTuple):
         assignment by emission likelihood) coming from side-grasp demonstrations.
       log_likelihood: per skill, the EM log-likelihood trace [n_iter + 1].
       frame_names: the scene's frame names (world, object, target).
+      grasp_rotation: [2, 3, 3] the grasp orientation of each mode in the object's frame
+        (`grasp_rotations`).
     """
 
     scene: str
@@ -161,6 +206,7 @@ class SceneModel(NamedTuple):
     side_fraction: tuple
     log_likelihood: tuple
     frame_names: tuple
+    grasp_rotation: np.ndarray
 
 
 def learn_skills(scene: str, demos: data.Demos, n_states=(10, 3, 6, 3, 6), *, n_iter: int = 30, n_init: int = 4,
@@ -184,7 +230,7 @@ def learn_skills(scene: str, demos: data.Demos, n_states=(10, 3, 6, 3, 6), *, n_
         skills.append(fit.skill)
         lls.append(np.asarray(fit.log_likelihood))
         side.append(_side_fraction(fit.skill, xs, ls, fr, modes))
-    return SceneModel(scene, tuple(skills), tuple(side), tuple(lls), names)
+    return SceneModel(scene, tuple(skills), tuple(side), tuple(lls), names, grasp_rotations(demos))
 
 
 def _side_fraction(skill, xs, ls, frames, modes) -> np.ndarray:
@@ -204,13 +250,13 @@ def _side_fraction(skill, xs, ls, frames, modes) -> np.ndarray:
 
 
 _SKILL_ARRAYS = ("log_init", "log_trans", "dur_mean", "dur_std", "log_start", "log_end", "log_exit", "mean_length")
-MODEL_FORMAT = 1
+MODEL_FORMAT = 2  # the skill-file layout save_model writes (the grasp rotations included); load_model reads only it
 
 
 def save_model(path: str | Path, model: SceneModel) -> Path:
     """Write the learned skills to `path` (.npz, no pickles) atomically (temporary file + rename):
-    per skill j the arrays `j/<field>` (emissions, HSMM, side fraction, EM trace) and one JSON
-    `meta` (scene, frame names, each skill's static fields)."""
+    per skill j the arrays `j/<field>` (emissions, HSMM, side fraction, EM trace), the grasp
+    rotations `grasp_rotation` and one JSON `meta` (scene, frame names, each skill's static fields)."""
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"path: expected a .npz file name, got {str(path)!r}")
@@ -224,6 +270,7 @@ def save_model(path: str | Path, model: SceneModel) -> Path:
         statics.append({"frame_names": list(sk.frame_names), "start_states": list(sk.start_states),
                         "end_states": list(sk.end_states), "max_duration": int(sk.max_duration)})
     meta = {"format": MODEL_FORMAT, "scene": model.scene, "frame_names": list(model.frame_names), "skills": statics}
+    arrays["grasp_rotation"] = np.asarray(model.grasp_rotation, np.float32)
     return data.savez_atomic(path, {"meta": np.asarray(json.dumps(meta)), **arrays})
 
 
@@ -258,6 +305,9 @@ def load_model(path: str | Path) -> SceneModel:
             lls.append(arrays[f"{j}/log_likelihood"])
         if len(skills) != len(SKILL_NAMES):
             raise ValueError(f"{len(skills)} skills, expected {len(SKILL_NAMES)} ({SKILL_NAMES})")
-        return SceneModel(meta["scene"], tuple(skills), tuple(side), tuple(lls), tuple(meta["frame_names"]))
+        rot = np.asarray(arrays["grasp_rotation"])
+        if rot.shape != (2, 3, 3) or not np.all(np.isfinite(rot)):
+            raise ValueError(f"grasp_rotation: expected finite [2, 3, 3], got shape {rot.shape}")
+        return SceneModel(meta["scene"], tuple(skills), tuple(side), tuple(lls), tuple(meta["frame_names"]), rot)
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: not a readable skills file ({type(e).__name__}: {e})") from None

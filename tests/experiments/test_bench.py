@@ -176,5 +176,8 @@ def test_chunked_cpu_plans_are_the_plans_of_the_whole_batch(tmp_path, monkeypatc
     rec, acts = CL.hsmm_plans(env, model, keys, n_runs=1)
     assert rec["sizes"]["batch"] == 2 and acts.shape == (3, 5, 8)
     init = scene_planner.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
-    np.testing.assert_allclose(np.asarray(acts), np.asarray(scene_planner.plan_batch(model, env, init).actions),
-                               atol=1e-5)
+    whole = np.asarray(scene_planner.plan_batch(model, env, init).actions)
+    # float32 IK iterations round differently in batches of other sizes (a few 1e-5 rad); a chunk
+    # planned for the wrong episodes would differ by the episodes' spread, far more
+    np.testing.assert_allclose(np.asarray(acts), whole, atol=1e-4)
+    assert np.abs(whole[1:] - whole[:1]).max() > 1e-2

@@ -1,4 +1,4 @@
-"""Fixtures of the scene-pipeline tests (`hsmm.scenes`, `hsmm.scene_planner`)."""
+"""Fixtures of the scene-pipeline tests (`hsmm.scenes`, `hsmm.scene_planner`, `hsmm.scene_replan`)."""
 
 from pathlib import Path
 
@@ -6,7 +6,7 @@ import jax
 import mujoco
 import pytest
 
-from hsmm import scene_planner, scenes
+from hsmm import scene_planner, scene_replan, scenes
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "experiments" / "results" / "envs" / "pick_place_example.npz"
 
@@ -42,3 +42,18 @@ def c_mujoco_ee():
         return d.site_xpos[env.ee_site].copy()
 
     return ee
+
+
+@pytest.fixture(scope="session")
+def moved(tiny):
+    """The tiny skills in 4 episodes of the paper protocol (preset block, top grasps, target moved
+    when the block is lifted 2 cm), goal_change_prob 0.5 so that episode 0 keeps its target and
+    episodes 1-3 see it move; executed with replanning and, for comparison, without."""
+    env = scene_planner.make_env("pick_place", batch=4, backend="warp", goal_change_prob=0.5, protocol="paper")
+    keys = jax.random.split(jax.random.key(3), 8)[3:7]
+    init = scene_planner.initial_conditions(env, keys)
+    plan = scene_planner.plan_batch(tiny["model"], env, init, "plan")
+    replanned = scene_replan.run_replanned(env, tiny["model"], plan, init, keys)
+    plain = scene_planner.run_episodes(env, scene_planner.replay_policy(), {"actions": plan.actions}, keys)
+    reset = jax.jit(jax.vmap(env.reset))(keys)
+    return dict(env=env, keys=keys, init=init, plan=plan, replanned=replanned, plain=plain, reset=reset)

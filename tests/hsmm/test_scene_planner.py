@@ -1,11 +1,14 @@
-"""Scene skills planned and executed in MJX episodes (`hsmm.scene_planner`): a tiny end-to-end
-run, the open-loop replay, bad input."""
+"""Scene skills planned and executed in MJX episodes (`hsmm.scene_planner`, `hsmm.scene_replan`): a
+tiny end-to-end run, the task's grasp mode, the open-loop replay, replanning when the target
+moves, bad input."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hsmm import scene_planner, scenes
+from envs import core, expert, sawyer
+from hsmm import scene_planner, scene_replan, scenes
 
 
 def test_plan_grasps_at_the_block_and_releases_at_the_target(tiny, c_mujoco_ee):
@@ -27,16 +30,32 @@ def test_plan_grasps_at_the_block_and_releases_at_the_target(tiny, c_mujoco_ee):
         assert abs(at_place[2] - target[2]) < 0.03, (at_place, target)
         # the planner's own FK of the targets agrees with C MuJoCo
         np.testing.assert_allclose(np.asarray(plan.ik_pos[i, t_close]), at_grasp, atol=1e-4)
+        # the learned grasp orientation at the episode's block is the expert's for the task's mode
+        _, rot = sawyer.fk(env.kin, jnp.asarray(acts[i, t_close, :7]))
+        want = expert.grasp_rotation(init["grasp_mode"][i], init["block_pos"][i], init["block_yaw"][i])
+        cos = (np.trace(np.asarray(want).T @ np.asarray(rot)) - 1) / 2
+        assert np.arccos(np.clip(cos, -1, 1)) < 0.05, np.asarray(rot)
 
 
-def test_plan_stays_in_its_grasp_mode(tiny):
-    """Every state the plan visits belongs to the plan's grasp mode (its data is >= 25% that mode)."""
-    model, plan = tiny["model"], tiny["plan"]
+def _assert_in_mode(model, plan):
     frac = np.concatenate([*map(np.asarray, model.side_fraction), [0.5]])  # the failure state last
     for states, mode in zip(np.asarray(plan.states), np.asarray(plan.mode)):
         share = frac[np.maximum(states, 0)]
         share = share if mode == scenes.SIDE else 1 - share
         assert np.all(share >= scenes.MODE_SHARE), (mode, share.min())
+
+
+def test_plan_is_for_the_grasp_mode_the_task_asks_for(tiny):
+    """The plan's mode is the task's (info["grasp_mode"]), and every state it visits belongs to that
+    mode (its data is >= 25% that mode); asked for the other mode, it plans that one."""
+    model, env, init, plan = tiny["model"], tiny["env"], tiny["init"], tiny["plan"]
+    np.testing.assert_array_equal(np.asarray(plan.mode), np.asarray(init["grasp_mode"]))
+    _assert_in_mode(model, plan)
+    other = dict(init, grasp_mode=1 - jnp.asarray(init["grasp_mode"]))
+    for method in ("plan", "independent"):
+        pl = scene_planner.plan_batch(model, env, other, method)
+        np.testing.assert_array_equal(np.asarray(pl.mode), np.asarray(other["grasp_mode"]))
+        _assert_in_mode(model, pl)
 
 
 def test_executed_plan_puts_the_block_near_the_target(tiny):
@@ -64,6 +83,85 @@ def test_replay_policy_returns_exactly_the_planned_targets(tiny):
     assert int(policy.init(params, None, None)) == 0
 
 
+def test_a_replan_starts_from_the_command_the_state_holds(tiny, c_mujoco_ee):
+    """`replan_batch` from states holding the reset plan's command at its first transport step:
+    its path starts at (FK of the held joint targets, the gripper command, the wrist progress),
+    its first joint targets continue the held ones, it runs transport, place, release in the
+    task's grasp mode and opens the gripper at the target."""
+    model, env, init, plan = tiny["model"], tiny["env"], tiny["init"], tiny["plan"]
+    state = jax.jit(jax.vmap(env.reset))(tiny["keys"])
+    t_g = np.argmax(np.asarray(plan.skill) >= scene_replan.POST_GRASP, axis=1)
+    held = plan.actions[np.arange(2), t_g]
+    state = state.replace(data=state.data.replace(ctrl=state.data.ctrl.at[:, :7].set(held[:, :7])),
+                          info=dict(state.info, gripper_cmd=held[:, 7]))
+    rp = scene_replan.replan_batch(model, env, state, init, np.full(2, scene_replan.POST_GRASP))
+    for i in range(2):
+        np.testing.assert_allclose(np.asarray(rp.start[i, :3]), c_mujoco_ee(env, np.asarray(held[i, :7])), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(rp.start[:, 3]), np.asarray(held[:, 7]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(rp.start[:, 4]), 1.0, atol=0.05)  # the wrist turned for the grasp
+    np.testing.assert_allclose(np.asarray(rp.path[:, 0]), np.asarray(rp.start), atol=1e-6)
+    assert float(jnp.max(jnp.abs(rp.actions[:, 0, :7] - held[:, :7]))) < 0.05  # rad: no jump at the replan
+    skill = np.asarray(rp.skill)
+    assert np.all(skill >= scene_replan.POST_GRASP) and np.all(skill[:, 0] == 2) and np.all(skill[:, -1] == 4)
+    np.testing.assert_array_equal(np.asarray(rp.mode), np.asarray(init["grasp_mode"]))
+    _assert_in_mode(model, rp)
+    target = np.asarray(init["phi"][:, 3:6])
+    for i in range(2):
+        t_open = int(np.argmax(np.asarray(rp.actions[i, :, 7]) < 0.5))
+        at_open = c_mujoco_ee(env, np.asarray(rp.actions[i, t_open, :7]))
+        assert np.linalg.norm(at_open[:2] - target[i, :2]) < 0.02, (at_open, target[i])
+
+
+def test_replanning_leaves_episodes_whose_target_stays_as_they_were(tiny):
+    """No target change: the replanning execution applies exactly the open-loop replay's actions
+    and ends the same way."""
+    r = scene_replan.run_replanned(tiny["env"], tiny["model"], tiny["plan"], tiny["init"], tiny["keys"])
+    assert not np.any(np.asarray(r.replanned)) and r.plan is None
+    np.testing.assert_array_equal(np.asarray(r.replan_step), -1)
+    np.testing.assert_array_equal(np.asarray(r.change_step), core.NO_CHANGE)
+    ep = tiny["episodes"]
+    np.testing.assert_array_equal(np.asarray(r.episodes.action), np.asarray(ep.action))
+    np.testing.assert_array_equal(np.asarray(r.episodes.success), np.asarray(ep.success))
+    np.testing.assert_allclose(np.asarray(r.episodes.final_dist), np.asarray(ep.final_dist), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.episodes.ee_pos), np.asarray(ep.ee_pos), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_replanned_paper_episodes_succeed_at_the_moved_target(moved, c_mujoco_ee):
+    """Paper protocol (lift trigger), Warp on the CPU, one batch: the episodes whose target moved
+    were replanned at the step the env moved it, from the command the env held then, and put the
+    block at goal_1 (where the reset plan alone misses it); the episode whose target stayed got
+    the open-loop replay's actions bit for bit and the same outcome."""
+    env, r, plain, plan, reset = moved["env"], moved["replanned"], moved["plain"], moved["plan"], moved["reset"]
+    armed = np.asarray(reset.info["change_armed"])
+    np.testing.assert_array_equal(armed, [False, True, True, True])
+    rp = np.asarray(r.replanned)
+    np.testing.assert_array_equal(rp, armed)
+    step, change = np.asarray(r.replan_step), np.asarray(r.change_step)
+    act = np.asarray(r.episodes.action)
+    goal_1 = np.asarray(reset.info["goal_1"])
+    for i in np.flatnonzero(rp):
+        t = int(step[i])
+        assert t == change[i] and 0 < t < env.config.horizon  # replanned at the env's change step
+        # the actions before the change are the reset plan's; the replan starts from the command held
+        np.testing.assert_array_equal(act[i, :t], np.asarray(plan.actions[i, :t]))
+        np.testing.assert_allclose(np.asarray(r.plan.start[i, :3]), c_mujoco_ee(env, act[i, t - 1, :7]), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(r.plan.start[i, 3]), act[i, t - 1, 7], atol=1e-6)
+        np.testing.assert_array_equal(act[i, t:], np.asarray(r.plan.actions[i, :env.config.horizon - t]))
+        assert np.max(np.abs(act[i, t, :7] - act[i, t - 1, :7])) < 0.05
+    dist, succ = np.asarray(r.episodes.final_dist), np.asarray(r.episodes.success)
+    assert np.all(succ[rp]) and np.all(dist[rp] < 0.03), (succ, dist)
+    # final_dist is to the target the env has at the end: goal_1 where it moved, far from goal_0
+    assert np.all(np.linalg.norm(goal_1[rp] - np.asarray(reset.info["goal_0"])[rp], axis=1) > 0.05)
+    assert np.all(np.asarray(plain.final_dist)[rp] > 0.03)  # the reset plans alone miss goal_1
+    # the episode whose target stayed: the replay's actions and outcome
+    np.testing.assert_array_equal(act[~rp], np.asarray(plain.action)[~rp])
+    np.testing.assert_array_equal(act[~rp], np.asarray(plan.actions)[~rp])
+    np.testing.assert_array_equal(succ[~rp], np.asarray(plain.success)[~rp])
+    np.testing.assert_allclose(dist[~rp], np.asarray(plain.final_dist)[~rp], atol=1e-6)
+    assert np.all(succ[~rp])
+
+
 def test_bad_input_is_a_value_error(tiny):
     with pytest.raises(ValueError, match="scene"):
         scene_planner.make_env("reach", batch=2)
@@ -73,3 +171,7 @@ def test_bad_input_is_a_value_error(tiny):
         scene_planner.evaluate(tiny["env"], tiny["model"], tiny["keys"], method="viterbi")
     with pytest.raises(ValueError, match="method"):
         scene_planner.plan_batch(tiny["model"], tiny["env"], tiny["init"], method="expert")
+    with pytest.raises(ValueError, match="method"):
+        scene_replan.run_replanned(tiny["env"], tiny["model"], tiny["plan"], tiny["init"], tiny["keys"], "expert")
+    with pytest.raises(ValueError, match="protocol"):
+        scene_planner.make_env("pick_place", batch=2, protocol="fig3")

@@ -4,6 +4,7 @@ import jax
 import numpy as np
 import pytest
 
+from envs import expert
 from hsmm import scene_planner, scenes
 
 
@@ -25,6 +26,34 @@ def test_segments_are_the_phase_labels(tiny, c_mujoco_ee):
     np.testing.assert_array_equal(total, demos.lengths)
     # the rotation progress runs from 0 (home) to 1 (grasp orientation) within the reach phase
     assert np.allclose(x[:, 0, 4], 0.0, atol=0.05) and np.allclose(x[np.arange(4), demos.lengths - 1, 4], 1.0, atol=1e-3)
+
+
+def test_the_grasp_orientation_is_learned_in_the_object_frame(tiny):
+    """The learned rotation of each mode, put at a demonstration's block frame, is the expert's grasp
+    of that block (the planner does not call the expert); a demonstration that grasped another
+    face does not move the mean."""
+    demos, model = tiny["demos"], tiny["model"]
+    rot = np.asarray(model.grasp_rotation)
+    assert rot.shape == (2, 3, 3)
+    np.testing.assert_allclose(rot @ np.swapaxes(rot, 1, 2), np.broadcast_to(np.eye(3), (2, 3, 3)), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-5)
+    for n in range(len(demos.lengths)):
+        A = np.asarray(demos.frames_A[n, 1])
+        yaw = np.arctan2(A[1, 0], A[0, 0])
+        mode = int(demos.grasp_mode[n])
+        want = np.asarray(expert.grasp_rotation(mode, demos.frames_b[n, 1], yaw))
+        got = A @ rot[mode]
+        assert np.arccos(np.clip((np.trace(want.T @ got) - 1) / 2, -1, 1)) < 0.02, (n, mode)
+    # a fifth top demonstration grasping the face a quarter turn away: the mean stays
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
+    top = int(np.flatnonzero(np.asarray(demos.grasp_mode) == scenes.ABOVE)[0])
+    odd = demos._replace(**{k: np.concatenate([getattr(demos, k), getattr(demos, k)[top:top + 1]])
+                            for k in ("lengths", "action", "phase", "grasp_mode", "frames_b")},
+                         frames_A=np.concatenate([demos.frames_A, demos.frames_A[top:top + 1] @ turn]))
+    np.testing.assert_allclose(scenes.grasp_rotations(odd), rot, atol=1e-5)
+    only_top = demos._replace(grasp_mode=np.zeros_like(demos.grasp_mode))
+    got = scenes.grasp_rotations(only_top)
+    np.testing.assert_array_equal(got[scenes.SIDE], got[scenes.ABOVE])  # no side data: the top rotation
 
 
 def test_bad_demonstrations_are_a_value_error(tmp_path, example_path):
@@ -49,6 +78,22 @@ def test_saved_skills_load_back_and_plan_the_same(tmp_path, tiny):
     assert [s.max_duration for s in model.skills] == [s.max_duration for s in tiny["model"].skills]
     plan = scene_planner.plan_batch(model, tiny["env"], tiny["init"], "plan")
     np.testing.assert_array_equal(np.asarray(plan.actions), np.asarray(tiny["plan"].actions))
+
+
+def test_a_skills_file_of_another_format_is_a_value_error(tmp_path, tiny):
+    path = scenes.save_model(tmp_path / "skills.npz", tiny["model"])
+    with np.load(path) as f:
+        data = {k: f[k] for k in f.files}
+    data["meta"] = np.asarray(str(data["meta"]).replace(f'"format": {scenes.MODEL_FORMAT}', '"format": 1'))
+    np.savez(tmp_path / "old.npz", **data)
+    with pytest.raises(ValueError, match=f"format 1, expected {scenes.MODEL_FORMAT}"):
+        scenes.load_model(tmp_path / "old.npz")
+    data = {k: v for k, v in data.items() if k not in ("meta", "grasp_rotation")}
+    with np.load(path) as f:
+        data["meta"] = f["meta"]
+    np.savez(tmp_path / "no_rotation.npz", **data)
+    with pytest.raises(ValueError, match="grasp_rotation"):
+        scenes.load_model(tmp_path / "no_rotation.npz")
 
 
 def test_a_corrupt_or_foreign_skills_file_is_a_value_error(tmp_path, tiny, example_path):
