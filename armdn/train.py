@@ -52,9 +52,13 @@ class TrainConfig:
     nll_beta: float = dataclasses.field(default=0.0, metadata={
         "help": "beta-NLL (MDN heads): weight each pair's NLL by stop_gradient(sum_i alpha_i sigma_i^2)^beta; "
                 "0 is the plain NLL e_MDN, 1 gives the mean the gradient of the squared error"})
+    hold_steps: int = dataclasses.field(default=0, metadata={
+        "help": "training sequences go on for this many steps past each demonstration's end with its final "
+                "state held still (`hold_at_end`), so the model learns to stay at rest once the task is done"})
 
     def __post_init__(self):
         check_int("TrainConfig.batch_size", self.batch_size, low=1)
+        check_int("TrainConfig.hold_steps", self.hold_steps, low=0)
         check_int("TrainConfig.n_steps", self.n_steps, low=0)
         if not 0.0 <= self.nll_beta <= 1.0:
             raise ValueError(f"TrainConfig.nll_beta: expected in [0, 1], got {self.nll_beta!r}")
@@ -187,6 +191,19 @@ def prepare_data(states, lengths, config: TrainConfig | None = None) -> TrainDat
     return TrainData(jnp.asarray(states), jnp.asarray(lengths, jnp.int32))
 
 
+def hold_at_end(data: TrainData, n_steps: int, n_dq: int) -> TrainData:
+    """Each demonstration extended by `n_steps` steps at rest: rows length .. length + n_steps - 1
+    are its last state s_{L-1} with delta q = 0 (entries :n_dq), as if the demonstrator had held
+    still; lengths grow by n_steps and T by n_steps (jittable)."""
+    if n_steps == 0:
+        return data
+    N, T, S = data.states.shape
+    last = data.states[jnp.arange(N), data.lengths - 1].at[:, :n_dq].set(0.0)  # [N, S]
+    states = jnp.concatenate([data.states, jnp.zeros((N, n_steps, S), data.states.dtype)], axis=1)
+    held = ~valid_mask(data.lengths, T + n_steps)[..., None]
+    return TrainData(jnp.where(held, last[:, None, :], states), data.lengths + n_steps)
+
+
 def valid_mask(lengths: jax.Array, T: int) -> jax.Array:
     """[N, T] bool: step t is a valid state (t < length)."""
     return jnp.arange(T)[None, :] < lengths[:, None]
@@ -281,7 +298,8 @@ def make_train_step(config: TrainConfig):
 
 def make_train_steps(config: TrainConfig, n_steps: int):
     """run(state, data, loop_key) -> TrainResult: `n_steps` steps in one `lax.scan`, from
-    `state.step` on; step k draws its minibatch and feedback noise from fold_in(loop_key, k)."""
+    `state.step` on, on `data` extended by `config.hold_steps` steps at rest (`hold_at_end`);
+    step k draws its minibatch and feedback noise from fold_in(loop_key, k)."""
     train_step = make_train_step(config)
     n_steps = check_int("n_steps", n_steps, low=0)
 
@@ -292,6 +310,7 @@ def make_train_steps(config: TrainConfig, n_steps: int):
         return train_step(state, data.states[idx], data.lengths[idx], k_step, lr_scale)
 
     def run(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale=1.0) -> TrainResult:
+        data = hold_at_end(data, config.hold_steps, config.model.n_dq)
         state, metrics = jax.lax.scan(lambda s, _: one(s, data, loop_key, lr_scale), state, None, length=n_steps)
         return TrainResult(state, metrics)
 

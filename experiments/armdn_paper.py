@@ -71,6 +71,9 @@ class Hyper:
         "choices": ("mean", "sample", "mode")})
     stop_gradient: bool = dataclasses.field(default=True, metadata={
         "help": "auto-conditioning: fed-back predictions are constants for the gradient (False: backpropagate through them)"})
+    hold_steps: int = dataclasses.field(default=0, metadata={
+        "help": "training sequences held at their final state for this many steps past the demonstration's end "
+                "(armdn.train.hold_at_end)"})
 
 
 def hyper_of(config: Any) -> Hyper:
@@ -90,7 +93,7 @@ def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> T.TrainCon
     unroll = UnrollConfig(u=hyper.u, v=hyper.v if ac else 0, feedback=hyper.feedback, stop_gradient=hyper.stop_gradient)
     return T.TrainConfig(model=model, unroll=unroll,
                          batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
-                         nll_beta=hyper.nll_beta)
+                         nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps)
 
 
 def load_demos(scene: str, path: str = "", n_demos: int = 50, *, protocol: str = "random", backend: str = "auto"):

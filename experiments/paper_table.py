@@ -51,10 +51,15 @@ def key_of(cell: dict[str, Any]) -> tuple:
 
 
 def setting(cell: dict[str, Any]) -> str:
-    """'3x64 LSTM, 1500 steps, lr 0.001': the size, length and learning rate a cell was trained with."""
+    """'3x64 LSTM, 1500 steps, lr 0.001': the size, length and learning rate a cell was trained
+    with, the steps at rest added to its training sequences (', held 120 steps'), and how its
+    policy read the model when it was not the mixture mean (', sampled')."""
     h = cell.get("hyper") or {}
     lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
-    return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps, lr {lr:.2g}"
+    how = cell.get("eval_how", "mean")
+    hold = h.get("hold_steps", 0)
+    return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps, lr {lr:.2g}" + (
+        f", held {hold} steps" if hold else "") + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how])
 
 
 def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, Path]]:
@@ -163,13 +168,18 @@ def run(config: Config) -> dict[str, Any]:
         proto, scene, variant, n, train = key_of(c)
         if variant != "ac_lstm_mdn" or scene == "reach":
             continue
-        ex = where[key_of(c)] / f"examples_{S.cell_name(c)}.npz"
+        ex = where[key_of(c)] / f"examples_{S.examples_name(c)}.npz"
         if ex.exists():
             with np.load(ex) as f:
-                written.append(plot_adaptation(
-                    f["ee_pos"], f["goal"], out / f"adaptation_{scene}_{proto}_n{n}.png",
-                    title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos, {train}): gripper path",
-                    longest_demo=c["longest_demo"], gripper=f["gripper"] if "gripper" in f else None))
+                ex = {k: f[k] for k in f.files}
+            if "lr_scale" in ex:  # one row per sweep point of the run: this cell's learning rate
+                rows = np.isclose(ex["lr_scale"], c.get("lr_scale", 1.0))
+                ex = {k: v[rows] if k in ("ee_pos", "goal", "gripper", "phi", "qpos") else v for k, v in ex.items()}
+            tag = setting(c).split("lr ")[1].replace(", ", "_").replace(" ", "")
+            written.append(plot_adaptation(
+                ex["ee_pos"], ex["goal"], out / f"adaptation_{scene}_{proto}_n{n}_lr{tag}.png",
+                title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos, {train}): gripper path",
+                longest_demo=c["longest_demo"], gripper=ex.get("gripper")))
     print(markdown(cells))
     for p in written:
         print(f"wrote {p}")

@@ -113,7 +113,7 @@ def run(config: Config) -> dict[str, Any]:
             name = ex.stem.replace("examples", "adaptation")
             cell, longest = ex.stem.removeprefix("examples_") if ex.stem != "examples" else "", None
             if results is not None:
-                match = next((c for c in results["cells"] if ex.stem == f"examples_{S.cell_name(c)}"), None)
+                match = next((c for c in results["cells"] if ex.stem == f"examples_{S.examples_name(c)}"), None)
                 if match is not None:
                     cell, longest = S.row_label(match).replace("(", f"on {match['scene']} ("), match["longest_demo"]
             written.append(plot_adaptation(f["ee_pos"], f["goal"], run_dir / f"{name}.png",

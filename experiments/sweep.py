@@ -11,9 +11,10 @@ pair as one `jax.jit(jax.vmap(train))`, sharded over all local devices by
 demonstration). Writes to a new run folder: config.json, results.json (after every cell, so an
 interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
 for the manipulation scenes how far the episodes got: `armdn_paper.task_stages`),
-success.png (bars with intervals), examples_<cell>.npz (a few trajectories for
-`python -m experiments plot`), and checkpoints/<cell>_<i> (orbax) per sweep point, where <cell>
-is `cell_name`: scene, variant, protocol and demonstration count.
+success.png (bars with intervals), examples_<cell>[_<how>].npz (a few trajectories of every
+sweep point for `python -m experiments plot`), and checkpoints/<cell>_<i> (orbax) per sweep
+point, where <cell> is `cell_name`: scene, variant, protocol and demonstration count. With
+several `--how` values every trained model is evaluated once per value.
 """
 
 from __future__ import annotations
@@ -58,9 +59,14 @@ class Config:
         "help": "auto-conditioning: prediction fed back", "choices": ("mean", "sample", "mode")})
     stop_gradient: bool = dataclasses.field(default=A.Hyper.stop_gradient, metadata={
         "help": "auto-conditioning: fed-back predictions are constants for the gradient"})
+    hold_steps: int = dataclasses.field(default=A.Hyper.hold_steps, metadata={
+        "help": "training sequences held at their final state for this many steps past the demonstration's end"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
     eval_batch: int = dataclasses.field(default=334, metadata={"help": "episodes simulated together"})
     eval_seed: int = dataclasses.field(default=1000, metadata={"help": "seed of the evaluation episodes"})
+    how: tuple[str, ...] = dataclasses.field(default=("mean",), metadata={
+        "help": "evaluation: how the policy reads the model's prediction (armdn.policy.make_policy: the mixture "
+                "mean, a sample, the mode); several values evaluate every trained model once per value"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend: auto (warp on CPU, jax on GPU), jax or warp", "choices": ("auto", "jax", "warp")})
     out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})
@@ -84,6 +90,8 @@ class Config:
         for name in ("seeds", "episodes", "eval_batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if not self.how or any(h not in ("mean", "sample", "mode") for h in self.how):
+            raise ValueError(f"how: expected some of 'mean', 'sample', 'mode', got {self.how!r}")
         if any(not s > 0 for s in self.lr_scales):
             raise ValueError(f"lr_scales: expected > 0, got {self.lr_scales}")
 
@@ -113,9 +121,18 @@ def cell_name(cell: dict[str, Any]) -> str:
     return f"{cell['scene']}_{cell['variant']}_{cell.get('protocol', 'random')}_n{cell['n_demos']}"
 
 
+def examples_name(cell: dict[str, Any]) -> str:
+    """The file-name stem of a cell's examples: `cell_name`, then the evaluation's `how` unless "mean"."""
+    how = cell.get("eval_how", "mean")
+    return cell_name(cell) + ("" if how == "mean" else f"_{how}")
+
+
 def row_label(cell: dict[str, Any]) -> str:
-    """'variant (protocol, N demos)' of a result cell (older cells: random protocol)."""
-    return f"{cell['variant']} ({cell.get('protocol', 'random')}, {cell['n_demos']} demos)"
+    """'variant (protocol, N demos)' of a result cell (older cells: random protocol), then the
+    learning-rate scale unless 1 and the evaluation's `how` unless "mean"."""
+    extra = "" if cell.get("lr_scale", 1.0) == 1.0 else f", lr x{cell['lr_scale']:g}"
+    extra += "" if cell.get("eval_how", "mean") == "mean" else f", {cell['eval_how']}"
+    return f"{cell['variant']} ({cell.get('protocol', 'random')}, {cell['n_demos']} demos{extra})"
 
 
 def markdown(results: dict[str, Any]) -> str:
@@ -221,41 +238,45 @@ def run(config: Config) -> dict[str, Any]:
                         trained = run_sweep(T.make_train(tcfg), keys, data, scales, in_axes=(0, None, 0),
                                             mesh=sweep_mesh())
                         train_s = time.perf_counter() - t0
-                        progress.update(task, description=f"{name}: evaluating", total=len(points) * config.episodes,
-                                        completed=0)
-                        t0 = time.perf_counter()
-                        ev, kept = A.evaluate(tcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
-                                              protocol=protocol, backend=config.backend, batch=config.eval_batch,
-                                              keep=4, progress=lambda k: progress.advance(task, k))
-                        eval_s = time.perf_counter() - t0
-                        progress.remove_task(task)
                         for i in range(len(points)):
                             T.save_checkpoint(run_dir / "checkpoints" / f"{name}_{i}", A.seed_state(trained.state, i),
                                               tcfg)
-                        np.savez_compressed(run_dir / f"examples_{name}.npz", horizon=ev.horizon, **kept)
                         loss = np.asarray(trained.metrics["loss"])
-                        for lr in config.lr_scales:
-                            sel = [i for i, p in enumerate(points) if p[1] == lr]
-                            cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
-                                    "seeds": seeds, "n_demos": n_demos,
-                                    "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
-                                              "hash": A.dataset_hash(demos)},
-                                    "longest_demo": max_len, "horizon": ev.horizon,
-                                    "success": A.success_summary(ev.success[sel]),
-                                    "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
-                                    "stages": A.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
-                                    "loss_last": [float(loss[i, -50:].mean()) for i in sel],
-                                    "train_s": train_s, "eval_s": eval_s}
-                            results["cells"].append(cell)
-                            sr = cell["success"]
-                            console.print(f"{name} lr x{lr:g}: success {100 * sr['rate']:.1f}% "
-                                          f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over "
-                                          f"{sr['n_episodes']} episodes, per seed "
-                                          f"{np.round(100 * np.array(sr['per_seed']), 1).tolist()}, median final "
-                                          f"distance {cell['final_dist_cm_median']:.1f} cm "
-                                          f"(train {train_s:.0f} s, eval {eval_s:.0f} s)")
-                            if cell["stages"]:
-                                console.print(f"  stages: {A.stage_line(cell['stages'])}")
+                        for how in config.how:
+                            label = examples_name({"scene": scene, "variant": variant, "protocol": protocol,
+                                                   "n_demos": n_demos, "eval_how": how})
+                            progress.update(task, description=f"{label}: evaluating",
+                                            total=len(points) * config.episodes, completed=0)
+                            t0 = time.perf_counter()
+                            ev, kept = A.evaluate(tcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
+                                                  protocol=protocol, backend=config.backend, batch=config.eval_batch,
+                                                  how=how, keep=4, progress=lambda k: progress.advance(task, k))
+                            eval_s = time.perf_counter() - t0
+                            np.savez_compressed(run_dir / f"examples_{label}.npz", horizon=ev.horizon, **kept,
+                                                seed=np.array([s for s, _ in points]), lr_scale=scales)
+                            for lr in config.lr_scales:
+                                sel = [i for i, p in enumerate(points) if p[1] == lr]
+                                cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
+                                        "seeds": seeds, "n_demos": n_demos,
+                                        "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
+                                                  "hash": A.dataset_hash(demos)},
+                                        "longest_demo": max_len, "horizon": ev.horizon, "eval_how": how,
+                                        "success": A.success_summary(ev.success[sel]),
+                                        "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
+                                        "stages": A.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
+                                        "loss_last": [float(loss[i, -50:].mean()) for i in sel],
+                                        "train_s": train_s, "eval_s": eval_s}
+                                results["cells"].append(cell)
+                                sr = cell["success"]
+                                console.print(f"{label} lr x{lr:g}: success {100 * sr['rate']:.1f}% "
+                                              f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over "
+                                              f"{sr['n_episodes']} episodes, per seed "
+                                              f"{np.round(100 * np.array(sr['per_seed']), 1).tolist()}, median final "
+                                              f"distance {cell['final_dist_cm_median']:.1f} cm "
+                                              f"(train {train_s:.0f} s, eval {eval_s:.0f} s)")
+                                if cell["stages"]:
+                                    console.print(f"  stages: {A.stage_line(cell['stages'])}")
+                        progress.remove_task(task)
                         results["wall_s"] = time.perf_counter() - t_start
                         write_json_atomic(run_dir / "results.json", results)
                         (run_dir / "results.md").write_text(markdown(results))

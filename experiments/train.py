@@ -46,6 +46,8 @@ class Config:
         "help": "auto-conditioning: prediction fed back", "choices": ("mean", "sample", "mode")})
     stop_gradient: bool = dataclasses.field(default=A.Hyper.stop_gradient, metadata={
         "help": "auto-conditioning: fed-back predictions are constants for the gradient"})
+    hold_steps: int = dataclasses.field(default=A.Hyper.hold_steps, metadata={
+        "help": "training sequences held at their final state for this many steps past the demonstration's end"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend for generated demos", "choices": ("auto", "jax", "warp")})
     out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})

@@ -155,10 +155,16 @@ def reach_demos(tmp_path_factory):
 @pytest.mark.slow
 def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_demos, tmp_path):
     cfg = S.Config(scenes=("reach",), variants=("ac_lstm_mdn",), seeds=2, lr_scales=(1.0, 0.5), demos_dir=str(reach_demos),
-                   n_demos=(4,), hidden=8, n_components=2, n_steps=4, episodes=3, eval_batch=3, out=str(tmp_path))
+                   n_demos=(4,), hidden=8, n_components=2, n_steps=4, episodes=3, eval_batch=3, how=("mean", "sample"),
+                   out=str(tmp_path))
     res = S.run(cfg)
     (run_dir,) = tmp_path.glob("sweep-*")
-    assert [c["lr_scale"] for c in res["cells"]] == [1.0, 0.5]
+    assert [(c["lr_scale"], c["eval_how"]) for c in res["cells"]] == [(1.0, "mean"), (0.5, "mean"), (1.0, "sample"),
+                                                                      (0.5, "sample")]
+    assert len({S.row_label(c) for c in res["cells"]}) == 4
+    assert res["cells"][0]["final_dist_cm_median"] != res["cells"][2]["final_dist_cm_median"]  # sampled, not the mean
+    with np.load(run_dir / "examples_reach_ac_lstm_mdn_random_n4_sample.npz") as f:
+        assert f["ee_pos"].shape[:2] == (4, 3) and f["lr_scale"].tolist() == [1.0, 1.0, 0.5, 0.5]
     assert all(c["success"]["n_episodes"] == 6 and c["horizon"] > c["longest_demo"] for c in res["cells"])
     assert json.loads((run_dir / "results.json").read_text())["cells"] == json.loads(json.dumps(res["cells"]))
     # sweep point 3 = (seed 1, lr x0.5): equal to training that point on its own
