@@ -4,10 +4,11 @@
 # on the one GPU (each cell trains 3 seeds in one jit(vmap); a cell alone leaves the GPU idle
 # most of the time, so cells side by side share it).
 #
-#   CELLS="paper:pick_place:ac_lstm_mdn:200 paper:stack:ac_lstm_mdn:200" \
+#   CELLS="paper:pick_place:ac_lstm_mdn:200 paper:stack:ac_lstm_mdn:200:124" \
 #     bash experiments/results/armdn/paper_table_gpu.sh
 #
-# Each cell is protocol:scene:variant:demonstrations. Writes under $OUT (default /tmp/out):
+# Each cell is protocol:scene:variant:demonstrations[:hold steps] (`--hold-steps`, default 0);
+# HIDDEN, STEPS, LR, SEEDS, EPISODES set the rest. Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
 # summaries and the logs. Deterministic GPU ops (XLA_FLAGS) so a rerun gives the same table.
 set -u
@@ -16,6 +17,8 @@ LIMIT=${LIMIT:-540}            # seconds for the whole script (cells still runni
 HIDDEN=${HIDDEN:-256}
 STEPS=${STEPS:-5000}
 EPISODES=${EPISODES:-1000}
+LR=${LR:-1e-3}
+SEEDS=${SEEDS:-3}
 NMAX=${NMAX:-200}
 start=$(date +%s)
 if [ -d .whl ]; then
@@ -29,7 +32,7 @@ mkdir -p "$D" "$R" "$L"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$L/device.txt" 2>&1
 
 # the datasets the cells need, made in parallel
-needed=$(for c in $CELLS; do IFS=: read -r p s v n <<< "$c"; echo "$s:$p"; done | sort -u)
+needed=$(for c in $CELLS; do IFS=: read -r p s v n h <<< "$c"; echo "$s:$p"; done | sort -u)
 for sp in $needed; do
   IFS=: read -r s p <<< "$sp"
   f="$D/$s$([ "$p" = random ] || echo "_$p").npz"
@@ -42,10 +45,12 @@ cp "$D"/*.summary.json "$L"/ 2>/dev/null
 
 left=$(( LIMIT - ($(date +%s) - start) - 20 ))
 for c in $CELLS; do
-  IFS=: read -r p s v n <<< "$c"
-  timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants "$v" --seeds 3 \
-    --n-demos "$n" --hidden "$HIDDEN" --n-steps "$STEPS" --episodes "$EPISODES" --eval-batch "$EPISODES" \
-    --demos-dir "$D" --out "$R/$p-$s-$v-n$n" > "$L/sweep_${p}_${s}_${v}_n$n.log" 2>&1 &
+  IFS=: read -r p s v n h <<< "$c"
+  h=${h:-0}
+  timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants "$v" --seeds "$SEEDS" \
+    --n-demos "$n" --hidden "$HIDDEN" --n-steps "$STEPS" --learning-rate "$LR" --hold-steps "$h" \
+    --episodes "$EPISODES" --eval-batch "$EPISODES" \
+    --demos-dir "$D" --out "$R/$p-$s-$v-n$n-h$h" > "$L/sweep_${p}_${s}_${v}_n${n}_h$h.log" 2>&1 &
 done
 wait
 for d in "$R"/*/sweep-*; do
