@@ -43,6 +43,9 @@ class TrainConfig:
     batch_size: int = dataclasses.field(default=32, metadata={"help": "sequences per minibatch (drawn with replacement)"})
     n_steps: int = dataclasses.field(default=2000, metadata={"help": "optimiser steps"})
     learning_rate: float = dataclasses.field(default=1e-3, metadata={"help": "Adam learning rate"})
+    lr_schedule: str = dataclasses.field(default="constant", metadata={
+        "help": "learning rate over the run: constant, or cosine (decayed from learning_rate to 0 at n_steps)",
+        "choices": ("constant", "cosine")})
     clip_norm: float = dataclasses.field(default=1.0, metadata={"help": "global gradient-norm clip"})
     min_std: float = dataclasses.field(default=1e-3, metadata={"help": "floor on normalisation std"})
     min_std_unit: float = dataclasses.field(default=0.1, metadata={
@@ -62,6 +65,8 @@ class TrainConfig:
         check_int("TrainConfig.n_steps", self.n_steps, low=0)
         if not 0.0 <= self.nll_beta <= 1.0:
             raise ValueError(f"TrainConfig.nll_beta: expected in [0, 1], got {self.nll_beta!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"TrainConfig.lr_schedule: expected 'constant' or 'cosine', got {self.lr_schedule!r}")
         for name in ("learning_rate", "clip_norm", "min_std", "min_std_unit"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)!r}")
@@ -260,8 +265,11 @@ def batch_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """clip_by_global_norm(clip_norm) then Adam(learning_rate)."""
-    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(config.learning_rate))
+    """clip_by_global_norm(clip_norm) then Adam at learning_rate, constant or on the cosine
+    schedule lr_k = learning_rate * (1 + cos(pi k / n_steps)) / 2."""
+    lr = config.learning_rate if config.lr_schedule == "constant" else optax.cosine_decay_schedule(
+        config.learning_rate, max(config.n_steps, 1))
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(lr))
 
 
 def init_state(key: jax.Array, data: TrainData, config: TrainConfig) -> TrainState:

@@ -63,6 +63,8 @@ class Hyper:
     n_steps: int = dataclasses.field(default=1500, metadata={"help": "optimiser steps"})
     batch_size: int = dataclasses.field(default=16, metadata={"help": "sequences per minibatch"})
     learning_rate: float = dataclasses.field(default=3e-3, metadata={"help": "Adam learning rate"})
+    lr_schedule: str = dataclasses.field(default="constant", metadata={
+        "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})
     nll_beta: float = dataclasses.field(default=0.0, metadata={"help": "beta-NLL weight exponent (MDN heads; 0: plain NLL)"})
     min_scale: float = dataclasses.field(default=0.1, metadata={
         "help": "lower bound on the MDN sigmas (normalised units; caps the NLL's precision weight 1/sigma^2)"})
@@ -93,7 +95,8 @@ def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> T.TrainCon
     unroll = UnrollConfig(u=hyper.u, v=hyper.v if ac else 0, feedback=hyper.feedback, stop_gradient=hyper.stop_gradient)
     return T.TrainConfig(model=model, unroll=unroll,
                          batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
-                         nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps)
+                         nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps,
+                         lr_schedule=hyper.lr_schedule)
 
 
 def load_demos(scene: str, path: str = "", n_demos: int = 50, *, protocol: str = "random", backend: str = "auto"):

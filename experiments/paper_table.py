@@ -58,7 +58,8 @@ def setting(cell: dict[str, Any]) -> str:
     lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
     how = cell.get("eval_how", "mean")
     hold = h.get("hold_steps", 0)
-    return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps, lr {lr:.2g}" + (
+    cos = ", cosine" if h.get("lr_schedule", "constant") == "cosine" else ""
+    return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps, lr {lr:.2g}{cos}" + (
         f", held {hold} steps" if hold else "") + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how])
 
 

@@ -38,6 +38,8 @@ class Config:
     v: int = dataclasses.field(default=A.Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
     n_steps: int = dataclasses.field(default=A.Hyper.n_steps, metadata={"help": "optimiser steps"})
     learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
+    lr_schedule: str = dataclasses.field(default=A.Hyper.lr_schedule, metadata={
+        "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})
     nll_beta: float = dataclasses.field(default=A.Hyper.nll_beta, metadata={
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
     min_scale: float = dataclasses.field(default=A.Hyper.min_scale, metadata={

@@ -351,3 +351,23 @@ def test_hold_at_end_appends_the_final_state_at_rest():
     np.testing.assert_allclose(np.asarray(res.metrics["loss"]), np.asarray(direct.metrics["loss"]), rtol=1e-5)
     with pytest.raises(ValueError, match="hold_steps"):
         _config(hold_steps=-1)
+
+
+def test_cosine_schedule_scales_adam_steps_by_the_closed_form():
+    """With a constant gradient Adam's bias-corrected step is lr_k exactly: lr_k = lr (1 + cos(pi k / n)) / 2."""
+    n = 10
+    cfg = _config(n_steps=n, lr_schedule="cosine")
+    opt = T.make_optimizer(cfg)
+    params = {"w": jnp.zeros(3)}
+    state = opt.init(params)
+    grads = {"w": jnp.full(3, 0.1)}
+    steps = []
+    for _ in range(n):
+        upd, state = opt.update(grads, state, params)
+        steps.append(float(-upd["w"][0]))
+    k = np.arange(n)
+    np.testing.assert_allclose(steps, cfg.learning_rate * (1 + np.cos(np.pi * k / n)) / 2, rtol=1e-4, atol=1e-9)
+    upd, _ = T.make_optimizer(_config(n_steps=n)).update(grads, T.make_optimizer(_config(n_steps=n)).init(params), params)
+    np.testing.assert_allclose(float(-upd["w"][0]), cfg.learning_rate, rtol=1e-4)  # constant: lr at every step
+    with pytest.raises(ValueError, match="lr_schedule"):
+        _config(lr_schedule="linear")

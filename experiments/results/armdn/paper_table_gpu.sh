@@ -8,7 +8,8 @@
 #     bash experiments/results/armdn/paper_table_gpu.sh
 #
 # Each cell is protocol:scene:variant:demonstrations[:hold steps] (`--hold-steps`, default 0);
-# HIDDEN, STEPS, LR, SEEDS, EPISODES set the rest. Writes under $OUT (default /tmp/out):
+# HIDDEN, STEPS, LR, SCHEDULE (constant / cosine), SEEDS, EPISODES set the rest; DEMOS names a
+# folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
 # summaries and the logs. Deterministic GPU ops (XLA_FLAGS) so a rerun gives the same table.
 set -u
@@ -19,6 +20,7 @@ STEPS=${STEPS:-5000}
 EPISODES=${EPISODES:-1000}
 LR=${LR:-1e-3}
 SEEDS=${SEEDS:-3}
+SCHEDULE=${SCHEDULE:-constant}
 NMAX=${NMAX:-200}
 start=$(date +%s)
 if [ -d .whl ]; then
@@ -26,7 +28,7 @@ if [ -d .whl ]; then
     && export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl || exit 1
 fi
 export XLA_FLAGS=--xla_gpu_deterministic_ops=true XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
-D=/tmp/demos; R=/tmp/runs; L=$OUT/logs
+D=${DEMOS:-/tmp/demos}; R=/tmp/runs; L=$OUT/logs
 rm -rf "$R" /tmp/pack  # a warm machine keeps /tmp between calls: pack only this call's cells
 mkdir -p "$D" "$R" "$L"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$L/device.txt" 2>&1
@@ -37,6 +39,7 @@ for sp in $needed; do
   IFS=: read -r s p <<< "$sp"
   f="$D/$s$([ "$p" = random ] || echo "_$p").npz"
   gc=$([ "$s" = stack ] && echo -1 || echo 1)
+  [ -f "$f" ] && continue
   python3 -m experiments demos --task "$s" --protocol "$p" --n "$NMAX" --batch "$NMAX" --only-success true \
     --plot 0 --goal-change-prob "$gc" --seed 0 --out "$f" > "$L/demos_${s}_$p.log" 2>&1 &
 done
@@ -48,7 +51,7 @@ for c in $CELLS; do
   IFS=: read -r p s v n h <<< "$c"
   h=${h:-0}
   timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants "$v" --seeds "$SEEDS" \
-    --n-demos "$n" --hidden "$HIDDEN" --n-steps "$STEPS" --learning-rate "$LR" --hold-steps "$h" \
+    --n-demos "$n" --hidden "$HIDDEN" --n-steps "$STEPS" --learning-rate "$LR" --lr-schedule "$SCHEDULE" --hold-steps "$h" \
     --episodes "$EPISODES" --eval-batch "$EPISODES" \
     --demos-dir "$D" --out "$R/$p-$s-$v-n$n-h$h" > "$L/sweep_${p}_${s}_${v}_n${n}_h$h.log" 2>&1 &
 done
