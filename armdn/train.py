@@ -239,16 +239,16 @@ def std_floor(config: TrainConfig) -> np.ndarray:
 
 
 def sequence_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
-                  nll_beta: float = 0.0):
+                  nll_beta: float = 0.0, self_fed: jax.Array | bool = True):
     """(sum of per-pair losses, number of valid pairs) over normalised sequences [.., T, S]
     with lengths [..]: pairs (x_t -> s*_{t+1}) for t + 1 < length.
 
     `nll_beta` > 0 (MDN head) weights each pair's NLL by sg(sum_i alpha_i sigma_i^2)^beta
     (beta-NLL, Seitzer et al. 2022): plain NLL lets the model down-weight hard transitions (those
     right after a goal change) by predicting a large sigma there; beta = 1 gives each mean the
-    squared-error gradient, weighted by its responsibility."""
+    squared-error gradient, weighted by its responsibility. `self_fed`: `train_unroll`'s switch."""
     D = params.config.out_dim
-    un = train_unroll(params, states, key, config)
+    un = train_unroll(params, states, key, config, self_fed)
     out = M.head(params, un.features[..., :-1, :])
     per = M.step_loss(params, out, states[..., 1:, :D])  # [.., T-1]
     if nll_beta and params.config.head == "mdn":
@@ -258,9 +258,9 @@ def sequence_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: 
 
 
 def batch_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
-               nll_beta: float = 0.0) -> jax.Array:
+               nll_beta: float = 0.0, self_fed: jax.Array | bool = True) -> jax.Array:
     """Mean loss over the valid pairs of a normalised batch [B, T, S] (one batched unroll)."""
-    tot, cnt = sequence_loss(params, states, lengths, key, config, nll_beta)
+    tot, cnt = sequence_loss(params, states, lengths, key, config, nll_beta, self_fed)
     return tot / jnp.maximum(cnt, 1.0)
 
 
@@ -285,16 +285,18 @@ def _global_norm(tree) -> jax.Array:
 
 
 def make_train_step(config: TrainConfig):
-    """train_step(state, batch_states [B, T, S] unnormalised, lengths [B], key, lr_scale=1) ->
-    (state, metrics). The update is multiplied by `lr_scale` (Adam's step is linear in the
-    learning rate, so the step size is config.learning_rate * lr_scale): a traced argument, so a
-    sweep can vmap over learning rates."""
+    """train_step(state, batch_states [B, T, S] unnormalised, lengths [B], key, lr_scale=1,
+    self_fed=True) -> (state, metrics). The update is multiplied by `lr_scale` (Adam's step is
+    linear in the learning rate, so the step size is config.learning_rate * lr_scale) and
+    `self_fed` switches auto-conditioning (`armdn.unroll.train_unroll`): traced arguments, so a
+    sweep can vmap over learning rates and over auto-conditioning on and off."""
     opt = make_optimizer(config)
 
-    def train_step(state: TrainState, states: jax.Array, lengths: jax.Array, key: jax.Array, lr_scale=1.0):
+    def train_step(state: TrainState, states: jax.Array, lengths: jax.Array, key: jax.Array, lr_scale=1.0,
+                   self_fed=True):
         x = M.normalize(state.norm, states)
         loss, grads = jax.value_and_grad(batch_loss)(state.params, x, lengths, key, config.unroll,
-                                                       config.nll_beta)
+                                                       config.nll_beta, self_fed)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
         updates = jax.tree.map(lambda u: (u * lr_scale).astype(u.dtype), updates)
         params = optax.apply_updates(state.params, updates)
@@ -311,15 +313,16 @@ def make_train_steps(config: TrainConfig, n_steps: int):
     train_step = make_train_step(config)
     n_steps = check_int("n_steps", n_steps, low=0)
 
-    def one(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale):
+    def one(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale, self_fed):
         k = jax.random.fold_in(loop_key, state.step)
         k_idx, k_step = jax.random.split(k)
         idx = jax.random.randint(k_idx, (config.batch_size,), 0, data.states.shape[0])
-        return train_step(state, data.states[idx], data.lengths[idx], k_step, lr_scale)
+        return train_step(state, data.states[idx], data.lengths[idx], k_step, lr_scale, self_fed)
 
-    def run(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale=1.0) -> TrainResult:
+    def run(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale=1.0, self_fed=True) -> TrainResult:
         data = hold_at_end(data, config.hold_steps, config.model.n_dq)
-        state, metrics = jax.lax.scan(lambda s, _: one(s, data, loop_key, lr_scale), state, None, length=n_steps)
+        state, metrics = jax.lax.scan(lambda s, _: one(s, data, loop_key, lr_scale, self_fed), state, None,
+                                      length=n_steps)
         return TrainResult(state, metrics)
 
     return run
@@ -332,15 +335,17 @@ def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def make_train(config: TrainConfig):
-    """train(key, data, lr_scale=1) -> TrainResult: init and `config.n_steps` steps, all
-    jittable, so `jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)` is a seed sweep and
-    `in_axes=(0, None, 0)` sweeps seeds and learning rates (config.learning_rate * lr_scale) together."""
+    """train(key, data, lr_scale=1, self_fed=True) -> TrainResult: init and `config.n_steps`
+    steps, all jittable, so `jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)` is a seed
+    sweep, `in_axes=(0, None, 0)` sweeps seeds and learning rates (config.learning_rate *
+    lr_scale) together, and `in_axes=(0, None, 0, 0)` also auto-conditioning on / off (v > 0):
+    a self_fed=False point trains as `dataclasses.replace(config, unroll=v=0)` does."""
     run = make_train_steps(config, config.n_steps)
 
-    def train(key: jax.Array, data: TrainData, lr_scale=1.0) -> TrainResult:
+    def train(key: jax.Array, data: TrainData, lr_scale=1.0, self_fed=True) -> TrainResult:
         check_array("data.states", data.states, (None, None, config.model.state_dim))
         k_init, k_loop = split_key(key)
-        return run(init_state(k_init, data, config), data, k_loop, lr_scale)
+        return run(init_state(k_init, data, config), data, k_loop, lr_scale, self_fed)
 
     return train
 

@@ -85,7 +85,8 @@ class Unrolled(NamedTuple):
     ground_truth: jax.Array
 
 
-def train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: UnrollConfig) -> Unrolled:
+def train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: UnrollConfig,
+                 self_fed: jax.Array | bool = True) -> Unrolled:
     """Unroll over normalised sequences `states` [.., T, S] under the u/v schedule.
 
     Teacher forcing (v = 0): x_t = s*_t. Auto-conditioning: x_t = s*_t on ground-truth steps,
@@ -98,16 +99,21 @@ def train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: Un
     gradient, so the features are those of a teacher-forced unroll over x_t; the kernel runs
     the auto-conditioned pass without gradient to find x_t, and returns the features of a
     teacher-forced (wavefront) pass over them, whose gradient is the auto-conditioned one.
+
+    `self_fed` (a traced bool, v > 0 only): False feeds the data at every step, teacher forcing
+    computed by the auto-conditioned kernel, so that a sweep can vmap over auto-conditioning on
+    and off (the loss and gradient are those of v = 0).
     """
     if config.v > 0 and config.stop_gradient and config.replay:
-        fed = _train_unroll(jax.lax.stop_gradient(params), states, key, config)
+        fed = _train_unroll(jax.lax.stop_gradient(params), states, key, config, self_fed)
         inputs = jax.lax.stop_gradient(fed.inputs)
         tf = dataclasses.replace(config, v=0)
         return Unrolled(_train_unroll(params, inputs, key, tf).features, inputs, fed.ground_truth)
-    return _train_unroll(params, states, key, config)
+    return _train_unroll(params, states, key, config, self_fed)
 
 
-def _train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: UnrollConfig) -> Unrolled:
+def _train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: UnrollConfig,
+                  self_fed: jax.Array | bool = True) -> Unrolled:
     mcfg = params.config
     T, D = states.shape[-2], mcfg.out_dim
     batch = states.shape[:-2]
@@ -148,9 +154,10 @@ def _train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: U
         return (carry, nxt), (f, x_t)
 
     pred0 = jnp.zeros(batch + (D,), states.dtype)
-    xs = (pre_all, time_major(states), jnp.asarray(mask), jnp.arange(T))
+    gt_mask = jnp.asarray(mask) | ~jnp.asarray(self_fed, bool)
+    xs = (pre_all, time_major(states), gt_mask, jnp.arange(T))
     _, (feats, inputs) = jax.lax.scan(body, (carry0, pred0), xs, unroll=config.scan_unroll)
-    return Unrolled(batch_major(feats), batch_major(inputs), jnp.asarray(mask))
+    return Unrolled(batch_major(feats), batch_major(inputs), gt_mask)
 
 
 def wavefront_features(params: M.Params, pre_all: jax.Array, scan_unroll: int = 1) -> jax.Array:

@@ -371,3 +371,17 @@ def test_cosine_schedule_scales_adam_steps_by_the_closed_form():
     np.testing.assert_allclose(float(-upd["w"][0]), cfg.learning_rate, rtol=1e-4)  # constant: lr at every step
     with pytest.raises(ValueError, match="lr_schedule"):
         _config(lr_schedule="linear")
+
+
+def test_auto_conditioning_switched_off_under_vmap_is_teacher_forcing():
+    """One vmapped program trains auto-conditioned and teacher-forced points; the latter equal v = 0 runs."""
+    data = _data()
+    ac = _config(n_steps=4, v=3)
+    tf = dataclasses.replace(ac, unroll=dataclasses.replace(ac.unroll, v=0))
+    keys = jnp.stack([jax.random.key(0), jax.random.key(0)])
+    both = jax.jit(jax.vmap(T.make_train(ac), in_axes=(0, None, None, 0)))(keys, data, 1.0, jnp.array([True, False]))
+    alone_ac = jax.jit(T.make_train(ac))(jax.random.key(0), data)
+    alone_tf = jax.jit(T.make_train(tf))(jax.random.key(0), data)
+    assert_trees_close(jax.tree.map(lambda x: x[0], both.state.params), alone_ac.state.params, rtol=1e-4, atol=1e-6)
+    assert_trees_close(jax.tree.map(lambda x: x[1], both.state.params), alone_tf.state.params, rtol=1e-4, atol=1e-6)
+    assert not np.allclose(np.asarray(both.metrics["loss"][0]), np.asarray(both.metrics["loss"][1]))
