@@ -153,6 +153,56 @@ def train_seeds(config: T.TrainConfig, data: T.TrainData, seeds: Sequence[int]) 
     return run_sweep(T.make_train(config), seed_keys(seeds), data, in_axes=(0, None))
 
 
+def head_groups(variants: Sequence[str]) -> list[tuple[str, ...]]:
+    """The variants grouped by head, in order of first appearance (('lstm', 'ac_lstm'),
+    ('lstm_mdn', 'ac_lstm_mdn')): the variants of a group share one model and differ only in
+    auto-conditioning, a traced switch of `armdn.train.make_train`, so a group trains as one program."""
+    groups: dict[str, list[str]] = {}
+    for v in variants:
+        if v not in VARIANTS:
+            raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {v!r}")
+        groups.setdefault(VARIANTS[v][0], []).append(v)
+    return [tuple(g) for g in groups.values()]
+
+
+class Point(NamedTuple):
+    """One trained model of a group: its variant, learning-rate scale and seed."""
+
+    variant: str
+    lr_scale: float
+    seed: int
+
+
+def group_config(group: Sequence[str], scene: str, hyper: Hyper = Hyper()) -> T.TrainConfig:
+    """The TrainConfig one program of `group` trains with: an auto-conditioned variant's if the
+    group has one (its teacher-forced points switch self-feeding off), else the group's own."""
+    ac = [v for v in group if VARIANTS[v][1]]
+    return train_config(ac[0] if ac else group[0], scene, hyper)
+
+
+def train_group(group: Sequence[str], scene: str, data: T.TrainData, seeds: Sequence[int],
+                lr_scales: Sequence[float] = (1.0,), hyper: Hyper = Hyper(), mesh=None) -> tuple[list[Point], T.TrainResult]:
+    """Train every (variant, lr scale, seed) point of a head group as one jit(vmap(train)),
+    sharded over the devices (`experiments.sharding.run_sweep`).
+
+    Points run variant by variant, then lr scale, then seed; each trains as `train_config(variant)`
+    would alone (the same init and minibatches for a seed). Returns (points, TrainResult with a
+    leading point axis, numpy)."""
+    from experiments.sharding import run_sweep
+
+    if len(seeds) < 1 or len(lr_scales) < 1 or len(group) < 1:
+        raise ValueError("group, seeds, lr_scales: expected at least one each")
+    if len({VARIANTS[v][0] for v in group}) != 1:
+        raise ValueError(f"group: expected variants of one head, got {tuple(group)}")
+    points = [Point(v, float(lr), int(s)) for v in group for lr in lr_scales for s in seeds]
+    keys = seed_keys([p.seed for p in points])
+    scales = np.array([p.lr_scale for p in points], np.float32)
+    self_fed = np.array([VARIANTS[p.variant][1] for p in points])
+    res = run_sweep(T.make_train(group_config(group, scene, hyper)), keys, data, scales, self_fed,
+                    in_axes=(0, None, 0, 0), mesh=mesh)
+    return points, res
+
+
 def seed_state(states: T.TrainState, i: int) -> T.TrainState:
     """The i-th seed's TrainState from a seed-stacked one."""
     return jax.tree.map(lambda x: jnp.asarray(x[i]), states)

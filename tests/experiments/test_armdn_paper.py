@@ -152,6 +152,29 @@ def reach_demos(tmp_path_factory):
     return d
 
 
+def test_head_groups_pair_the_variants_of_one_head():
+    assert A.head_groups(("ac_lstm_mdn", "lstm", "lstm_mdn", "ac_lstm")) == [("ac_lstm_mdn", "lstm_mdn"), ("lstm", "ac_lstm")]
+    assert A.group_config(("lstm", "ac_lstm"), "reach").unroll.v == A.Hyper.v
+    assert A.group_config(("lstm",), "reach").unroll.v == 0
+    with pytest.raises(ValueError, match="variant"):
+        A.head_groups(("gru",))
+    with pytest.raises(ValueError, match="one head"):
+        A.train_group(("lstm", "ac_lstm_mdn"), "reach", None, [0])
+
+
+def test_a_group_trains_each_point_as_its_variant_alone(reach_demos):
+    demos, _ = A.load_demos("reach", str(reach_demos / "reach.npz"), 4)
+    hyper = A.Hyper(hidden=8, n_components=2, n_steps=3)
+    data = T.data_from_demos(demos, A.train_config("lstm_mdn", "reach", hyper).model)
+    points, res = A.train_group(("lstm_mdn", "ac_lstm_mdn"), "reach", data, [0, 1], hyper=hyper)
+    assert points == [A.Point("lstm_mdn", 1.0, 0), A.Point("lstm_mdn", 1.0, 1), A.Point("ac_lstm_mdn", 1.0, 0),
+                      A.Point("ac_lstm_mdn", 1.0, 1)]
+    for i in (1, 2):
+        v, _, seed = points[i]
+        alone = jax.jit(T.make_train(A.train_config(v, "reach", hyper)))(jax.random.key(seed), data)
+        assert_trees_close(A.seed_state(res.state, i).params, alone.state.params, rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.slow
 def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_demos, tmp_path):
     cfg = S.Config(scenes=("reach",), variants=("ac_lstm_mdn",), seeds=2, lr_scales=(1.0, 0.5), demos_dir=str(reach_demos),
