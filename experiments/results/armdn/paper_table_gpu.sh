@@ -7,7 +7,8 @@
 #   CELLS="paper:pick_place:ac_lstm_mdn:200 paper:stack:ac_lstm_mdn:200:124" \
 #     bash experiments/results/armdn/paper_table_gpu.sh
 #
-# Each cell is protocol:scene:variant:demonstrations[:hold steps] (`--hold-steps`, default 0);
+# Each cell is protocol:scene:variants:demonstrations[:hold steps] (variants comma-separated:
+# those of one head train as one program; `--hold-steps`, default 0);
 # HIDDEN, STEPS, LR, SCHEDULE (constant / cosine), SEEDS, EPISODES set the rest; DEMOS names a
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
@@ -50,7 +51,7 @@ left=$(( LIMIT - ($(date +%s) - start) - 20 ))
 for c in $CELLS; do
   IFS=: read -r p s v n h <<< "$c"
   h=${h:-0}
-  timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants "$v" --seeds "$SEEDS" \
+  timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
     --n-demos "$n" --hidden "$HIDDEN" --n-steps "$STEPS" --learning-rate "$LR" --lr-schedule "$SCHEDULE" --hold-steps "$h" \
     --episodes "$EPISODES" --eval-batch "$EPISODES" \
     --demos-dir "$D" --out "$R/$p-$s-$v-n$n-h$h" > "$L/sweep_${p}_${s}_${v}_n${n}_h$h.log" 2>&1 &
