@@ -50,17 +50,23 @@ def key_of(cell: dict[str, Any]) -> tuple:
     return (cell.get("protocol", "random"), cell["scene"], cell["variant"], cell["n_demos"], setting(cell))
 
 
+def cell_id(cell: dict[str, Any]) -> tuple:
+    """`key_of` and the device: one measurement (the same configuration on a CPU and a GPU are two)."""
+    return key_of(cell) + (str(cell.get("device")),)
+
+
 def setting(cell: dict[str, Any]) -> str:
     """'3x64 LSTM, 1500 steps, lr 0.001': the size, length and learning rate a cell was trained
-    with, the steps at rest added to its training sequences (', held 120 steps'), and how its
+    with, how long its training sequences were held at rest (', held to 360 steps': the longest
+    demonstration plus `hold_steps`), and how its
     policy read the model when it was not the mixture mean (', sampled')."""
     h = cell.get("hyper") or {}
     lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
     how = cell.get("eval_how", "mean")
-    hold = h.get("hold_steps", 0)
+    hold = h.get("hold_steps", 0) + cell.get("longest_demo", 0) if h.get("hold_steps", 0) else 0
     cos = ", cosine" if h.get("lr_schedule", "constant") == "cosine" else ""
     return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps, lr {lr:.2g}{cos}" + (
-        f", held {hold} steps" if hold else "") + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how])
+        f", held to {hold} steps" if hold else "") + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how])
 
 
 def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, Path]]:
@@ -73,7 +79,7 @@ def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, 
                 continue
             for c in data["cells"]:
                 c = dict(c, device=data.get("device"), hyper=data.get("hyper"), eval_seed=data.get("eval_seed"))
-                k = key_of(c)
+                k = cell_id(c)
                 if k in where:
                     raise ValueError(f"cell {k} is in both {where[k]} and {res.parent}: keep one run of it")
                 where[k] = res.parent
@@ -111,10 +117,10 @@ def markdown(cells: list[dict[str, Any]]) -> str:
     staged = [c for c in cells if c.get("stages")]
     if staged:
         lines += ["Task stages (`experiments.armdn_paper.task_stages`):", "",
-                  "| protocol | scene | variant | demos | training | " + " | ".join(A.STAGES) + " |",
-                  "|---|---|---|---|---|" + "---|" * len(A.STAGES)]
-        for c in sorted(staged, key=key_of):
-            lines.append(f"| {' | '.join(str(x) for x in key_of(c))} | "
+                  "| protocol | scene | variant | demos | training | device | " + " | ".join(A.STAGES) + " |",
+                  "|---|---|---|---|---|---|" + "---|" * len(A.STAGES)]
+        for c in sorted(staged, key=cell_id):
+            lines.append(f"| {' | '.join(str(x) for x in cell_id(c))} | "
                          + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in A.STAGES) + " |")
     return "\n".join(lines) + "\n"
 
@@ -169,14 +175,15 @@ def run(config: Config) -> dict[str, Any]:
         proto, scene, variant, n, train = key_of(c)
         if variant != "ac_lstm_mdn" or scene == "reach":
             continue
-        ex = where[key_of(c)] / f"examples_{S.examples_name(c)}.npz"
+        ex = where[cell_id(c)] / f"examples_{S.examples_name(c)}.npz"
         if ex.exists():
             with np.load(ex) as f:
                 ex = {k: f[k] for k in f.files}
             if "lr_scale" in ex:  # one row per sweep point of the run: this cell's learning rate
                 rows = np.isclose(ex["lr_scale"], c.get("lr_scale", 1.0))
                 ex = {k: v[rows] if k in ("ee_pos", "goal", "gripper", "phi", "qpos") else v for k, v in ex.items()}
-            tag = setting(c).split("lr ")[1].replace(", ", "_").replace(" ", "")
+            tag = setting(c).split("lr ")[1].replace(", ", "_").replace(" ", "") + (
+                "_cpu" if "cpu" in str(c.get("device")).lower() else "")
             written.append(plot_adaptation(
                 ex["ee_pos"], ex["goal"], out / f"adaptation_{scene}_{proto}_n{n}_lr{tag}.png",
                 title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos, {train}): gripper path",
