@@ -35,6 +35,7 @@ from armdn import model as M
 from armdn import train as T
 from armdn.policy import make_policy, policy_params
 from armdn.unroll import UnrollConfig
+from envs import sawyer
 from envs.core import episode
 from envs.data import PER_STEP
 
@@ -235,9 +236,15 @@ def final_distance(scene: str, final_obs: dict, goal: np.ndarray) -> np.ndarray:
 
 
 STAGES = ("grasped", "carried", "placed", "released", "success")
-LIFT = 0.02  # a block counts as grasped once lifted this far off its start height (m)
-PLACE_TOL = {"pick_place": 0.03, "stack": 0.015}  # the scenes' success tolerances (m)
-BLOCK_HEIGHT = 0.05  # envs.sawyer.BLOCK_HALF * 2 (m)
+MANIPULATION = ("pick_place", "stack")  # the scenes with task stages
+BLOCK_HEIGHT = 2 * sawyer.BLOCK_HALF  # (m)
+
+
+def place_tolerance(scene: str) -> float:
+    """The scene's success tolerance (m): pick_place's `success_radius` (3D), stack's
+    `xy_tolerance`, from the scene's default config."""
+    config = envs.default_config(scene)
+    return float(config.success_radius if scene == "pick_place" else config.xy_tolerance)
 
 
 def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.ndarray) -> dict[str, np.ndarray]:
@@ -247,26 +254,26 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
     block's yaw; the last step included), opening [E] the final finger opening, success [E] the scene's test. With b the
     block, g the goal (the target, or the bottom block raised one block height) and tol the
     scene's tolerance (3 cm, 3D / 1.5 cm, xy):
-      grasped:  max_t b_z(t) - b_z(0) > 2 cm;
+      grasped:  max_t b_z(t) - b_z(0) > the lift trigger's `lift_height` (2 cm);
       carried:  grasped and some step has the lifted block (> 1 cm up) within tol of g in xy;
       placed:   carried and the final block within tol of g (pick_place: 3D; stack: xy, and
                 |b_z - g_z| < 1 cm);
-      released: placed and the final opening > 0.7;
+      released: placed and the final opening > the scene's `release_opening` (0.7);
       success:  released and the scene's success test (which also asks for rest).
     Also "xy_err" [E] (m): the final xy distance of block to goal, and "closest_xy" [E] (m): the
     least xy distance of the lifted block to the goal (inf when it was never lifted 1 cm).
     """
-    if scene not in PLACE_TOL:
-        raise ValueError(f"scene: task stages are defined for {tuple(PLACE_TOL)}, got {scene!r}")
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: task stages are defined for {MANIPULATION}, got {scene!r}")
     phi = np.asarray(phi, np.float64)
     if phi.ndim != 3 or phi.shape[-1] < 6 or phi.shape[1] < 1:
         raise ValueError(f"phi: expected [E, T, >= 6] with T >= 1, got shape {phi.shape}")
-    tol = PLACE_TOL[scene]
+    tol = place_tolerance(scene)
     block = phi[..., :3]
     goal = phi[..., 3:6] + (np.array([0.0, 0.0, BLOCK_HEIGHT]) if scene == "stack" else 0.0)
     rise = block[..., 2] - block[:, :1, 2]
     xy = np.linalg.norm(block[..., :2] - goal[..., :2], axis=-1)
-    grasped = rise.max(axis=1) > LIFT
+    grasped = rise.max(axis=1) > envs.default_config(scene).lift_height
     closest = np.where(rise > 0.01, xy, np.inf).min(axis=1)
     carried = grasped & (closest < tol)
     if scene == "stack":
@@ -274,7 +281,7 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
     else:
         at_goal = np.linalg.norm(block[:, -1] - goal[:, -1], axis=-1) < tol
     placed = carried & at_goal
-    released = placed & (np.asarray(opening) > 0.7)
+    released = placed & (np.asarray(opening) > envs.default_config(scene).release_opening)
     return {"grasped": grasped, "carried": carried, "placed": placed, "released": released,
             "success": released & np.asarray(success, bool), "xy_err": xy[:, -1], "closest_xy": closest}
 
@@ -338,7 +345,7 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
             traj = jax.tree.map(lambda x: np.asarray(x[s]), trajs)
             succ[s, sl] = traj.success[:, -1]
             dist[s, sl] = final_distance(scene, traj.final_obs, traj.goal[:, -1])
-            if scene in PLACE_TOL:
+            if scene in MANIPULATION:
                 phi = np.concatenate([traj.obs["phi"], traj.final_obs["phi"][:, None]], 1)
                 for k, v in task_stages(scene, phi, traj.final_obs["gripper"][:, 0], succ[s, sl]).items():
                     stages.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v

@@ -92,8 +92,8 @@ def test_stage_tolerances_are_the_scenes():
     import envs
     from envs import sawyer
 
-    assert A.PLACE_TOL == {"pick_place": envs.default_config("pick_place").success_radius,
-                           "stack": envs.default_config("stack").xy_tolerance}
+    assert A.place_tolerance("pick_place") == envs.default_config("pick_place").success_radius
+    assert A.place_tolerance("stack") == envs.default_config("stack").xy_tolerance
     assert A.BLOCK_HEIGHT == 2 * sawyer.BLOCK_HALF
 
 
