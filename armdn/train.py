@@ -402,9 +402,14 @@ def _checkpointer():
     writing (not in the background), so once a save has failed nothing more appears on disk."""
     import orbax.checkpoint as ocp
 
-    options = ocp.CompositeOptions(async_options=ocp.options.AsyncOptions(create_directories_asynchronously=False))
-    return ocp.Checkpointer(ocp.CompositeCheckpointHandler(state=ocp.StandardCheckpointHandler(),
-                                                           meta=ocp.JsonCheckpointHandler(), composite_options=options))
+    # this process alone: no barriers with the others (a multi-process run saves on process 0 only)
+    alone = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(), active_processes={jax.process_index()})
+    options = ocp.CompositeOptions(async_options=ocp.options.AsyncOptions(create_directories_asynchronously=False),
+                                   multiprocessing_options=alone)
+    handler = ocp.CompositeCheckpointHandler(state=ocp.StandardCheckpointHandler(multiprocessing_options=alone),
+                                             meta=ocp.JsonCheckpointHandler(multiprocessing_options=alone),
+                                             composite_options=options)
+    return ocp.Checkpointer(handler, multiprocessing_options=alone)
 
 
 def _is_checkpoint(path: Path) -> bool:
@@ -504,7 +509,9 @@ def save_checkpoint(path: str | os.PathLike, state: TrainState, config: TrainCon
     try:
         new = tmp / "new"
         with _checkpointer() as ckptr:
-            ckptr.save(new, ocp.args.Composite(state=ocp.args.StandardSave(flat), meta=ocp.args.JsonSave(meta)))
+            # numpy: orbax refuses process-local jax.Arrays once jax runs several processes
+            host = {k: np.asarray(v) for k, v in flat.items()}
+            ckptr.save(new, ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)))
         if path.exists():
             old = tmp / "old"
             os.rename(path, old)
@@ -551,7 +558,7 @@ def restore_checkpoint(path: str | os.PathLike) -> tuple[TrainState, TrainConfig
         template = _template(config, dtype)
         # restore onto this process's default device, whichever devices the writer had (a
         # checkpoint trained on a CPU evaluates on a GPU and back)
-        here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         template = jax.tree_util.tree_map(lambda t: jax.ShapeDtypeStruct(t.shape, t.dtype, sharding=here), template)
         flat_t, leaves_t, treedef = _flat(template)
         saved = {k: (tuple(getattr(v, "shape", ())), str(getattr(v, "dtype", "float32"))) for k, v in saved.items()}

@@ -241,7 +241,8 @@ class Env:
         if self.impl == "warp":
             quiet_warp()  # before put_model, which initialises Warp
         self.mj_model = m
-        self.mjx_model = mjx.put_model(m, impl=self.impl)
+        self.device = jax.local_devices()[0]  # mjx's default, jax.devices()[0], may be another process's
+        self.mjx_model = mjx.put_model(m, device=self.device, impl=self.impl)
         self.kin = sawyer.default_kinematics()
         self.task_onehot = np.eye(len(TASKS), dtype=np.float32)[TASKS.index(self.name)]
         self.arm_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in sawyer.ARM_JOINTS])
@@ -258,8 +259,9 @@ class Env:
     def make_data(self) -> mjx.Data:
         """A fresh mjx.Data of the scene for the chosen backend."""
         if self.impl == "warp":
-            return mjx.make_data(self.mj_model, impl="warp", naconmax=self.naconmax, njmax=self.njmax)
-        return mjx.make_data(self.mjx_model)
+            return mjx.make_data(self.mj_model, device=self.device, impl="warp", naconmax=self.naconmax,
+                                 njmax=self.njmax)
+        return mjx.make_data(self.mjx_model, device=self.device)
 
     def action_to_ctrl(self, action: jax.Array) -> jax.Array:
         """[8] action -> [9] ctrl: clipped joint targets, both fingers at 0.04 (1 - command)."""

@@ -6,6 +6,8 @@ Restores every seed's checkpoint, rolls each policy out on the same randomised e
 (goal / target changes mid-episode, a horizon longer than every demonstration; batched and
 jitted, in chunks of --batch), and writes eval.json (success per seed and pooled, with the 95%
 Wilson interval; median final distance), examples.npz and adaptation.png into the run folder.
+Launched as several processes (`experiments.sharding.maybe_initialize`) each process rolls out
+its shard of every chunk's episodes, and process 0 alone prints and writes.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from rich.progress import Progress
 
 from experiments import armdn_paper as A
 from experiments.runs import write_json_atomic
+from experiments.sharding import is_main_process, maybe_initialize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +65,9 @@ def restore_seeds(run_dir: Path):
 def run(config: Config) -> dict[str, Any]:
     from experiments.plot import plot_adaptation
 
-    console = Console()
+    maybe_initialize()
+    main = is_main_process()  # only process 0 writes (and prints); the others compute their shards
+    console = Console(quiet=not main)
     run_dir = Path(config.run)
     train_cfg = json.loads((run_dir / "config.json").read_text())
     train_metrics = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else {}
@@ -83,6 +88,8 @@ def run(config: Config) -> dict[str, Any]:
                "success": A.success_summary(ev.success),
                "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": A.stage_summary(ev.stages),
                "eval_s": wall, "config": dataclasses.asdict(config)}
+    if not main:
+        return summary
     write_json_atomic(run_dir / "eval.json", summary)
     np.savez_compressed(run_dir / "examples.npz", horizon=ev.horizon, **kept)
     png = plot_adaptation(kept["ee_pos"], kept["goal"], run_dir / "adaptation.png",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import tempfile
@@ -12,15 +13,18 @@ from typing import Any
 
 
 def make_run_dir(root: str | os.PathLike, name: str) -> Path:
-    """Create `<root>/<name>-<YYYYmmdd-HHMMSS>` (a new folder each time: nothing is overwritten)."""
+    """Create a new folder `<root>/<name>-<YYYYmmdd-HHMMSS>[-<i>]`: `mkdir` itself claims the first
+    free name, so runs started in the same second (by other processes too) never share one and
+    nothing is overwritten."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    path = Path(root) / f"{name}-{stamp}"
-    i = 1
-    while path.exists():
-        path = Path(root) / f"{name}-{stamp}-{i}"
-        i += 1
-    path.mkdir(parents=True)
-    return path
+    Path(root).mkdir(parents=True, exist_ok=True)
+    for i in itertools.count():
+        path = Path(root) / (f"{name}-{stamp}" if i == 0 else f"{name}-{stamp}-{i}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        return path
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:

@@ -8,20 +8,83 @@ devices (GPUs, or CPU devices forced with `XLA_FLAGS=--xla_force_host_platform_d
 the swept arguments are padded to a multiple of the device count (by repeating the last entry),
 laid out with a `NamedSharding` over a one-axis `Mesh(("sweep",))`, and the padding is dropped
 from the result. Arrays are built with `jax.make_array_from_callback` from the full (cheap)
-sweep inputs that every process holds, so the same code runs multi-host after
-`jax.distributed.initialize()`; results are gathered to every process.
+sweep inputs that every process holds, so the same code runs multi-process after
+`jax.distributed.initialize()` (`maybe_initialize`): every process computes its shard of the
+sweep and the results are gathered to every process.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import os
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 SWEEP_AXIS = "sweep"
+# the variables of a SLURM step that jax.distributed.initialize() reads (jax._src.clusters.slurm_cluster)
+SLURM_VARS = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
+
+
+def _env_int(environ: Mapping[str, str], name: str) -> int:
+    try:
+        return int(environ[name])
+    except ValueError:
+        raise ValueError(f"{name}: expected an integer, got {environ[name]!r}") from None
+
+
+def distributed_args(environ: Mapping[str, str]) -> dict[str, Any] | None:
+    """The arguments of `jax.distributed.initialize` that `environ` asks for; None for one process.
+
+    - JAX_NUM_PROCESSES > 1: explicit arguments from it, JAX_PROCESS_ID and JAX_COORDINATOR_ADDRESS
+      ('host:port' of process 0), all three required.
+    - a SLURM step of several tasks (srun; the variables of `SLURM_VARS`) or an Open MPI job of
+      several ranks (mpirun; OMPI_MCA_orte_hnp_uri and OMPI_COMM_WORLD_SIZE): {} (jax detects
+      them; JAX_COORDINATOR_ADDRESS or JAX_COORDINATOR_PORT, when set, override its choice).
+    """
+    address = environ.get("JAX_COORDINATOR_ADDRESS", "")
+    if "JAX_NUM_PROCESSES" in environ or "JAX_PROCESS_ID" in environ:
+        missing = [k for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID") if not environ.get(k)]
+        if missing:
+            raise ValueError(f"{', '.join(missing)}: not set; several processes need JAX_COORDINATOR_ADDRESS "
+                             "(host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID")
+        n, pid = _env_int(environ, "JAX_NUM_PROCESSES"), _env_int(environ, "JAX_PROCESS_ID")
+        if not 0 <= pid < n:
+            raise ValueError(f"JAX_PROCESS_ID: expected 0 .. {n - 1} (JAX_NUM_PROCESSES {n}), got {pid}")
+        if address.rpartition(":")[0] == "":
+            raise ValueError(f"JAX_COORDINATOR_ADDRESS: expected host:port, got {address!r}")
+        return None if n == 1 else {"coordinator_address": address, "num_processes": n, "process_id": pid}
+    slurm = all(k in environ for k in SLURM_VARS) and _env_int(environ, "SLURM_NTASKS") > 1
+    ompi = "OMPI_MCA_orte_hnp_uri" in environ and _env_int(environ, "OMPI_COMM_WORLD_SIZE") > 1
+    if slurm or ompi:
+        return {}
+    if address:
+        raise ValueError("JAX_COORDINATOR_ADDRESS: set, but neither JAX_NUM_PROCESSES / JAX_PROCESS_ID nor a "
+                         "SLURM step or Open MPI job of several processes says how many processes there are")
+    return None
+
+
+def maybe_initialize(environ: Mapping[str, str] | None = None) -> bool:
+    """Start JAX's multi-process runtime (`jax.distributed.initialize`) when the environment asks
+    for several processes (`distributed_args`; default `os.environ`), before any computation.
+
+    CPU devices of different processes talk through gloo (unless jax_cpu_collectives_implementation
+    names another). Returns whether jax runs multi-process; a second call changes nothing.
+    """
+    args = distributed_args(os.environ if environ is None else environ)
+    if args is not None and not jax.distributed.is_initialized():
+        if jax.config.jax_cpu_collectives_implementation is None:
+            jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(**args)
+    return jax.process_count() > 1
+
+
+def is_main_process() -> bool:
+    """Whether this is process 0, the one that writes run folders, checkpoints and plots."""
+    return jax.process_index() == 0
 
 
 def sweep_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
@@ -92,7 +155,5 @@ def run_sweep(
     ]
     out = jax.jit(vmapped, out_shardings=sharded)(*placed)
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         out = multihost_utils.process_allgather(out, tiled=True)
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], out)

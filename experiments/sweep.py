@@ -2,11 +2,12 @@
 
     python -m experiments sweep --scenes reach pick_place stack --seeds 3 --episodes 334
 
-For each scene it loads (or generates with the scripted expert) at most 50 demonstrations; for
-each variant (`experiments.armdn_paper.VARIANTS`) it trains every (seed, learning-rate scale)
-pair as one `jax.jit(jax.vmap(train))`, sharded over all local devices by
-`experiments.sharding.run_sweep` (a Mesh over the sweep axis; multi-host after
-`jax.distributed.initialize`), then evaluates each trained model closed loop on the same
+For each scene it loads (or generates with the scripted expert) the first --n-demos
+demonstrations; for each head (`experiments.armdn_paper.head_groups`: the variants of
+`experiments.armdn_paper.VARIANTS` with that head, auto-conditioned or not) it trains every
+(variant, learning-rate scale, seed) point as one `jax.jit(jax.vmap(train))`
+(`armdn_paper.train_group`), sharded over all devices by `experiments.sharding.run_sweep` (a
+Mesh over the sweep axis), then evaluates each trained model closed loop on the same
 `--episodes` randomised episodes (goal / target changes, horizons longer than every
 demonstration). Writes to a new run folder: config.json, results.json (after every cell, so an
 interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
@@ -30,6 +31,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from experiments import armdn_paper as A
 from experiments.runs import make_run_dir, write_json_atomic
+from experiments.sharding import is_main_process, maybe_initialize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,17 +211,20 @@ def run(config: Config) -> dict[str, Any]:
     import jax
 
     from armdn import train as T
-    from experiments.sharding import run_sweep, sweep_mesh
+    from experiments.sharding import sweep_mesh
 
-    console = Console()
-    run_dir = make_run_dir(config.out, "sweep")
-    write_json_atomic(run_dir / "config.json", config)
+    maybe_initialize()
+    main = is_main_process()  # only process 0 writes (and prints); the others compute their shards
+    console = Console(quiet=not main)
+    run_dir = make_run_dir(config.out, "sweep") if main else None
+    if main:
+        write_json_atomic(run_dir / "config.json", config)
     devices = jax.devices()
     console.print(f"sweep: {len(devices)} {devices[0].platform} device(s), run folder {run_dir}")
     results: dict[str, Any] = {"device": f"{len(devices)} x {devices[0].device_kind}", "hyper": dataclasses.asdict(
         config.hyper()), "eval_seed": config.eval_seed, "cells": []}
     seeds = list(range(config.seeds))
-    points = [(s, lr) for lr in config.lr_scales for s in seeds]
+    points = [(s, lr) for lr in config.lr_scales for s in seeds]  # per variant
     t_start = time.perf_counter()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as progress:
@@ -229,60 +234,74 @@ def run(config: Config) -> dict[str, Any]:
                 for n_demos in config.n_demos:
                     demos = all_demos._replace(**{k: np.asarray(getattr(all_demos, k))[:n_demos] for k in A.PER_DEMO})
                     max_len = int(np.asarray(demos.lengths).max())
-                    for variant in config.variants:
-                        name = cell_name({"scene": scene, "variant": variant, "protocol": protocol, "n_demos": n_demos})
-                        tcfg = A.train_config(variant, scene, config.hyper())
-                        data = T.data_from_demos(demos, tcfg.model)
-                        task = progress.add_task(f"{name}: training {len(points)} models", total=None)
+                    for group in A.head_groups(config.variants):
+                        gname = cell_name({"scene": scene, "variant": "+".join(group), "protocol": protocol,
+                                           "n_demos": n_demos})
+                        gcfg = A.group_config(group, scene, config.hyper())
+                        data = T.data_from_demos(demos, gcfg.model)
+                        task = progress.add_task(f"{gname}: training {len(group) * len(points)} models", total=None)
                         t0 = time.perf_counter()
-                        keys = A.seed_keys([s for s, _ in points])
-                        scales = np.array([lr for _, lr in points], np.float32)
-                        trained = run_sweep(T.make_train(tcfg), keys, data, scales, in_axes=(0, None, 0),
-                                            mesh=sweep_mesh())
+                        gpoints, trained = A.train_group(group, scene, data, seeds, config.lr_scales, config.hyper(),
+                                                         mesh=sweep_mesh())
                         train_s = time.perf_counter() - t0
-                        for i in range(len(points)):
-                            T.save_checkpoint(run_dir / "checkpoints" / f"{name}_{i}", A.seed_state(trained.state, i),
-                                              tcfg)
+                        rows = {v: [i for i, p in enumerate(gpoints) if p.variant == v] for v in group}
+                        if main:
+                            for v in group:
+                                vcfg = A.train_config(v, scene, config.hyper())
+                                name = cell_name({"scene": scene, "variant": v, "protocol": protocol, "n_demos": n_demos})
+                                for j, i in enumerate(rows[v]):
+                                    T.save_checkpoint(run_dir / "checkpoints" / f"{name}_{j}",
+                                                      A.seed_state(trained.state, i), vcfg)
                         loss = np.asarray(trained.metrics["loss"])
                         for how in config.how:
-                            label = examples_name({"scene": scene, "variant": variant, "protocol": protocol,
-                                                   "n_demos": n_demos, "eval_how": how})
-                            progress.update(task, description=f"{label}: evaluating",
-                                            total=len(points) * config.episodes, completed=0)
+                            progress.update(task, description=f"{gname}: evaluating ({how})",
+                                            total=len(gpoints) * config.episodes, completed=0)
                             t0 = time.perf_counter()
-                            ev, kept = A.evaluate(tcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
+                            ev, kept = A.evaluate(gcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
                                                   protocol=protocol, backend=config.backend, batch=config.eval_batch,
                                                   how=how, keep=4, progress=lambda k: progress.advance(task, k))
                             eval_s = time.perf_counter() - t0
-                            np.savez_compressed(run_dir / f"examples_{label}.npz", horizon=ev.horizon, **kept,
-                                                seed=np.array([s for s, _ in points]), lr_scale=scales)
-                            for lr in config.lr_scales:
-                                sel = [i for i, p in enumerate(points) if p[1] == lr]
-                                cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
-                                        "seeds": seeds, "n_demos": n_demos,
-                                        "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
-                                                  "hash": A.dataset_hash(demos)},
-                                        "longest_demo": max_len, "horizon": ev.horizon, "eval_how": how,
-                                        "success": A.success_summary(ev.success[sel]),
-                                        "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
-                                        "stages": A.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
-                                        "loss_last": [float(loss[i, -50:].mean()) for i in sel],
-                                        "train_s": train_s, "eval_s": eval_s}
-                                results["cells"].append(cell)
-                                sr = cell["success"]
-                                console.print(f"{label} lr x{lr:g}: success {100 * sr['rate']:.1f}% "
-                                              f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over "
-                                              f"{sr['n_episodes']} episodes, per seed "
-                                              f"{np.round(100 * np.array(sr['per_seed']), 1).tolist()}, median final "
-                                              f"distance {cell['final_dist_cm_median']:.1f} cm "
-                                              f"(train {train_s:.0f} s, eval {eval_s:.0f} s)")
-                                if cell["stages"]:
-                                    console.print(f"  stages: {A.stage_line(cell['stages'])}")
+                            for variant in group:
+                                vrows = rows[variant]
+                                label = examples_name({"scene": scene, "variant": variant, "protocol": protocol,
+                                                       "n_demos": n_demos, "eval_how": how})
+                                if main:
+                                    np.savez_compressed(run_dir / f"examples_{label}.npz", horizon=ev.horizon,
+                                                        **{k: v[vrows] for k, v in kept.items()},
+                                                        seed=np.array([gpoints[i].seed for i in vrows]),
+                                                        lr_scale=np.array([gpoints[i].lr_scale for i in vrows]))
+                                for lr in config.lr_scales:
+                                    sel = [i for i in vrows if gpoints[i].lr_scale == lr]
+                                    cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
+                                            "seeds": seeds, "n_demos": n_demos,
+                                            "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
+                                                      "hash": A.dataset_hash(demos)},
+                                            "longest_demo": max_len, "horizon": ev.horizon, "eval_how": how,
+                                            "trained_with": list(group),
+                                            "success": A.success_summary(ev.success[sel]),
+                                            "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
+                                            "stages": A.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
+                                            "loss_last": [float(loss[i, -50:].mean()) for i in sel],
+                                            "train_s": train_s, "eval_s": eval_s}
+                                    results["cells"].append(cell)
+                                    sr = cell["success"]
+                                    console.print(f"{label} lr x{lr:g}: success {100 * sr['rate']:.1f}% "
+                                                  f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over "
+                                                  f"{sr['n_episodes']} episodes, per seed "
+                                                  f"{np.round(100 * np.array(sr['per_seed']), 1).tolist()}, median "
+                                                  f"final distance {cell['final_dist_cm_median']:.1f} cm "
+                                                  f"(train {train_s:.0f} s, eval {eval_s:.0f} s; trained with "
+                                                  f"{'+'.join(group)})")
+                                    if cell["stages"]:
+                                        console.print(f"  stages: {A.stage_line(cell['stages'])}")
                         progress.remove_task(task)
                         results["wall_s"] = time.perf_counter() - t_start
-                        write_json_atomic(run_dir / "results.json", results)
-                        (run_dir / "results.md").write_text(markdown(results))
-                        plot_success(results, run_dir / "success.png")
+                        if main:
+                            write_json_atomic(run_dir / "results.json", results)
+                            (run_dir / "results.md").write_text(markdown(results))
+                            plot_success(results, run_dir / "success.png")
+    if not main:
+        return results
     console.print(markdown(results))
     console.print(f"whole sweep {results.get('wall_s', 0):.0f} s; results: {run_dir / 'results.json'}, "
                   f"table: {run_dir / 'results.md'}, plot: {run_dir / 'success.png'}")

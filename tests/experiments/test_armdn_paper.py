@@ -177,26 +177,30 @@ def test_a_group_trains_each_point_as_its_variant_alone(reach_demos):
 
 @pytest.mark.slow
 def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_demos, tmp_path):
-    cfg = S.Config(scenes=("reach",), variants=("ac_lstm_mdn",), seeds=2, lr_scales=(1.0, 0.5), demos_dir=str(reach_demos),
-                   n_demos=(4,), hidden=8, n_components=2, n_steps=4, episodes=3, eval_batch=3, how=("mean", "sample"),
-                   out=str(tmp_path))
+    cfg = S.Config(scenes=("reach",), variants=("ac_lstm_mdn", "lstm_mdn"), seeds=2, lr_scales=(1.0, 0.5),
+                   demos_dir=str(reach_demos), n_demos=(4,), hidden=8, n_components=2, n_steps=4, episodes=3,
+                   eval_batch=3, how=("mean", "sample"), out=str(tmp_path))
     res = S.run(cfg)
     (run_dir,) = tmp_path.glob("sweep-*")
-    assert [(c["lr_scale"], c["eval_how"]) for c in res["cells"]] == [(1.0, "mean"), (0.5, "mean"), (1.0, "sample"),
-                                                                      (0.5, "sample")]
+    assert [(c["variant"], c["lr_scale"], c["eval_how"]) for c in res["cells"]] == [
+        (v, lr, how) for how in ("mean", "sample") for v in ("ac_lstm_mdn", "lstm_mdn") for lr in (1.0, 0.5)]
+    assert all(c["trained_with"] == ["ac_lstm_mdn", "lstm_mdn"] for c in res["cells"])  # one program
+    res["cells"] = [c for c in res["cells"] if c["variant"] == "ac_lstm_mdn"]
     assert len({S.row_label(c) for c in res["cells"]}) == 4
     assert res["cells"][0]["final_dist_cm_median"] != res["cells"][2]["final_dist_cm_median"]  # sampled, not the mean
     with np.load(run_dir / "examples_reach_ac_lstm_mdn_random_n4_sample.npz") as f:
         assert f["ee_pos"].shape[:2] == (4, 3) and f["lr_scale"].tolist() == [1.0, 1.0, 0.5, 0.5]
     assert all(c["success"]["n_episodes"] == 6 and c["horizon"] > c["longest_demo"] for c in res["cells"])
-    assert json.loads((run_dir / "results.json").read_text())["cells"] == json.loads(json.dumps(res["cells"]))
-    # sweep point 3 = (seed 1, lr x0.5): equal to training that point on its own
+    saved_cells = json.loads((run_dir / "results.json").read_text())["cells"]
+    assert [c for c in saved_cells if c["variant"] == "ac_lstm_mdn"] == json.loads(json.dumps(res["cells"]))
+    # sweep point 3 of each variant = (seed 1, lr x0.5): equal to training that point on its own
     demos, _ = A.load_demos("reach", str(reach_demos / "reach.npz"), 4)
-    tcfg = A.train_config("ac_lstm_mdn", "reach", cfg.hyper())
-    direct = jax.jit(T.make_train(tcfg))(jax.random.key(1), T.data_from_demos(demos, tcfg.model), 0.5)
-    saved, saved_cfg = T.restore_checkpoint(run_dir / "checkpoints" / "reach_ac_lstm_mdn_random_n4_3")
-    assert saved_cfg == tcfg
-    assert_trees_close(saved.params, direct.state.params, rtol=1e-4, atol=1e-6)
+    for v in ("ac_lstm_mdn", "lstm_mdn"):
+        tcfg = A.train_config(v, "reach", cfg.hyper())
+        direct = jax.jit(T.make_train(tcfg))(jax.random.key(1), T.data_from_demos(demos, tcfg.model), 0.5)
+        saved, saved_cfg = T.restore_checkpoint(run_dir / "checkpoints" / f"reach_{v}_random_n4_3")
+        assert saved_cfg == tcfg
+        assert_trees_close(saved.params, direct.state.params, rtol=1e-4, atol=1e-6)
     plots = PL.run(PL.Config(run=str(run_dir)))["plots"]
     assert any(p.endswith("success.png") for p in plots) and any("adaptation_reach" in p for p in plots)
 

@@ -1,4 +1,5 @@
-"""A sharded sweep over 8 forced CPU devices equals the unsharded jit(vmap) run."""
+"""A sharded sweep over 8 forced CPU devices equals the unsharded jit(vmap) run; the
+environment decides whether jax.distributed is started; run folders are never shared."""
 
 import json
 import os
@@ -10,7 +11,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments.sharding import run_sweep
+from experiments.runs import make_run_dir
+from experiments.sharding import distributed_args, is_main_process, maybe_initialize, run_sweep
 
 SCRIPT = textwrap.dedent(
     """
@@ -101,3 +103,42 @@ def test_sharded_evaluation_rollouts_equal_one_device_rollouts():
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["n_devices"] == 8 and res["shape"] == [6, 3, 8]
     assert res["max_diff"] < 1e-4
+
+
+EXPLICIT = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3"}
+SLURM = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "node[1-2]", "SLURM_NTASKS": "2", "SLURM_PROCID": "1",
+         "SLURM_LOCALID": "0"}
+
+
+def test_distributed_args_from_the_environment():
+    assert distributed_args({}) is None
+    assert distributed_args(EXPLICIT) == {"coordinator_address": "10.0.0.1:1234", "num_processes": 4, "process_id": 3}
+    assert distributed_args(dict(EXPLICIT, JAX_NUM_PROCESSES="1", JAX_PROCESS_ID="0")) is None
+    assert distributed_args(SLURM) == {} and distributed_args(dict(SLURM, JAX_COORDINATOR_ADDRESS="n1:5")) == {}
+    assert distributed_args(dict(SLURM, SLURM_NTASKS="1")) is None  # one task: one process
+    assert distributed_args({k: v for k, v in SLURM.items() if k != "SLURM_STEP_NODELIST"}) is None  # not an srun step
+    ompi = {"OMPI_MCA_orte_hnp_uri": "1.0;tcp://10.0.0.1:4000", "OMPI_COMM_WORLD_SIZE": "2"}
+    assert distributed_args(ompi) == {} and distributed_args(dict(ompi, OMPI_COMM_WORLD_SIZE="1")) is None
+
+
+@pytest.mark.parametrize("env, match", [
+    ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "0"}, "JAX_COORDINATOR_ADDRESS"),
+    ({k: v for k, v in EXPLICIT.items() if k != "JAX_PROCESS_ID"}, "JAX_PROCESS_ID"),
+    (dict(EXPLICIT, JAX_NUM_PROCESSES="two"), "JAX_NUM_PROCESSES: expected an integer"),
+    (dict(EXPLICIT, JAX_PROCESS_ID="4"), "JAX_PROCESS_ID: expected 0 .. 3"),
+    (dict(EXPLICIT, JAX_COORDINATOR_ADDRESS="10.0.0.1"), "host:port"),
+    ({"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234"}, "JAX_COORDINATOR_ADDRESS: set, but"),
+])
+def test_distributed_args_reject_incomplete_settings(env, match):
+    with pytest.raises(ValueError, match=match):
+        distributed_args(env)
+
+
+def test_maybe_initialize_leaves_one_process_alone():
+    assert maybe_initialize({}) is False and not jax.distributed.is_initialized()
+    assert is_main_process()
+
+
+def test_run_dirs_are_new_folders(tmp_path):
+    dirs = [make_run_dir(tmp_path / "runs", "sweep") for _ in range(3)]
+    assert len(set(dirs)) == 3 and all(d.is_dir() and not any(d.iterdir()) for d in dirs)
