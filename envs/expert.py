@@ -197,7 +197,9 @@ def sample_plan(kp_a: Keypoints, kp_b: Keypoints, t_change, times, config: Exper
     use_b = times >= t_change
     pick = lambda x, y: jnp.where(use_b.reshape((-1,) + (1,) * (x.ndim - 1)), y, x)
     pos, rot, grip, phase = (pick(x, y) for x, y in zip(a, b))
-    end = jnp.where(t_change < kp_a.t[-1], kp_b.t[-1], kp_a.t[-1])
+    # plan B (re-timed) is followed whenever the change comes within the sampled times, also
+    # after plan A's end (a reach goal moved once the first goal was reached)
+    end = jnp.where(t_change <= times[-1], kp_b.t[-1], kp_a.t[-1])
     return Plan(pos, rot, grip, phase.astype(jnp.int32), end)
 
 

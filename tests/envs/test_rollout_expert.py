@@ -108,6 +108,26 @@ def test_replanned_path_is_continuous():
     assert np.all(np.diff(ph) >= 0) and ph[0] == 0 and ph[-1] == 4 and set(ph) == {0, 1, 2, 3, 4}
 
 
+def test_plan_end_covers_the_motion_to_a_goal_moved_after_plan_a_ended():
+    """A reach goal moved after the first goal was reached: the plan's end (which sets the
+    demonstration's length) is where the path reaches the new goal, not plan A's end."""
+    c = expert.ExpertConfig()
+    ee0, rot0 = jnp.array([0.45, 0.16, 0.13]), jnp.diag(jnp.array([1.0, -1.0, -1.0]))
+    kp_a = expert.reach_keypoints(ee0, rot0, jnp.array([0.6, 0.2, 0.3]), c)
+    kp_b = expert.reach_keypoints(ee0, rot0, jnp.array([0.65, -0.2, 0.25]), c)
+    dt = 1e-2
+    times = jnp.arange(1, 1001) * dt
+    for tc in (float(kp_a.t[-1]) + 0.3, float(kp_a.t[-1]) - 0.5):  # after plan A ended, and during it
+        plan = expert.sample_plan(kp_a, kp_b, jnp.array(tc), times, c, phase_override=0)
+        pos = np.asarray(plan.pos)
+        end = int(np.ceil(float(plan.end_time) / dt))
+        assert float(plan.end_time) > tc
+        np.testing.assert_allclose(pos[end:], np.broadcast_to(np.asarray(kp_b.pos[-1]), pos[end:].shape), atol=1e-4)
+        assert np.linalg.norm(pos[end - 30] - np.asarray(kp_b.pos[-1])) > 1e-3  # still on its way 0.3 s before the end
+    never = expert.sample_plan(kp_a, kp_b, jnp.array(1e6), times, c, phase_override=0)
+    assert float(never.end_time) == float(kp_a.t[-1])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("task", envs.TASKS)
 def test_expert_success_small_batch(task):
