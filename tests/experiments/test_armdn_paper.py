@@ -141,17 +141,6 @@ def test_all_seeds_in_one_rollout_equal_one_rollout_per_seed():
         A.rollout_seeds(A.make_env("pick_place", batch=2, horizon=4, backend="warp"), pol, stacked, key, 3)
 
 
-@pytest.fixture(scope="module")
-def reach_demos(tmp_path_factory):
-    from envs import data
-    from experiments import demos as D
-
-    d = tmp_path_factory.mktemp("demos")
-    demos, _ = D.generate(D.Config(task="reach", n=4, batch=4, plot=0, goal_change_prob=1.0, out=str(d / "reach.npz")))
-    data.save(d / "reach.npz", demos)
-    return d
-
-
 def test_head_groups_pair_the_variants_of_one_head():
     assert A.head_groups(("ac_lstm_mdn", "lstm", "lstm_mdn", "ac_lstm")) == [("ac_lstm_mdn", "lstm_mdn"), ("lstm", "ac_lstm")]
     assert A.group_config(("lstm", "ac_lstm"), "reach").unroll.v == A.Hyper.v

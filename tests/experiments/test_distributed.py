@@ -21,17 +21,6 @@ SWEEP = dict(scenes=("reach",), variants=("ac_lstm_mdn",), seeds=2, n_demos=(4,)
              episodes=3, eval_batch=3)
 
 
-@pytest.fixture(scope="module")
-def reach_demos(tmp_path_factory):
-    from envs import data
-    from experiments import demos as D
-
-    d = tmp_path_factory.mktemp("demos")
-    demos, _ = D.generate(D.Config(task="reach", n=4, batch=4, plot=0, goal_change_prob=1.0, out=str(d / "reach.npz")))
-    data.save(d / "reach.npz", demos)
-    return d
-
-
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
