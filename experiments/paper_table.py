@@ -56,8 +56,8 @@ def cell_id(cell: dict[str, Any]) -> tuple:
 
 
 def setting(cell: dict[str, Any]) -> str:
-    """'3x64 LSTM, 1500 steps, lr 0.001': the size, length and learning rate a cell was trained
-    with, how long its training sequences were held at rest (', held to 360 steps': the longest
+    """'3x64 LSTM, 1500 steps, lr 0.001': the size, length, minibatch (', batch 64' where not 16)
+    and learning rate a cell was trained with, how long its training sequences were held at rest (', held to 360 steps': the longest
     demonstration plus `hold_steps`), and how its
     policy read the model when it was not the mixture mean (', sampled')."""
     h = cell.get("hyper") or {}
@@ -65,7 +65,8 @@ def setting(cell: dict[str, Any]) -> str:
     how = cell.get("eval_how", "mean")
     hold = h.get("hold_steps", 0) + cell.get("longest_demo", 0) if h.get("hold_steps", 0) else 0
     cos = ", cosine" if h.get("lr_schedule", "constant") == "cosine" else ""
-    return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps, lr {lr:.2g}{cos}" + (
+    batch = "" if h.get("batch_size", 16) == 16 else f", batch {h['batch_size']}"
+    return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}" + (
         f", held to {hold} steps" if hold else "") + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how])
 
 

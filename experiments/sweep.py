@@ -52,6 +52,7 @@ class Config:
     u: int = dataclasses.field(default=A.Hyper.u, metadata={"help": "auto-conditioning ground-truth steps"})
     v: int = dataclasses.field(default=A.Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
     n_steps: int = dataclasses.field(default=A.Hyper.n_steps, metadata={"help": "optimiser steps"})
+    batch_size: int = dataclasses.field(default=A.Hyper.batch_size, metadata={"help": "sequences per minibatch"})
     learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
     lr_schedule: str = dataclasses.field(default=A.Hyper.lr_schedule, metadata={
         "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})

@@ -7,9 +7,10 @@
 #   CELLS="paper:pick_place:ac_lstm_mdn:200 paper:stack:ac_lstm_mdn:200:124" \
 #     bash experiments/results/armdn/paper_table_gpu.sh
 #
-# Each cell is protocol:scene:variants:demonstrations[:hold steps] (variants comma-separated:
-# those of one head train as one program; `--hold-steps`, default 0);
-# HIDDEN, STEPS, LR, SCHEDULE (constant / cosine), SEEDS, EPISODES set the rest; DEMOS names a
+# Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch]] (variants
+# comma-separated: those of one head train as one program; `--hold-steps`, default 0; the
+# last three default to HIDDEN, STEPS, BATCH); LR, SCHEDULE (constant / cosine), SEEDS,
+# EPISODES set the rest; DEMOS names a
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
 # summaries and the logs. Deterministic GPU ops (XLA_FLAGS) so a rerun gives the same table.
@@ -22,6 +23,7 @@ EPISODES=${EPISODES:-1000}
 LR=${LR:-1e-3}
 SEEDS=${SEEDS:-3}
 SCHEDULE=${SCHEDULE:-constant}
+BATCH=${BATCH:-16}
 NMAX=${NMAX:-200}
 start=$(date +%s)
 if [ -d .whl ]; then
@@ -49,12 +51,13 @@ cp "$D"/*.summary.json "$L"/ 2>/dev/null
 
 left=$(( LIMIT - ($(date +%s) - start) - 20 ))
 for c in $CELLS; do
-  IFS=: read -r p s v n h <<< "$c"
-  h=${h:-0}
+  IFS=: read -r p s v n h w k b <<< "$c"
+  h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}
+  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b"
   timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
-    --n-demos "$n" --hidden "$HIDDEN" --n-steps "$STEPS" --learning-rate "$LR" --lr-schedule "$SCHEDULE" --hold-steps "$h" \
-    --episodes "$EPISODES" --eval-batch "$EPISODES" \
-    --demos-dir "$D" --out "$R/$p-$s-$v-n$n-h$h" > "$L/sweep_${p}_${s}_${v}_n${n}_h$h.log" 2>&1 &
+    --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$LR" --lr-schedule "$SCHEDULE" \
+    --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
+    --demos-dir "$D" --out "$R/$tag" > "$L/sweep_$tag.log" 2>&1 &
 done
 wait
 for d in "$R"/*/sweep-*; do
