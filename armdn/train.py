@@ -56,7 +56,7 @@ class TrainConfig:
         "help": "beta-NLL (MDN heads): weight each pair's NLL by stop_gradient(sum_i alpha_i sigma_i^2)^beta; "
                 "0 is the plain NLL e_MDN, 1 gives the mean the gradient of the squared error"})
     hold_steps: int = dataclasses.field(default=0, metadata={
-        "help": "training sequences go on for this many steps past each demonstration's end with its final "
+        "help": "training sequences go on to the longest demonstration's length + hold_steps, each with its final "
                 "state held still (`hold_at_end`), so the model learns to stay at rest once the task is done"})
 
     def __post_init__(self):
@@ -197,16 +197,18 @@ def prepare_data(states, lengths, config: TrainConfig | None = None) -> TrainDat
 
 
 def hold_at_end(data: TrainData, n_steps: int, n_dq: int) -> TrainData:
-    """Each demonstration extended by `n_steps` steps at rest: rows length .. length + n_steps - 1
-    are its last state s_{L-1} with delta q = 0 (entries :n_dq), as if the demonstrator had held
-    still; lengths grow by n_steps and T by n_steps (jittable)."""
+    """Every demonstration held at rest to one horizon, the longest one's length + `n_steps`:
+    rows length .. horizon - 1 are its last state s_{L-1} with delta q = 0 (entries :n_dq), as if
+    the demonstrator had held still until the episode ends; every length becomes the horizon and
+    T grows by n_steps (jittable)."""
     if n_steps == 0:
         return data
     N, T, S = data.states.shape
     last = data.states[jnp.arange(N), data.lengths - 1].at[:, :n_dq].set(0.0)  # [N, S]
     states = jnp.concatenate([data.states, jnp.zeros((N, n_steps, S), data.states.dtype)], axis=1)
     held = ~valid_mask(data.lengths, T + n_steps)[..., None]
-    return TrainData(jnp.where(held, last[:, None, :], states), data.lengths + n_steps)
+    horizon = jnp.max(data.lengths) + n_steps
+    return TrainData(jnp.where(held, last[:, None, :], states), jnp.full_like(data.lengths, horizon))
 
 
 def valid_mask(lengths: jax.Array, T: int) -> jax.Array:
@@ -308,7 +310,7 @@ def make_train_step(config: TrainConfig):
 
 def make_train_steps(config: TrainConfig, n_steps: int):
     """run(state, data, loop_key) -> TrainResult: `n_steps` steps in one `lax.scan`, from
-    `state.step` on, on `data` extended by `config.hold_steps` steps at rest (`hold_at_end`);
+    `state.step` on, on `data` held at rest to its longest length + `config.hold_steps` (`hold_at_end`);
     step k draws its minibatch and feedback noise from fold_in(loop_key, k)."""
     train_step = make_train_step(config)
     n_steps = check_int("n_steps", n_steps, low=0)

@@ -57,17 +57,19 @@ def cell_id(cell: dict[str, Any]) -> tuple:
 
 def setting(cell: dict[str, Any]) -> str:
     """'3x64 LSTM, 1500 steps, lr 0.001': the size, length, minibatch (', batch 64' where not 16)
-    and learning rate a cell was trained with, how long its training sequences were held at rest (', held to 360 steps': the longest
-    demonstration plus `hold_steps`), and how its
-    policy read the model when it was not the mixture mean (', sampled')."""
+    and learning rate a cell was trained with, how its training sequences were held at rest
+    (', held to 360 steps': every one to the longest demonstration + `hold_steps`; cells made
+    before that rule held each one `hold_steps` past its own end: ', held +124 steps'), and how
+    its policy read the model when it was not the mixture mean (', sampled')."""
     h = cell.get("hyper") or {}
     lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
     how = cell.get("eval_how", "mean")
-    hold = h.get("hold_steps", 0) + cell.get("longest_demo", 0) if h.get("hold_steps", 0) else 0
+    hold = h.get("hold_steps", 0)
+    held = "" if not hold else f", held to {cell['held_to']} steps" if cell.get("held_to") else f", held +{hold} steps"
     cos = ", cosine" if h.get("lr_schedule", "constant") == "cosine" else ""
     batch = "" if h.get("batch_size", 16) == 16 else f", batch {h['batch_size']}"
-    return f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}" + (
-        f", held to {hold} steps" if hold else "") + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how])
+    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{held}"
+            + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how]))
 
 
 def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, Path]]:

@@ -278,6 +278,7 @@ def run(config: Config) -> dict[str, Any]:
                                             "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
                                                       "hash": A.dataset_hash(demos)},
                                             "longest_demo": max_len, "horizon": ev.horizon, "eval_how": how,
+                                            "held_to": max_len + config.hold_steps if config.hold_steps else None,
                                             "trained_with": list(group),
                                             "success": A.success_summary(ev.success[sel]),
                                             "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),

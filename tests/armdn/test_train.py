@@ -332,18 +332,22 @@ def test_unit_features_after_phi_points_keep_a_std_floor():
     np.testing.assert_allclose(T.std_floor(cfg)[start:start + 5], [1e-3, 1e-3, 1e-3, 0.1, 0.1])
 
 
-def test_hold_at_end_appends_the_final_state_at_rest():
-    data = _data(n=3, t_max=12)
+def test_hold_at_end_holds_every_demonstration_at_rest_to_the_longest_plus_n():
+    full = _data(n=3, t_max=12)
+    data = T.TrainData(full.states, jnp.asarray([9, 12, 7], full.lengths.dtype))  # of different lengths
+    lengths = np.asarray(data.lengths)
     held = T.hold_at_end(data, 5, n_dq=7)
     x, y = np.asarray(data.states), np.asarray(held.states)
-    lengths = np.asarray(data.lengths)
-    assert y.shape == (3, 17, x.shape[-1]) and np.asarray(held.lengths).tolist() == (lengths + 5).tolist()
+    horizon = lengths.max() + 5
+    assert y.shape == (3, 17, x.shape[-1]) and np.asarray(held.lengths).tolist() == [horizon] * 3
     for n, L in enumerate(lengths):
         np.testing.assert_array_equal(y[n, :L], x[n, :L])                      # the demonstration as it was
         rest = np.concatenate([np.zeros(7, x.dtype), x[n, L - 1, 7:]])          # no motion, the last gripper / phi / psi
-        np.testing.assert_array_equal(y[n, L:], np.broadcast_to(rest, (17 - L, x.shape[-1])))
+        np.testing.assert_array_equal(y[n, L:horizon], np.broadcast_to(rest, (horizon - L, x.shape[-1])))
     assert T.hold_at_end(data, 0, 7) is data
     # the config's hold_steps: training on the held sequences, the normaliser fitted on the demonstrations
+    data = full
+    held = T.hold_at_end(data, 5, n_dq=7)
     res = jax.jit(T.make_train(_config(n_steps=3, hold_steps=5)))(jax.random.key(0), data)
     plain = _config(n_steps=3)
     k_init, k_loop = T.split_key(jax.random.key(0))
