@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hsmm.validate import check_array, check_int, check_positive, is_concrete
+from lfd_common.validate import check_array, check_int, check_positive, is_concrete
 
 _SIGMA = 1e-4  # Armijo sufficient-decrease constant
 _LINE_SEARCH = 40  # step sizes tried per iteration: 1, 1/2, .., 2^-40

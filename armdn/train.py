@@ -29,7 +29,7 @@ import optax
 from armdn import mdn
 from armdn import model as M
 from armdn.unroll import UnrollConfig, train_unroll
-from hsmm.validate import check_array, check_int, check_keys
+from lfd_common.validate import check_array, check_int, check_keys
 
 CHECKPOINT_VERSION = 1
 
@@ -488,9 +488,10 @@ def save_checkpoint(path: str | os.PathLike, state: TrainState, config: TrainCon
       ValueError: `state` does not have the arrays `config` implies, or `path` holds something
         other than a checkpoint or an empty directory (it is not replaced).
     """
-    import orbax.checkpoint as ocp
     import shutil
     import tempfile
+
+    import orbax.checkpoint as ocp
 
     path = Path(path).absolute()
     flat, _, _ = _flat(state)

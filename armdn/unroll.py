@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from armdn import model as M
-from hsmm.validate import check_array, check_int
+from lfd_common.validate import check_array, check_int
 
 
 @dataclasses.dataclass(frozen=True)

@@ -190,34 +190,6 @@ def check_positive(**values: float) -> None:
             raise ValueError(f"{name}: expected a finite value > 0, got {v}")
 
 
-def yaw_of(quat: jax.Array) -> jax.Array:
-    """Heading (rad) of a body's x axis in the world xy plane, from its quaternion (w, x, y, z)."""
-    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
-    return jnp.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
-
-
-def yaw_rotation(yaw: jax.Array) -> jax.Array:
-    """R_z(yaw) [3, 3]."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    z, o = jnp.zeros_like(yaw), jnp.ones_like(yaw)
-    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
-
-
-def yaw_quat(yaw: jax.Array) -> jax.Array:
-    """Quaternion (w, x, y, z) of R_z(yaw)."""
-    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
-
-
-def quat_to_mat(q: jax.Array) -> jax.Array:
-    """Rotation matrix [3, 3] of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
-        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
-        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
-    ])
-
-
 class Env:
     """Base of the scenes: the model on the chosen backend, action mapping, substepping, obs.
 

@@ -1,4 +1,4 @@
-"""Demonstration datasets: the on-disk format, save / load with validation.
+"""Demonstration datasets: the on-disk format, save / load with validation, expert generation.
 
 Format (schema_version 2): one `.npz` file (numpy's zip of arrays, read with
 `allow_pickle=False`, so a file is data, never code) with N demonstrations padded to T steps:
@@ -30,17 +30,21 @@ temporary name and renames, so a crash never leaves a partial file under the fin
 from __future__ import annotations
 
 import os
-import tempfile
+import time
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
-from envs.core import GRASP_MODES, PROTOCOLS, TASKS
+import envs
 from envs import expert
+from envs.core import GRASP_MODES, PROTOCOLS, TASKS
 from envs.expert import PHASE_NAMES
-from hsmm.validate import check_array, check_keys
+from lfd_common.io import savez_atomic
+from lfd_common.validate import check_array, check_keys
 
 SCHEMA_VERSION = 2
 N_PHI = {"reach": 3, "pick_place": 8, "stack": 8}
@@ -156,6 +160,48 @@ def validate(demos: Demos, source: str = "demos") -> Demos:
     return Demos(**{k: np.asarray(fields[k]) for k in Demos._fields})
 
 
+def generate(task: str, n: int, *, protocol: str = "random", seed: int = 0, backend: str = "auto", batch: int = 64,
+             goal_change_prob: float = -1.0, only_success: bool = False, n_first: int = 1,
+             progress: Callable[[int, int], None] | None = None) -> tuple[Demos, dict]:
+    """`n` scripted-expert demonstrations of scene `task` under `protocol`, `batch` episodes at a time.
+
+    goal_change_prob < 0 keeps the scene's default; `only_success` runs batches until `n`
+    successful ones are collected; `progress(kept, tried)` is called after every batch.
+    Returns (Demos, summary): success rate, grasp modes, timing, and under "_first" the paths of
+    the first `n_first` episodes (ee_pos, goal, sim_qpos, length) for plots.
+    """
+    overrides = {"impl": backend, "max_batch": batch}
+    if goal_change_prob >= 0:
+        overrides["goal_change_prob"] = goal_change_prob
+    env = envs.make(task, protocol=protocol, **overrides)
+    key = jax.random.key(seed)
+    chunks, kept, tried, t0 = [], 0, 0, time.perf_counter()
+    while kept < n:
+        if tried >= 4 * n + batch:
+            raise RuntimeError(f"only {kept} successful demonstrations after {tried} episodes")
+        key, sub = jax.random.split(key)
+        demo = expert.to_numpy(expert.demonstrations(env, sub, batch))
+        tried += batch
+        if only_success:
+            demo = {k: v[demo["success"]] for k, v in demo.items()}
+        chunks.append(demo)
+        kept += len(demo["success"])
+        if progress is not None:
+            progress(min(kept, n), tried)
+    cat = {k: np.concatenate([c[k] for c in chunks])[:n] for k in chunks[0]}
+    all_success = np.concatenate([c["success"] for c in chunks]) if not only_success else None
+    demos = from_expert(task, expert.Demo(**cat), protocol=protocol)
+    summary = {
+        "task": task, "protocol": protocol, "n": n, "episodes_run": tried, "backend": env.impl,
+        "success_rate": float(np.mean(all_success)) if all_success is not None else kept / tried,
+        "grasp_mode_counts": {str(m): int(c) for m, c in zip(*np.unique(cat["grasp_mode"], return_counts=True))},
+        "mean_length": float(np.mean(cat["length"])), "max_ik_error_m": float(np.max(cat["ik_error"])),
+        "seconds": time.perf_counter() - t0, "jax_backend": jax.default_backend(),
+        "_first": {k: cat[k][:n_first] for k in ("ee_pos", "goal", "sim_qpos", "length")},
+    }
+    return demos, summary
+
+
 def save(path: str | os.PathLike, demos: Demos) -> Path:
     """Validate and write `demos` to `path` (.npz) atomically (temporary file + rename)."""
     demos = validate(demos)
@@ -163,24 +209,6 @@ def save(path: str | os.PathLike, demos: Demos) -> Path:
     if path.suffix != ".npz":
         raise ValueError(f"path: expected a .npz file name, got {str(path)!r}")
     return savez_atomic(path, demos._asdict())
-
-
-def savez_atomic(path: str | os.PathLike, arrays: dict) -> Path:
-    """np.savez(`path`, **arrays) through a temporary file and a rename: a failed or interrupted
-    write leaves any earlier file at `path` as it was."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
 
 
 def load(path: str | os.PathLike) -> Demos:

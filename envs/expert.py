@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import core, sawyer
+from lfd_common import geometry
 
 PHASE_NAMES = ("reach", "grasp", "transport", "place", "release")
 ABOVE, SIDE = core.GRASP_MODES.index("top"), core.GRASP_MODES.index("side")
@@ -109,12 +110,6 @@ class Plan(NamedTuple):
     end_time: jax.Array
 
 
-def min_jerk(tau: jax.Array) -> jax.Array:
-    """s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 on tau clipped to [0, 1]."""
-    tau = jnp.clip(tau, 0.0, 1.0)
-    return tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
-
-
 def quintic(p0, v0, a0, p1, duration, t):
     """Quintic from (p0, v0, a0) at time 0 to (p1, 0, 0) at `duration`, evaluated at t (clipped)."""
     d = jnp.maximum(duration, 1e-6)
@@ -124,22 +119,6 @@ def quintic(p0, v0, a0, p1, duration, t):
     c4 = (-30 * h + 16 * v0 * d + 3 * a0 * d * d) / (2 * d ** 4)
     c5 = (12 * h - 6 * v0 * d - a0 * d * d) / (2 * d ** 5)
     return p0 + v0 * t + 0.5 * a0 * t * t + c3 * t ** 3 + c4 * t ** 4 + c5 * t ** 5
-
-
-def _rodrigues(axis, angle):
-    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * k + (1 - jnp.cos(angle)) * (k @ k)
-
-
-def slerp(r0, r1, s):
-    """R0 exp(s log(R0^T R1)) for rotation matrices (angles below pi)."""
-    rel = r0.T @ r1
-    cos = jnp.clip((jnp.trace(rel) - 1.0) / 2.0, -1.0, 1.0)
-    angle = jnp.arccos(cos)
-    w = jnp.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
-    n = jnp.linalg.norm(w)
-    axis = jnp.where(n > 1e-8, w / jnp.where(n > 1e-8, n, 1.0), jnp.array([1.0, 0.0, 0.0]))
-    return r0 @ _rodrigues(axis, s * angle)
 
 
 def _segment(kp: Keypoints, t):
@@ -164,8 +143,8 @@ def eval_keypoints(kp: Keypoints, t, start=None):
         r0, g0, ph = jnp.where(sel, rs, r0), jnp.where(sel, gs, g0), jnp.where(sel, phs, ph)
     dur = t1 - t0
     pos = quintic(p0, v0, a0, kp.pos[s + 1], dur, t - t0)
-    sigma = min_jerk((t - t0) / jnp.maximum(dur, 1e-6))
-    rot = slerp(r0, kp.rot[s + 1], sigma)
+    sigma = geometry.min_jerk((t - t0) / jnp.maximum(dur, 1e-6))
+    rot = geometry.slerp(r0, kp.rot[s + 1], sigma)
     grip = g0 + (kp.grip[s + 1] - g0) * sigma
     last = t >= kp.t[-1]
     ph = jnp.where(last, kp.phase[-1], ph)

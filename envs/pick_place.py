@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import core, sawyer
+from lfd_common import geometry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,7 +129,7 @@ class PickPlace(core.Env):
         block = jnp.array([bxy[0], bxy[1], z])
         qpos = jnp.asarray(self.home_qpos)
         qpos = qpos.at[self.block_qadr:self.block_qadr + 3].set(block)
-        qpos = qpos.at[self.block_qadr + 3:self.block_qadr + 7].set(core.yaw_quat(yaw))
+        qpos = qpos.at[self.block_qadr + 3:self.block_qadr + 7].set(geometry.yaw_quat(yaw))
         info = self.sample_schedule(ks, jnp.array([t0[0], t0[1], z]), jnp.array([t1[0], t1[1], z]))
         info.update(block_pos0=block, block_yaw0=yaw, grasp_mode=self.sample_grasp_mode(km))
         return qpos, info
@@ -140,7 +141,7 @@ class PickPlace(core.Env):
         c = self.config
         target = info["goal"]
         block = data.qpos[self.block_qadr:self.block_qadr + 3]
-        yaw = core.yaw_of(data.qpos[self.block_qadr + 3:self.block_qadr + 7])
+        yaw = geometry.yaw_of(data.qpos[self.block_qadr + 3:self.block_qadr + 7])
         speed = jnp.linalg.norm(data.qvel[self.block_dadr:self.block_dadr + 3])
         dist = jnp.linalg.norm(block - target)
         opening = self.gripper_opening(data)
@@ -150,7 +151,7 @@ class PickPlace(core.Env):
         ee = data.site_xpos[self.ee_site]
         reward = -dist - 0.5 * jnp.linalg.norm(ee - block)
         frames = core.stack_frames(core.world_frame(),
-                                   (core.yaw_rotation(info["block_yaw0"]), info["block_pos0"]),
+                                   (geometry.yaw_rotation(info["block_yaw0"]), info["block_pos0"]),
                                    (jnp.eye(3), target))
         metrics = {"dist": dist, "released": released, "resting": resting}
         phi = jnp.concatenate([block, target, jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])])

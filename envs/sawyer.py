@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from lfd_common import geometry
+
 ASSETS = Path(__file__).resolve().parent / "assets"
 SCENES = ("reach", "pick_place", "stack")
 ARM_JOINTS = tuple(f"right_j{i}" for i in range(7))
@@ -65,12 +67,6 @@ class ArmKinematics(NamedTuple):
     upper: np.ndarray
 
 
-def _quat_to_mat_np(q: np.ndarray) -> np.ndarray:
-    out = np.zeros(9)
-    mujoco.mju_quat2Mat(out, np.asarray(q, np.float64))
-    return out.reshape(3, 3)
-
-
 def arm_kinematics(m: mujoco.MjModel) -> ArmKinematics:
     """Extract the world -> `ee` site chain of model `m` (float64 numpy arrays)."""
     site = m.site(EE_SITE)
@@ -96,10 +92,10 @@ def arm_kinematics(m: mujoco.MjModel) -> ArmKinematics:
     f32 = lambda x: np.asarray(x, np.float64)  # cast to the dtype of q in fk
     return ArmKinematics(
         body_pos=f32(m.body_pos[chain]),
-        body_rot=f32(np.stack([_quat_to_mat_np(m.body_quat[b]) for b in chain])),
+        body_rot=f32(np.stack([geometry.quat_to_mat(np.asarray(m.body_quat[b], np.float64)) for b in chain])),
         joint_index=np.asarray(joint_index, np.int32),
         site_pos=f32(m.site_pos[site.id]),
-        site_rot=f32(_quat_to_mat_np(m.site_quat[site.id])),
+        site_rot=f32(geometry.quat_to_mat(np.asarray(m.site_quat[site.id], np.float64))),
         lower=f32(m.jnt_range[arm_ids, 0]),
         upper=f32(m.jnt_range[arm_ids, 1]),
     )
@@ -109,12 +105,6 @@ def arm_kinematics(m: mujoco.MjModel) -> ArmKinematics:
 def default_kinematics() -> ArmKinematics:
     """The chain of the project's Sawyer model (cached)."""
     return arm_kinematics(load_model("sawyer"))
-
-
-def _rot_z(a: jax.Array) -> jax.Array:
-    c, s = jnp.cos(a), jnp.sin(a)
-    z, o = jnp.zeros_like(a), jnp.ones_like(a)
-    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
 
 
 def fk(kin: ArmKinematics, q: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -130,7 +120,7 @@ def fk(kin: ArmKinematics, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         rot = rot @ jnp.asarray(kin.body_rot[i], dtype)
         j = int(kin.joint_index[i])
         if j >= 0:
-            rot = rot @ _rot_z(q[j])
+            rot = rot @ geometry.yaw_rotation(q[j])
     pos = pos + rot @ jnp.asarray(kin.site_pos, dtype)
     rot = rot @ jnp.asarray(kin.site_rot, dtype)
     return pos, rot

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 
 from envs import core, sawyer
 from envs.pick_place import PRESET_BLOCK, block_rest_z, check_layout, sample_xy
+from lfd_common import geometry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,8 +92,8 @@ class Stack(core.Env):
         a = jnp.array([axy[0], axy[1], z])
         b = jnp.array([bxy[0], bxy[1], z])
         qpos = jnp.asarray(self.home_qpos)
-        qpos = qpos.at[self.a_qadr:self.a_qadr + 3].set(a).at[self.a_qadr + 3:self.a_qadr + 7].set(core.yaw_quat(ya))
-        qpos = qpos.at[self.b_qadr:self.b_qadr + 3].set(b).at[self.b_qadr + 3:self.b_qadr + 7].set(core.yaw_quat(yb))
+        qpos = qpos.at[self.a_qadr:self.a_qadr + 3].set(a).at[self.a_qadr + 3:self.a_qadr + 7].set(geometry.yaw_quat(ya))
+        qpos = qpos.at[self.b_qadr:self.b_qadr + 3].set(b).at[self.b_qadr + 3:self.b_qadr + 7].set(geometry.yaw_quat(yb))
         top = b + jnp.array([0.0, 0.0, 2 * sawyer.BLOCK_HALF])
         info = self.sample_schedule(ks, top, top)
         info.update(block_pos0=a, block_yaw0=ya, base_pos0=b, base_yaw0=yb, grasp_mode=self.sample_grasp_mode(km))
@@ -116,9 +117,9 @@ class Stack(core.Env):
         ee = data.site_xpos[self.ee_site]
         reward = -jnp.linalg.norm(a - top) - 0.5 * jnp.linalg.norm(ee - a)
         frames = core.stack_frames(core.world_frame(),
-                                   (core.yaw_rotation(info["block_yaw0"]), info["block_pos0"]),
-                                   (core.yaw_rotation(info["base_yaw0"]), info["base_pos0"]))
+                                   (geometry.yaw_rotation(info["block_yaw0"]), info["block_pos0"]),
+                                   (geometry.yaw_rotation(info["base_yaw0"]), info["base_pos0"]))
         metrics = {"xy_dist": xy, "on_top": on_top, "released": released, "resting": resting}
-        yaw = core.yaw_of(data.qpos[self.a_qadr + 3:self.a_qadr + 7])
+        yaw = geometry.yaw_of(data.qpos[self.a_qadr + 3:self.a_qadr + 7])
         phi = jnp.concatenate([a, b, jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])])
         return phi, reward, success, metrics, frames

@@ -13,17 +13,17 @@ runs, each ending in `jax.block_until_ready`, so asynchronous dispatch is not mi
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
+
+from lfd_common.io import write_json_atomic
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results" / "bench"
 RECORD_FIELDS = ("name", "device", "compile_s", "median_s", "min_s", "max_s", "iqr_s", "n_runs", "sizes")
@@ -112,10 +112,7 @@ def write_json(bench: str, records: Sequence[dict[str, Any]], out_dir: str | os.
         "device": device_info(),
         "records": list(records),
     }
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{bench}.", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(doc, f, indent=1, default=float)
-    os.replace(tmp, path)
+    write_json_atomic(path, doc)
     return path
 
 

@@ -76,7 +76,7 @@ def armdn_policy(env, checkpoint: str = ""):
     from armdn import model as M
     from armdn import train as T
     from armdn.policy import make_policy, policy_params
-    from experiments.armdn_paper import Hyper, train_config
+    from armdn.scenes import Hyper, train_config
 
     if checkpoint:
         state, tcfg = T.restore_checkpoint(checkpoint)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -36,6 +37,7 @@ from jax import lax
 import hsmm
 from experiments import bench
 from hsmm import inference
+from lfd_common.io import write_json_atomic
 
 CPU_SIZES = ((200, 10, 40), (1000, 20, 100))
 # A compiled Cython/Eigen HSMM's timings (forward-backward messages, Viterbi), ms: measured
@@ -202,16 +204,9 @@ def write_results(suite: str, records: Sequence[dict[str, Any]], out_dir: str | 
     path = bench.write_json(f"hsmm_kernels_{suite}", records, out_dir)
     if suite != "cpu":
         return path
-    import json
-    import tempfile
-
     doc = json.loads(path.read_text())
     doc["external_reference"] = external_reference(records)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(doc, f, indent=1, default=float)
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(path, doc)
 
 
 def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4,

@@ -10,11 +10,13 @@ envs/data.py's. A summary (success rate, grasp modes, timing) is written beside 
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 
-import jax
-import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from envs import data, render
+from lfd_common.io import write_json_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,50 +50,13 @@ class Config:
 
 
 def generate(config: Config, progress=None):
-    """Run the expert; return (Demos, summary dict)."""
-    import envs
-    from envs import data, expert
-
-    overrides = {"impl": config.backend, "max_batch": config.batch}
-    if config.goal_change_prob >= 0:
-        overrides["goal_change_prob"] = config.goal_change_prob
-    env = envs.make(config.task, protocol=config.protocol, **overrides)
-    key = jax.random.key(config.seed)
-    chunks, kept, tried, t0 = [], 0, 0, time.perf_counter()
-    while kept < config.n:
-        if tried >= 4 * config.n + config.batch:
-            raise RuntimeError(f"only {kept} successful demonstrations after {tried} episodes")
-        key, sub = jax.random.split(key)
-        demo = expert.to_numpy(expert.demonstrations(env, sub, config.batch))
-        tried += config.batch
-        if config.only_success:
-            demo = {k: v[demo["success"]] for k, v in demo.items()}
-        chunks.append(demo)
-        kept += len(demo["success"])
-        if progress is not None:
-            progress(min(kept, config.n), tried)
-    cat = {k: np.concatenate([c[k] for c in chunks])[: config.n] for k in chunks[0]}
-    all_success = np.concatenate([c["success"] for c in chunks]) if not config.only_success else None
-    demos = data.from_expert(config.task, expert.Demo(**cat), protocol=config.protocol)
-    first = {k: cat[k][: max(config.plot, 1)] for k in ("ee_pos", "goal", "sim_qpos", "length")}
-    summary = {
-        "task": config.task, "protocol": config.protocol, "n": config.n, "episodes_run": tried, "backend": env.impl,
-        "success_rate": float(np.mean(all_success)) if all_success is not None else kept / tried,
-        "grasp_mode_counts": {str(m): int(c) for m, c in zip(*np.unique(cat["grasp_mode"], return_counts=True))},
-        "mean_length": float(np.mean(cat["length"])), "max_ik_error_m": float(np.max(cat["ik_error"])),
-        "seconds": time.perf_counter() - t0, "jax_backend": jax.default_backend(),
-    }
-    summary["_first"] = first
-    return demos, summary
+    """Run the expert as `config` asks (`envs.data.generate`); return (Demos, summary dict)."""
+    return data.generate(config.task, config.n, protocol=config.protocol, seed=config.seed, backend=config.backend,
+                         batch=config.batch, goal_change_prob=config.goal_change_prob,
+                         only_success=config.only_success, n_first=max(config.plot, 1), progress=progress)
 
 
 def run(config: Config) -> dict:
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from envs import data
-    from experiments.runs import write_json_atomic
-
     console = Console()
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console) as bar:
@@ -101,16 +66,12 @@ def run(config: Config) -> dict:
     path = data.save(config.out, demos)
     out = Path(config.out)
     if config.plot > 0:
-        from envs import render
-
         n = min(config.plot, config.n)
         L = int(first["length"][:n].max())
         png = render.plot_ee_path(first["ee_pos"][:n], first["goal"][:n], out.with_suffix(".paths.png"),
                                   title=f"{config.task}: expert end-effector paths (goal changes marked)", length=L)
         summary["path_plot"] = str(png)
     if config.render:
-        from envs import render
-
         ok, why = render.gl_available()
         if ok:
             L = int(first["length"][0])

@@ -6,7 +6,7 @@ Restores every seed's checkpoint, rolls each policy out on the same randomised e
 (goal / target changes mid-episode, a horizon longer than every demonstration; batched and
 jitted, in chunks of --batch), and writes eval.json (success per seed and pooled, with the 95%
 Wilson interval; median final distance), examples.npz and adaptation.png into the run folder.
-Launched as several processes (`experiments.sharding.maybe_initialize`) each process rolls out
+Launched as several processes (`lfd_common.sharding.maybe_initialize`) each process rolls out
 its shard of every chunk's episodes, and process 0 alone prints and writes.
 """
 
@@ -22,9 +22,10 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
-from experiments import armdn_paper as A
-from experiments.runs import write_json_atomic
-from experiments.sharding import is_main_process, maybe_initialize
+from armdn import evaluation as AE
+from lfd_common import stats
+from lfd_common.io import write_json_atomic
+from lfd_common.sharding import is_main_process, maybe_initialize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,15 +79,15 @@ def run(config: Config) -> dict[str, Any]:
     t0 = time.perf_counter()
     with Progress(console=console) as progress:
         task = progress.add_task(f"{scene}: {n_seeds} seeds x {config.episodes} episodes", total=n_seeds * config.episodes)
-        ev, kept = A.evaluate(tcfg, states, scene, config.episodes, seed=config.seed, protocol=protocol,
+        ev, kept = AE.evaluate(tcfg, states, scene, config.episodes, seed=config.seed, protocol=protocol,
                               backend=config.backend,
                               batch=config.batch, horizon=config.horizon or None, how=config.how, keep=4,
                               progress=lambda k: progress.advance(task, k))
     wall = time.perf_counter() - t0
     summary = {"scene": scene, "protocol": protocol, "variant": train_cfg["variant"], "horizon": ev.horizon,
                "longest_demo": train_metrics.get("longest_demo"), "episodes_per_seed": config.episodes,
-               "success": A.success_summary(ev.success),
-               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": A.stage_summary(ev.stages),
+               "success": stats.success_summary(ev.success),
+               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": AE.stage_summary(ev.stages),
                "eval_s": wall, "config": dataclasses.asdict(config)}
     if not main:
         return summary
@@ -101,6 +102,6 @@ def run(config: Config) -> dict[str, Any]:
                   f"{np.round(100 * np.array(s['per_seed']), 1).tolist()}; median final distance "
                   f"{summary['final_dist_cm_median']:.1f} cm; {wall:.0f} s")
     if summary["stages"]:
-        console.print(f"stages: {A.stage_line(summary['stages'])}")
+        console.print(f"stages: {AE.stage_line(summary['stages'])}")
     console.print(f"wrote {run_dir / 'eval.json'} and {png}")
     return summary

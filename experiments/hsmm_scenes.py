@@ -66,12 +66,12 @@ from rich.table import Table
 
 from envs import data
 from experiments import demos as demos_cmd
-from experiments.armdn_paper import wilson_interval
 from experiments.cli import add_config_arguments, config_from_args
-from experiments.runs import write_json_atomic
 from hsmm import scene_planner, scenes
 from hsmm.scene_planner import Evaluation
 from hsmm.scenes import ABOVE, SCENES, SIDE, SKILL_NAMES
+from lfd_common.io import write_json_atomic
+from lfd_common.stats import wilson_interval
 
 RESULTS = Path(__file__).resolve().parent / "results" / "hsmm_scenes"
 
@@ -163,15 +163,10 @@ def load_demos(scene: str, path: str = "", n: int = 50, seed: int = 0, protocol:
 # --------------------------------------------------------------------------- metrics
 
 
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval of k / n (`experiments.armdn_paper.wilson_interval`); (0, 1) for n = 0."""
-    return (0.0, 1.0) if n <= 0 else wilson_interval(k, n, z)
-
-
 def summarize(ev: Evaluation) -> dict[str, Any]:
     n = len(ev.success)
     k = int(np.sum(ev.success))
-    lo, hi = wilson(k, n)
+    lo, hi = wilson_interval(k, n)
     d = ev.final_dist
     out = {"episodes": n, "successes": k, "success_rate": k / n, "success_ci95": [lo, hi],
            "final_dist_mean": float(np.mean(d)), "final_dist_median": float(np.median(d)),

@@ -27,9 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import bench
-from experiments.runs import write_json_atomic
 from hsmm import gaussian as G
 from hsmm import learn, lqt, sequence
+from lfd_common import geometry
+from lfd_common.io import write_json_atomic
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -59,14 +60,10 @@ SIDE_VIA, SIDE_GRASP = (-0.6, 0.0), (-0.3, 0.0)
 SLOTS = {"left": -0.35, "right": 0.35}
 
 
-def _rot(theta: float) -> np.ndarray:
-    return np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-
-
 def pose(theta: float, pos) -> tuple[np.ndarray, np.ndarray]:
     """A task frame over (x, y, gripper): A = blockdiag(R(theta), 1), b = (pos, 0)."""
     A = np.eye(3)
-    A[:2, :2] = _rot(theta)
+    A[:2, :2] = geometry.rotation_2d(theta)
     return A, np.array([pos[0], pos[1], 0.0])
 
 
@@ -75,13 +72,13 @@ def _apply(frame, local_xy) -> np.ndarray:
     return A[:2, :2] @ np.asarray(local_xy) + b[:2]
 
 
-def _min_jerk(waypoints, durations, grip, rng, noise):
+def _min_jerk_segments(waypoints, durations, grip, rng, noise):
     """Min-jerk segments through (x, y) waypoints; the gripper command switches (grip[0] -> grip[1]) for the last segment."""
     out = []
     for i, n in enumerate(durations):
         a, b = np.asarray(waypoints[i]), np.asarray(waypoints[min(i + 1, len(waypoints) - 1)])
         tau = (np.arange(n) + 1) / n
-        s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
+        s = geometry.min_jerk(tau)
         xy = a + s[:, None] * (b - a)
         g = np.full(n, grip[0])
         if i == len(durations) - 1:
@@ -121,7 +118,7 @@ def make_grasp_demos(rng, n: int, top_fraction: float = 2 / 3, noise: float = 0.
         via, grasp = (TOP_VIA, TOP_GRASP) if mode == "top" else (SIDE_VIA, SIDE_GRASP)
         wps = [start, _apply(block, via), _apply(block, grasp), _apply(block, grasp)]
         durs = [int(rng.integers(18, 23)), int(rng.integers(10, 15)), int(rng.integers(7, 10))]
-        trajs.append(_min_jerk(wps, durs, (0.0, 1.0), rng, noise))
+        trajs.append(_min_jerk_segments(wps, durs, (0.0, 1.0), rng, noise))
         frames.append([pose(0.0, (0.0, 0.0)), block])
         modes.append(mode)
     return (*_pad(trajs, frames), modes)
@@ -140,7 +137,7 @@ def make_place_demos(rng, n: int, left_fraction: float = 2 / 3, noise: float = 0
         wps = [start, _apply(block, (-0.3, 0.35)), _apply(goal, (sx, 0.35)), _apply(goal, (sx, 0.0)),
                _apply(goal, (sx, 0.0))]
         durs = [int(rng.integers(9, 12)), int(rng.integers(18, 23)), int(rng.integers(9, 12)), int(rng.integers(5, 8))]
-        trajs.append(_min_jerk(wps, durs, (1.0, 0.0), rng, noise))
+        trajs.append(_min_jerk_segments(wps, durs, (1.0, 0.0), rng, noise))
         frames.append([block, goal])
         slots.append(slot)
     return (*_pad(trajs, frames), slots)

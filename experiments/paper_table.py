@@ -22,10 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from experiments import armdn_paper as A
+import envs
+from armdn import evaluation as AE
+from armdn import scenes as A
 from experiments import sweep as S
 from experiments.plot import plot_adaptation
-from experiments.runs import write_json_atomic
+from lfd_common.io import write_json_atomic
 
 PAPER = {"lstm": (80, 0, 0), "ac_lstm": (90, 50, 25), "lstm_mdn": (90, 60, 30), "ac_lstm_mdn": (100, 100, 80)}
 """Success rates (%) of the paper's Table (real Sawyer; reach, pick-and-place, stacking), Zhang et al. 2019."""
@@ -91,7 +93,7 @@ def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, 
 
 def markdown(cells: list[dict[str, Any]]) -> str:
     lines = []
-    scenes = [s for s in A.SCENES if any(c["scene"] == s for c in cells)]
+    scenes = [s for s in envs.TASKS if any(c["scene"] == s for c in cells)]
     blocks = sorted({(c.get("protocol", "random"), c["n_demos"], setting(c), c.get("device")) for c in cells},
                     key=lambda b: (b[0] != "paper", b[1], b[2], str(b[3])))
     for proto, n, train, device in blocks:
@@ -102,7 +104,7 @@ def markdown(cells: list[dict[str, Any]]) -> str:
             row = []
             for s in scenes:
                 c = next((c for c in cells if key_of(c) == (proto, s, v, n, train) and c.get("device") == device), None)
-                paper = PAPER[v][A.SCENES.index(s)]
+                paper = PAPER[v][envs.TASKS.index(s)]
                 if c is None:
                     row.append(f"– / {paper}%")
                     continue
@@ -116,12 +118,12 @@ def markdown(cells: list[dict[str, Any]]) -> str:
         lines.append("")
     staged = [c for c in cells if c.get("stages")]
     if staged:
-        lines += ["Task stages (`experiments.armdn_paper.task_stages`):", "",
-                  "| protocol | scene | variant | demos | training | device | " + " | ".join(A.STAGES) + " |",
-                  "|---|---|---|---|---|---|" + "---|" * len(A.STAGES)]
+        lines += ["Task stages (`armdn.evaluation.task_stages`):", "",
+                  "| protocol | scene | variant | demos | training | device | " + " | ".join(AE.STAGES) + " |",
+                  "|---|---|---|---|---|---|" + "---|" * len(AE.STAGES)]
         for c in sorted(staged, key=cell_id):
             lines.append(f"| {' | '.join(str(x) for x in cell_id(c))} | "
-                         + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in A.STAGES) + " |")
+                         + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in AE.STAGES) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -34,7 +34,8 @@ from rich.console import Console
 from rich.table import Table
 
 from experiments import logs
-from experiments.runs import make_run_dir, write_json_atomic
+from experiments.runs import make_run_dir
+from lfd_common.io import write_json_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +80,7 @@ def stage_demos(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """Auto-conditioned LSTM-MDN (u = 5, v = 10) trained on the demonstrations."""
     from armdn import train as T
-    from experiments.armdn_paper import Hyper, train_config
+    from armdn.scenes import Hyper, train_config
 
     tcfg = train_config("ac_lstm_mdn", "reach", Hyper(hidden=config.hidden, n_steps=config.train_steps))
     data = T.data_from_demos(ctx["demos"], tcfg.model)

@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
-import json
 import os
-import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 
 def make_run_dir(root: str | os.PathLike, name: str) -> Path:
@@ -25,24 +21,3 @@ def make_run_dir(root: str | os.PathLike, name: str) -> Path:
         except FileExistsError:
             continue
         return path
-
-
-def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
-    """Write JSON to a temporary name beside `path`, then rename: a crash leaves no partial file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        obj = dataclasses.asdict(obj)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, default=_to_jsonable)
-    os.replace(tmp, path)
-    return path
-
-
-def _to_jsonable(x: Any) -> Any:
-    if hasattr(x, "tolist"):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")

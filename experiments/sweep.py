@@ -3,15 +3,15 @@
     python -m experiments sweep --scenes reach pick_place stack --seeds 3 --episodes 334
 
 For each scene it loads (or generates with the scripted expert) the first --n-demos
-demonstrations; for each head (`experiments.armdn_paper.head_groups`: the variants of
-`experiments.armdn_paper.VARIANTS` with that head, auto-conditioned or not) it trains every
+demonstrations; for each head (`armdn.scenes.head_groups`: the variants of
+`armdn.scenes.VARIANTS` with that head, auto-conditioned or not) it trains every
 (variant, learning-rate scale, seed) point as one `jax.jit(jax.vmap(train))`
-(`armdn_paper.train_group`), sharded over all devices by `experiments.sharding.run_sweep` (a
+(`armdn.scenes.train_group`), sharded over all devices by `lfd_common.sharding.run_sweep` (a
 Mesh over the sweep axis), then evaluates each trained model closed loop on the same
 `--episodes` randomised episodes (goal / target changes, horizons longer than every
 demonstration). Writes to a new run folder: config.json, results.json (after every cell, so an
 interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
-for the manipulation scenes how far the episodes got: `armdn_paper.task_stages`),
+for the manipulation scenes how far the episodes got: `armdn.evaluation.task_stages`),
 success.png (bars with intervals), examples_<cell>[_<how>].npz (a few trajectories of every
 sweep point for `python -m experiments plot`), and checkpoints/<cell>_<i> (orbax) per sweep
 point, where <cell> is `cell_name`: scene, variant, protocol and demonstration count. With
@@ -29,9 +29,13 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from experiments import armdn_paper as A
-from experiments.runs import make_run_dir, write_json_atomic
-from experiments.sharding import is_main_process, maybe_initialize
+import envs
+from armdn import evaluation as AE
+from armdn import scenes as A
+from experiments.runs import make_run_dir
+from lfd_common import stats
+from lfd_common.io import write_json_atomic
+from lfd_common.sharding import is_main_process, maybe_initialize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,8 +81,8 @@ class Config:
 
     def __post_init__(self):
         for s in self.scenes:
-            if s not in A.SCENES:
-                raise ValueError(f"scenes: expected some of {A.SCENES}, got {s!r}")
+            if s not in envs.TASKS:
+                raise ValueError(f"scenes: expected some of {envs.TASKS}, got {s!r}")
         for v in self.variants:
             if v not in A.VARIANTS:
                 raise ValueError(f"variants: expected some of {tuple(A.VARIANTS)}, got {v!r}")
@@ -162,13 +166,13 @@ def markdown(results: dict[str, Any]) -> str:
         lines.append(f"| {label} | " + " | ".join(row) + " |")
     staged = [r for r in cells if r.get("stages")]
     if staged:
-        lines += ["", "Where the episodes got to (`experiments.armdn_paper.task_stages`; each stage implies the ones before):",
-                  "", "| scene | variant (protocol, demos) | " + " | ".join(A.STAGES)
-                  + " | final xy error of grasped blocks (median) |", "|---|---|" + "---|" * (len(A.STAGES) + 1)]
+        lines += ["", "Where the episodes got to (`armdn.evaluation.task_stages`; each stage implies the ones before):",
+                  "", "| scene | variant (protocol, demos) | " + " | ".join(AE.STAGES)
+                  + " | final xy error of grasped blocks (median) |", "|---|---|" + "---|" * (len(AE.STAGES) + 1)]
         for r in staged:
             st = r["stages"]
             err = st["xy_err_cm_median_grasped"]
-            lines.append(f"| {r['scene']} | {row_label(r)} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in A.STAGES)
+            lines.append(f"| {r['scene']} | {row_label(r)} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in AE.STAGES)
                          + f" | {'–' if err is None else f'{err:.1f} cm'} |")
     return "\n".join(lines) + "\n"
 
@@ -211,7 +215,7 @@ def run(config: Config) -> dict[str, Any]:
     import jax
 
     from armdn import train as T
-    from experiments.sharding import sweep_mesh
+    from lfd_common.sharding import sweep_mesh
 
     maybe_initialize()
     main = is_main_process()  # only process 0 writes (and prints); the others compute their shards
@@ -257,7 +261,7 @@ def run(config: Config) -> dict[str, Any]:
                             progress.update(task, description=f"{gname}: evaluating ({how})",
                                             total=len(gpoints) * config.episodes, completed=0)
                             t0 = time.perf_counter()
-                            ev, kept = A.evaluate(gcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
+                            ev, kept = AE.evaluate(gcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
                                                   protocol=protocol, backend=config.backend, batch=config.eval_batch,
                                                   how=how, keep=4, progress=lambda k: progress.advance(task, k))
                             eval_s = time.perf_counter() - t0
@@ -278,9 +282,9 @@ def run(config: Config) -> dict[str, Any]:
                                                       "hash": A.dataset_hash(demos)},
                                             "longest_demo": max_len, "horizon": ev.horizon, "eval_how": how,
                                             "trained_with": list(group),
-                                            "success": A.success_summary(ev.success[sel]),
+                                            "success": stats.success_summary(ev.success[sel]),
                                             "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
-                                            "stages": A.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
+                                            "stages": AE.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
                                             "loss_last": [float(loss[i, -50:].mean()) for i in sel],
                                             "train_s": train_s, "eval_s": eval_s}
                                     results["cells"].append(cell)
@@ -293,7 +297,7 @@ def run(config: Config) -> dict[str, Any]:
                                                   f"(train {train_s:.0f} s, eval {eval_s:.0f} s; trained with "
                                                   f"{'+'.join(group)})")
                                     if cell["stages"]:
-                                        console.print(f"  stages: {A.stage_line(cell['stages'])}")
+                                        console.print(f"  stages: {AE.stage_line(cell['stages'])}")
                         progress.remove_task(task)
                         results["wall_s"] = time.perf_counter() - t_start
                         if main:

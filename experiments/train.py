@@ -18,13 +18,15 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from experiments import armdn_paper as A
-from experiments.runs import make_run_dir, write_json_atomic
+import envs
+from armdn import scenes as A
+from experiments.runs import make_run_dir
+from lfd_common.io import write_json_atomic
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    scene: str = dataclasses.field(default="reach", metadata={"help": "scene", "choices": A.SCENES})
+    scene: str = dataclasses.field(default="reach", metadata={"help": "scene", "choices": envs.TASKS})
     variant: str = dataclasses.field(default="ac_lstm_mdn", metadata={"help": "model variant", "choices": tuple(A.VARIANTS)})
     demos: str = dataclasses.field(default="", metadata={
         "help": "dataset (.npz, envs.data format; empty: generate N_DEMOS with the expert)"})
@@ -55,8 +57,8 @@ class Config:
     out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})
 
     def __post_init__(self):
-        if self.scene not in A.SCENES:
-            raise ValueError(f"scene: expected one of {A.SCENES}, got {self.scene!r}")
+        if self.scene not in envs.TASKS:
+            raise ValueError(f"scene: expected one of {envs.TASKS}, got {self.scene!r}")
         if self.variant not in A.VARIANTS:
             raise ValueError(f"variant: expected one of {tuple(A.VARIANTS)}, got {self.variant!r}")
         if not 1 <= self.n_demos <= A.MAX_DEMOS:

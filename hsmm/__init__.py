@@ -1,9 +1,8 @@
 """Task-parameterised hidden semi-Markov models: inference kernels, models, learning, sequencing.
 
-The names below load their submodule on first use (PEP 562 `__getattr__`), so that importing a
-light submodule such as `hsmm.validate` (the argument checks `armdn` and `envs` use) loads
-neither the models nor optax. `hsmm.forward`, `from hsmm import plan`, `hsmm.learn` and the
-like work as plain attributes.
+The names below load their submodule on first use (PEP 562 `__getattr__`), so that `import hsmm`
+loads neither the models nor optax, nor (through the scene pipelines) `envs`. `hsmm.forward`,
+`from hsmm import plan`, `hsmm.learn` and the like work as plain attributes.
 
 Scene pipelines (they import `envs`): `hsmm.scenes` (skills learned from the scenes'
 demonstrations, skill files) and `hsmm.scene_planner` (plans, execution and evaluation in
@@ -32,7 +31,7 @@ _ATTRIBUTES = {
     "plan": "hsmm.sequence",
     "reproduce": "hsmm.sequence",
 }
-_SUBMODULES = ("gaussian", "inference", "learn", "lqt", "scene_planner", "scene_replan", "scenes", "sequence", "tpgmm", "validate")
+_SUBMODULES = ("gaussian", "inference", "learn", "lqt", "scene_planner", "scene_replan", "scenes", "sequence", "tpgmm")
 
 __all__ = [
     "ForwardResult",

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import solve_triangular
 
-from hsmm.validate import check_array, check_int
+from lfd_common.validate import check_array, check_int
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -209,12 +209,6 @@ def make_frames(A_pos, b_pos, n_extra: int = 1) -> Frames:
     A = A.at[..., q:, q:].set(jnp.eye(n_extra, dtype=A_pos.dtype))
     b = jnp.concatenate([b_pos, jnp.zeros(b_pos.shape[:-1] + (n_extra,), b_pos.dtype)], axis=-1)
     return Frames(A, b)
-
-
-def rotation_2d(theta) -> jax.Array:
-    """2-D rotation matrices [..., 2, 2] for angles theta [...]."""
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
 
 def check_frames(name: str, frames: Frames, shape_prefix: tuple = ("P",), dims: dict | None = None,

@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from hsmm.validate import check_array, check_int, is_concrete
+from lfd_common.validate import check_array, check_int, is_concrete
 
 Array = jax.Array
 

@@ -27,8 +27,7 @@ from jax.scipy.special import logsumexp
 from hsmm import gaussian as G
 from hsmm import tpgmm
 from hsmm.inference import HSMMParams, duration_logpmf, forward, posterior
-from hsmm.validate import check_int, check_positive
-
+from lfd_common.validate import check_int, check_positive
 
 MIN_TRANSITIONS = 1e-3  # expected number of transitions out of a state below which it is terminal
 

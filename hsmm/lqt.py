@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hsmm.validate import check_array, check_int, check_positive
+from lfd_common.validate import check_array, check_int, check_positive
 
 
 class Integrator(NamedTuple):

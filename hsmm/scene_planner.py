@@ -44,6 +44,7 @@ import envs
 from envs import expert, sawyer
 from hsmm import lqt, sequence
 from hsmm.scenes import D_DATA, MODE_SHARE, SCENES, SIDE, SceneModel, check_scene, frames5
+from lfd_common import geometry
 
 
 def make_env(scene: str, batch: int, backend: str = "auto", goal_change_prob: float | None = 0.0,
@@ -123,7 +124,7 @@ def _track(pl, x0, rot0, rg, q_init, *, first_row, env_horizon, lqt_r, dt):
     kin = sawyer.default_kinematics()
     y = lqt.track(pl.means, pl.covs, x0, order=2, dt=dt, r=lqt_r).y
     yh = y[jnp.minimum(jnp.arange(env_horizon) + first_row, y.shape[0] - 1)]
-    rots = jax.vmap(lambda a: expert.slerp(rot0, rg, a))(jnp.clip(yh[:, 4], 0.0, 1.0))
+    rots = jax.vmap(lambda a: geometry.slerp(rot0, rg, a))(jnp.clip(yh[:, 4], 0.0, 1.0))
     q = sawyer.ik_path(kin, yh[:, :3], rots, q_init)
     grip = jnp.clip(yh[:, 3], 0.0, 1.0)
     actions = jnp.concatenate([q, grip[:, None]], axis=1).astype(jnp.float32)

@@ -55,7 +55,8 @@ import envs
 from envs import sawyer
 from hsmm.scene_planner import (_STATIC, Episodes, ScenePlan, _check_batch, _planner_args, _sequence, _task_frames,
                                 _track, block_distance, grasp_orientation)
-from hsmm.scenes import SKILL_NAMES, SceneModel, rotation_angle
+from hsmm.scenes import SKILL_NAMES, SceneModel
+from lfd_common import geometry
 
 POST_GRASP = SKILL_NAMES.index("transport")  # the first skill after the grasp, the first that sees the target
 
@@ -66,7 +67,7 @@ def _replan_one(casc, frac, grasp_rot, frames_A, frames_b, q_cmd, g_cmd, qpos, q
     _, rot0 = sawyer.fk(kin, q_home)
     p_cmd, r_cmd = sawyer.fk(kin, q_cmd)
     rg = grasp_orientation(grasp_rot, frames_A, mode)
-    s_cmd = jnp.clip(rotation_angle(rot0, r_cmd) / jnp.maximum(rotation_angle(rot0, rg), 1e-6), 0.0, 1.0)
+    s_cmd = jnp.clip(geometry.rotation_angle(rot0, r_cmd) / jnp.maximum(geometry.rotation_angle(rot0, rg), 1e-6), 0.0, 1.0)
     start = jnp.concatenate([p_cmd, jnp.stack([g_cmd, s_cmd]).astype(p_cmd.dtype)])
     vel = jax.jvp(lambda q: sawyer.fk(kin, q)[0], (qpos,), (qvel,))[1]
     x0 = jnp.concatenate([start, vel.astype(start.dtype), jnp.zeros(2, start.dtype)])

@@ -41,6 +41,8 @@ import numpy as np
 
 from envs import data, expert, sawyer
 from hsmm import gaussian, learn, tpgmm
+from lfd_common import geometry
+from lfd_common.io import savez_atomic
 
 SCENES = ("pick_place", "stack")
 SKILL_NAMES = ("reach", "grasp", "transport", "place", "release")
@@ -86,11 +88,6 @@ def load_demos(scene: str, path: str | Path, n: int = MAX_DEMOS) -> data.Demos:
                         ("phase_names", "frame_names") else x for k, x in demos._asdict().items()))
 
 
-def rotation_angle(r0: jax.Array, r1: jax.Array) -> jax.Array:
-    """Geodesic angle between rotations: arccos((tr(R0^T R1) - 1) / 2)."""
-    return jnp.arccos(jnp.clip((jnp.trace(r0.T @ r1) - 1.0) / 2.0, -1.0, 1.0))
-
-
 def task_space(demos: data.Demos) -> np.ndarray:
     """World data xi_t = (FK position of the joint targets [3], gripper command, rotation progress s) [N, T, 5].
 
@@ -105,8 +102,8 @@ def task_space(demos: data.Demos) -> np.ndarray:
     first_grasp = np.argmax(phase == 1, axis=1)
     rg = rot[jnp.arange(q.shape[0]), first_grasp]
     r0 = rot[:, 0]
-    ang = jax.vmap(jax.vmap(rotation_angle, (None, 0)))(r0, rot)
-    total = jax.vmap(rotation_angle)(r0, rg)
+    ang = jax.vmap(jax.vmap(geometry.rotation_angle, (None, 0)))(r0, rot)
+    total = jax.vmap(geometry.rotation_angle)(r0, rg)
     s = jnp.clip(ang / jnp.maximum(total, 1e-6)[:, None], 0.0, 1.0)
     return np.concatenate([np.asarray(pos), np.asarray(demos.action[..., 7:8]), np.asarray(s)[..., None]],
                           axis=-1).astype(np.float32)
@@ -271,7 +268,7 @@ def save_model(path: str | Path, model: SceneModel) -> Path:
                         "end_states": list(sk.end_states), "max_duration": int(sk.max_duration)})
     meta = {"format": MODEL_FORMAT, "scene": model.scene, "frame_names": list(model.frame_names), "skills": statics}
     arrays["grasp_rotation"] = np.asarray(model.grasp_rotation, np.float32)
-    return data.savez_atomic(path, {"meta": np.asarray(json.dumps(meta)), **arrays})
+    return savez_atomic(path, {"meta": np.asarray(json.dumps(meta)), **arrays})
 
 
 def load_model(path: str | Path) -> SceneModel:

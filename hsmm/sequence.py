@@ -32,7 +32,7 @@ from hsmm import gaussian as G
 from hsmm import tpgmm
 from hsmm.inference import HSMMParams, duration_logpmf, forward, viterbi
 from hsmm.learn import Skill, hsmm_params
-from hsmm.validate import check_array, check_int, check_positive, is_concrete
+from lfd_common.validate import check_array, check_int, check_positive, is_concrete
 
 TaskFrames = Mapping[str, tuple]  # frame name -> (A [d, d], b [d])
 

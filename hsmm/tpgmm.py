@@ -22,7 +22,7 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from hsmm import gaussian as G
-from hsmm.validate import check_array, check_int, check_positive
+from lfd_common.validate import check_array, check_int, check_positive
 
 
 class TPGMMParams(NamedTuple):

@@ -1,4 +1,4 @@
-"""Shared test configuration: markers, the float64 fixture, GPU skipping, compiled programs released per module."""
+"""Shared test configuration: markers, the float64 fixture, GPU skipping, compiled programs released per module, reach demonstrations."""
 
 from __future__ import annotations
 
@@ -39,3 +39,14 @@ def _release_compiled_programs():
     next compilation crashes; programs a later module needs are compiled again."""
     yield
     jax.clear_caches()
+
+
+@pytest.fixture(scope="module")
+def reach_demos(tmp_path_factory):
+    """A folder holding reach.npz: 4 expert demonstrations of the reach scene, goal moved in each."""
+    from envs import data
+
+    d = tmp_path_factory.mktemp("demos")
+    demos, _ = data.generate("reach", 4, batch=4, goal_change_prob=1.0)
+    data.save(d / "reach.npz", demos)
+    return d

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("armdn", "envs", "hsmm")
+PACKAGES = ("armdn", "envs", "hsmm", "lfd_common")
 
 CHECK = """
 import importlib, sys

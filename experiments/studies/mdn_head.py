@@ -4,7 +4,7 @@
 
 Each spec is m:covariance:min_scale:nll_beta[:feedback] (feedback: the prediction fed back on
 the self-fed training steps, mean (default) or sample). Training seeds 0..S-1 as one vmapped
-program, the sweep's other hyperparameters (experiments.armdn_paper.Hyper), 256 reach episodes
+program, the sweep's other hyperparameters (armdn.scenes.Hyper), 256 reach episodes
 with a goal change (the sweep's evaluation episodes, batch 256), prediction = mixture mean.
 Prints one line per spec: pooled success, per-seed success, median final distance.
 """
@@ -15,8 +15,9 @@ import time
 
 import numpy as np
 
+from armdn import evaluation as AE
+from armdn import scenes as A
 from armdn import train as T
-from experiments import armdn_paper as A
 
 
 def spec_config(spec: str) -> T.TrainConfig:
@@ -34,7 +35,7 @@ def main(path: str, specs: list[str], n_seeds: int = 1) -> None:
         t0 = time.time()
         res = A.train_seeds(tcfg, T.data_from_demos(demos, tcfg.model), list(range(n_seeds)))
         t_train = time.time() - t0
-        ev, _ = A.evaluate(tcfg, res.state, "reach", 256, batch=256, how="mean")
+        ev, _ = AE.evaluate(tcfg, res.state, "reach", 256, batch=256, how="mean")
         per_seed = np.round(100 * ev.success.mean(axis=1), 1).tolist()
         print(f"{spec}: success {ev.success.mean():.3f} (per seed % {per_seed}), median final distance "
               f"{100 * np.median(ev.final_dist):.2f} cm (train {t_train:.0f} s, {n_seeds} seeds)", flush=True)

@@ -3,7 +3,7 @@
     python -m experiments.studies.placement CHECKPOINT --scene stack --demos stack.npz [--episodes 200]
 
 Rolls the checkpoint's policy out (mixture mean, the sweep's evaluation env and horizon), takes
-the task stages (`experiments.armdn_paper.task_stages`) and, over the episodes whose block was
+the task stages (`armdn.evaluation.task_stages`) and, over the episodes whose block was
 grasped, fits the final block position by least squares to the goal and the block's start,
 
     x_final ~= G x_goal + S x_start + c        (xy, a 2x5 fit),
@@ -21,6 +21,12 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+import envs
+from armdn import evaluation as AE
+from armdn import scenes as A
+from armdn import train as T
+from armdn.policy import make_policy, policy_params
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
@@ -45,13 +51,8 @@ def describe(name: str, fit: dict, err: np.ndarray) -> str:
 
 def rollout_phi(checkpoint: str, scene: str, n: int, batch: int):
     """[E, T+1, 6] phi (the final one included), final finger opening [E], success [E]."""
-    import envs
-    from armdn import train as T
-    from armdn.policy import make_policy, policy_params
-    from experiments import armdn_paper as A
-
     state, tcfg = T.restore_checkpoint(checkpoint)
-    env = A.make_env(scene, batch=min(batch, n))
+    env = AE.make_env(scene, batch=min(batch, n))
     policy, params = make_policy(tcfg.model, how="mean"), policy_params(state.params, state.norm)
     phis, opening, success = [], [], []
     for c in range(-(-n // env.config.max_batch)):
@@ -63,8 +64,6 @@ def rollout_phi(checkpoint: str, scene: str, n: int, batch: int):
 
 
 def main(argv=None) -> None:
-    from experiments import armdn_paper as A
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint")
     p.add_argument("--scene", required=True, choices=("pick_place", "stack"))
@@ -81,14 +80,14 @@ def main(argv=None) -> None:
     demo_err = np.linalg.norm(dphi[:, :2] - dphi[:, 3:5], axis=1)
 
     phi, opening, success = rollout_phi(a.checkpoint, a.scene, a.episodes, a.batch)
-    st = A.task_stages(a.scene, phi, opening, success)
+    st = AE.task_stages(a.scene, phi, opening, success)
     g = st["grasped"]
     final, goal, start = phi[g, -1, :2], phi[g, -1, 3:5], phi[g, 0, :2]
     fit = placement_fit(final, goal, start)
     err = final - goal
     closest = st["closest_xy"][g]  # nearest the lifted block came to the goal
     moved = np.linalg.norm(phi[g, -1, 3:5] - phi[g, 0, 3:5], axis=1)  # how far the target / bottom block moved
-    lines = [f"{a.scene}, {a.checkpoint}, {a.episodes} episodes (mixture mean): " + A.stage_line(A.stage_summary(st)),
+    lines = [f"{a.scene}, {a.checkpoint}, {a.episodes} episodes (mixture mean): " + AE.stage_line(AE.stage_summary(st)),
              describe(f"demonstrations ({len(last)})", demo_fit, demo_err),
              describe(f"armdn, {int(g.sum())} grasped episodes", fit, np.linalg.norm(err, axis=1)),
              f"armdn mean error vector (final - goal, xy): ({100 * err[:, 0].mean():.1f}, {100 * err[:, 1].mean():.1f}) cm, "

@@ -13,9 +13,10 @@ import sys
 
 import numpy as np
 
+from armdn import evaluation as AE
+from armdn import scenes as A
 from armdn import train as T
 from armdn.unroll import UnrollConfig
-from experiments import armdn_paper as A
 
 
 def main(path: str) -> None:
@@ -25,7 +26,7 @@ def main(path: str) -> None:
         tcfg = dataclasses.replace(tcfg, unroll=UnrollConfig(u=5, v=5),
                                    model=dataclasses.replace(tcfg.model, delta=delta, phi_frame=frame))
         res = A.train_seeds(tcfg, T.data_from_demos(demos, tcfg.model), [0])
-        ev, _ = A.evaluate(tcfg, res.state, "reach", 128, batch=128, how="mean")
+        ev, _ = AE.evaluate(tcfg, res.state, "reach", 128, batch=128, how="mean")
         print(f"delta={delta}, phi_frame={frame}: success {ev.success.mean():.3f}, "
               f"median final distance {100 * np.median(ev.final_dist):.1f} cm", flush=True)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs import core, expert, sawyer
+from envs import expert, sawyer
 
 
 def _hold_policy():
@@ -58,15 +58,6 @@ def test_quintic_boundary_conditions():
     # zero start velocity/acceleration: the minimum-jerk profile
     t = jnp.linspace(0, 1, 11)
     np.testing.assert_allclose(expert.quintic(0.0, 0.0, 0.0, 1.0, 1.0, t), 10 * t**3 - 15 * t**4 + 6 * t**5, atol=1e-6)
-
-
-def test_slerp_endpoints_and_unit():
-    r0 = core.yaw_rotation(jnp.array(0.2))
-    r1 = expert.grasp_rotation(expert.SIDE, jnp.array([0.6, 0.1, 0.0]), jnp.array(0.3))
-    np.testing.assert_allclose(expert.slerp(r0, r1, 0.0), r0, atol=1e-5)
-    np.testing.assert_allclose(expert.slerp(r0, r1, 1.0), r1, atol=1e-5)
-    rm = expert.slerp(r0, r1, 0.37)
-    np.testing.assert_allclose(rm @ rm.T, np.eye(3), atol=1e-5)
 
 
 @pytest.mark.parametrize("mode", [expert.ABOVE, expert.SIDE])
@@ -146,7 +137,7 @@ def test_expert_success_small_batch(task):
         assert set(np.unique(np.asarray(demo.phase))) == {0, 4}
     else:
         assert set(modes) == {0, 1}  # both grasp modes occur
-        from experiments.armdn_paper import task_stages
+        from armdn.evaluation import task_stages
 
         stages = task_stages(task, np.asarray(demo.phi), np.asarray(demo.gripper_obs[:, -1]), success)
         np.testing.assert_array_equal(stages["success"], success)  # a success passes every stage

@@ -4,7 +4,6 @@ import json
 from pathlib import Path
 
 import pytest
-from scipy.stats import binomtest
 
 from experiments import hsmm_scenes as H
 from experiments.__main__ import build_parser
@@ -62,13 +61,6 @@ def test_demonstrations_are_checked_before_any_generation(tmp_path):
         H.load_demos("pick_place", "", n=51)
     with pytest.raises(ValueError, match="no such dataset"):
         H.load_demos("pick_place", str(tmp_path / "missing.npz"), n=4)
-
-
-def test_wilson_interval_matches_scipy():
-    for k, n in ((0, 10), (7, 10), (995, 1000), (1000, 1000)):
-        ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
-        assert H.wilson(k, n) == pytest.approx((ci.low, ci.high), abs=1e-6)
-    assert H.wilson(0, 0) == (0.0, 1.0)
 
 
 @pytest.mark.slow

@@ -7,37 +7,20 @@ import json
 import numpy as np
 import pytest
 
-from experiments import armdn_paper as A
 from experiments import paper_table as P
+from lfd_common import stats
 
 
 def _cell(protocol, scene, variant, n, rates, episodes=200, seed=0):
     rng = np.random.default_rng(seed)
     success = np.stack([rng.uniform(size=episodes) < r for r in rates])
-    return {"protocol": protocol, "scene": scene, "variant": variant, "n_demos": n, "success": A.success_summary(success),
+    return {"protocol": protocol, "scene": scene, "variant": variant, "n_demos": n, "success": stats.success_summary(success),
             "stages": {}, "longest_demo": 236, "horizon": 360}
 
 
 def _write(folder, cells):
     folder.mkdir(parents=True)
     (folder / "results.json").write_text(json.dumps({"device": "1 x test", "hyper": {"hidden": 8}, "cells": cells}))
-
-
-def test_bootstrap_over_seeds_is_wider_when_seeds_disagree():
-    rng = np.random.default_rng(1)
-    agree = rng.uniform(size=(3, 1000)) < 0.5
-    disagree = np.stack([rng.uniform(size=1000) < p for p in (0.2, 0.5, 0.8)])
-    w_agree = np.diff(A.bootstrap_interval(agree))[0]
-    w_dis = np.diff(A.bootstrap_interval(disagree))[0]
-    wilson = np.diff(A.wilson_interval(int(disagree.sum()), disagree.size))[0]
-    assert w_dis > 3 * wilson and w_dis > 3 * w_agree
-    # with seeds that agree, the two-level bootstrap is close to the episodes' binomial spread
-    assert 0.6 < w_agree / np.diff(A.wilson_interval(int(agree.sum()), agree.size))[0] < 1.8
-    # every interval holds the pooled rate
-    lo, hi = A.bootstrap_interval(disagree)
-    assert lo <= disagree.mean() <= hi
-    with pytest.raises(ValueError, match="success"):
-        A.bootstrap_interval(np.zeros((0, 5)))
 
 
 def test_table_gathers_cells_and_refuses_duplicates(tmp_path):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from envs import data
-from experiments import armdn_paper as A
+from armdn import scenes as A
 from experiments import side_by_side as S
 from tests.envs.test_data import _synthetic
 

@@ -9,6 +9,7 @@ import pytest
 from scipy import stats
 
 from hsmm import gaussian as G
+from lfd_common.geometry import rotation_2d
 
 
 def _spd(rng, d, scale=1.0):
@@ -106,13 +107,13 @@ def test_frame_maps_general_invertible_A(x64):
 
 
 def test_make_frames_keeps_gripper():
-    fr = G.make_frames(G.rotation_2d(jnp.array([0.0, 0.5])), jnp.array([[0.0, 0.0], [1.0, 2.0]]), n_extra=1)
+    fr = G.make_frames(rotation_2d(jnp.array([0.0, 0.5])), jnp.array([[0.0, 0.0], [1.0, 2.0]]), n_extra=1)
     assert fr.A.shape == (2, 3, 3) and fr.b.shape == (2, 3)
     x = jnp.array([[1.0, 2.0, 0.7]])
     loc = G.all_frames_local(x, fr)
     assert loc.shape == (1, 2, 3)
     np.testing.assert_allclose(loc[0, :, 2], 0.7, rtol=1e-6)  # gripper coordinate unchanged in every frame
-    R = np.asarray(G.rotation_2d(0.5))
+    R = np.asarray(rotation_2d(0.5))
     np.testing.assert_allclose(loc[0, 1, :2], R.T @ (np.array([1.0, 2.0]) - [1.0, 2.0]), atol=1e-6)
 
 

@@ -1,4 +1,4 @@
-"""The `hsmm` package: light submodules import without the models, public names load lazily."""
+"""The `hsmm` package: public names load their submodule lazily."""
 
 import subprocess
 import sys
@@ -16,13 +16,6 @@ def _run(code: str) -> str:
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     return out.stdout.strip()
-
-
-def test_importing_hsmm_validate_loads_no_model_and_no_optax():
-    code = ("import hsmm.validate, sys; "
-            "print([m for m in ('optax', 'flax', 'hsmm.inference', 'hsmm.learn', 'hsmm.sequence', 'envs') "
-            "if m in sys.modules])")
-    assert _run(code) == "[]"
 
 
 def test_public_names_load_their_submodule_on_first_use():

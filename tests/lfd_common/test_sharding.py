@@ -1,5 +1,5 @@
 """A sharded sweep over 8 forced CPU devices equals the unsharded jit(vmap) run; the
-environment decides whether jax.distributed is started; run folders are never shared."""
+environment decides whether jax.distributed is started."""
 
 import json
 import os
@@ -11,13 +11,12 @@ import jax
 import numpy as np
 import pytest
 
-from experiments.runs import make_run_dir
-from experiments.sharding import distributed_args, is_main_process, maybe_initialize, run_sweep
+from lfd_common.sharding import distributed_args, is_main_process, maybe_initialize, run_sweep
 
 SCRIPT = textwrap.dedent(
     """
     import json, jax, jax.numpy as jnp, numpy as np, optax
-    from experiments.sharding import run_sweep, sweep_mesh
+    from lfd_common.sharding import run_sweep, sweep_mesh
 
     def train(key, lr, data):
         x, y = data
@@ -71,40 +70,6 @@ def test_single_device_sweep_and_bad_axes():
         run_sweep(lambda a, b: a + b, np.zeros(3), np.zeros(4), in_axes=(0, 0))
 
 
-EVAL_SCRIPT = textwrap.dedent(
-    """
-    import json, jax, numpy as np
-    import envs
-    from armdn import model as M
-    from armdn.policy import make_policy, policy_params
-    from experiments import armdn_paper as A
-    from experiments.sharding import sweep_mesh
-
-    env = envs.make("reach", impl="jax", horizon=3, goal_change_prob=1.0)
-    cfg = A.train_config("ac_lstm_mdn", "reach", A.Hyper(hidden=8, n_components=2)).model
-    params = policy_params(M.init(jax.random.key(0), cfg), M.identity_normalizer(cfg))
-    pol = make_policy(cfg, how="sample")
-    key = jax.random.key(5)
-    sharded = A.rollout_chunk(env, pol, params, key, 6, sweep_mesh())     # 6 episodes over 8 devices
-    plain = A.rollout_chunk(env, pol, params, key, 6, None)               # envs.rollout on one device
-    diff = max(float(np.max(np.abs(np.asarray(a, float) - np.asarray(b, float))))
-               for a, b in zip(jax.tree.leaves(sharded), jax.tree.leaves(plain)))
-    print(json.dumps({"n_devices": jax.device_count(), "shape": list(np.shape(sharded.action)), "max_diff": diff}))
-    """
-)
-
-
-@pytest.mark.slow
-def test_sharded_evaluation_rollouts_equal_one_device_rollouts():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    out = subprocess.run([sys.executable, "-c", EVAL_SCRIPT], env=env, cwd=root, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["n_devices"] == 8 and res["shape"] == [6, 3, 8]
-    assert res["max_diff"] < 1e-4
-
-
 EXPLICIT = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3"}
 SLURM = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "node[1-2]", "SLURM_NTASKS": "2", "SLURM_PROCID": "1",
          "SLURM_LOCALID": "0"}
@@ -137,8 +102,3 @@ def test_distributed_args_reject_incomplete_settings(env, match):
 def test_maybe_initialize_leaves_one_process_alone():
     assert maybe_initialize({}) is False and not jax.distributed.is_initialized()
     assert is_main_process()
-
-
-def test_run_dirs_are_new_folders(tmp_path):
-    dirs = [make_run_dir(tmp_path / "runs", "sweep") for _ in range(3)]
-    assert len(set(dirs)) == 3 and all(d.is_dir() and not any(d.iterdir()) for d in dirs)

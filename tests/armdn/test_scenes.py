@@ -1,27 +1,18 @@
-"""The armdn paper experiment: variants, intervals, and the train / eval / sweep / plot commands."""
+"""armdn in the scenes (armdn.scenes): variants, head groups, and the train / eval / sweep / plot commands."""
 
 import json
 
 import jax
 import numpy as np
 import pytest
-import scipy.stats
 
+from armdn import scenes as A
 from armdn import train as T
-from experiments import armdn_paper as A
 from experiments import evaluate as E
 from experiments import plot as PL
 from experiments import sweep as S
 from experiments import train as TR
 from tests.helpers import assert_trees_close
-
-
-@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (512, 1000), (999, 1002)])
-def test_wilson_interval_matches_scipy(k, n):
-    ci = scipy.stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
-    np.testing.assert_allclose(A.wilson_interval(k, n), (ci.low, ci.high), rtol=1e-6, atol=1e-9)
-    s = A.success_summary(np.arange(n) < k)
-    assert s["rate"] == k / n and s["n_episodes"] == n
 
 
 def test_variants_differ_in_head_and_schedule_only():
@@ -32,69 +23,6 @@ def test_variants_differ_in_head_and_schedule_only():
     assert len({(c.model.hidden, c.n_steps, c.learning_rate, c.model.n_phi) for c in cfgs.values()}) == 1
     with pytest.raises(ValueError, match="variant"):
         A.train_config("gru", "reach")
-
-
-def test_final_distance_per_scene():
-    obs = {"ee_pos": np.array([[0.0, 0.0, 0.0]]), "phi": np.array([[0.1, 0.0, 0.3, 0.1, 0.0, 0.25]])}
-    np.testing.assert_allclose(A.final_distance("reach", obs, np.array([[0.3, 0.4, 0.0]])), [0.5])
-    np.testing.assert_allclose(A.final_distance("pick_place", obs, None), [0.05])
-    np.testing.assert_allclose(A.final_distance("stack", obs, None), [0.0], atol=1e-12)  # on top of the bottom block
-
-
-def _block_path(points, steps=10, length=31):
-    """[length, 3] piecewise-linear block path through `points`, resting at the last one."""
-    pts = np.asarray(points, float)
-    path = np.concatenate([np.linspace(a, b, steps, endpoint=False) for a, b in zip(pts[:-1], pts[1:])] + [pts[-1:]])
-    return np.concatenate([path, np.repeat(pts[-1:], length - len(path), 0)])
-
-
-def test_task_stages_follow_hand_made_episodes():
-    z, g = 0.025, np.array([0.6, 0.1, 0.025])  # resting height, the pick_place target
-    start, up, over = np.array([0.5, -0.1, z]), np.array([0.5, -0.1, z + 0.1]), g + [0, 0, 0.1]
-    paths = [
-        _block_path([start, start + [0.05, 0, 0]]),            # pushed along the table: nothing
-        _block_path([start, up, up + [0.1, 0, 0], start]),     # lifted, never near the target
-        _block_path([start, up, over, g + [0.05, 0, 0]]),      # carried over it, set down 5 cm off
-        _block_path([start, up, over, g + [0.01, 0, 0]]),      # placed 1 cm off, fingers still closed
-        _block_path([start, up, over, g + [0.01, 0, 0]]),      # placed and released, but the env says no
-        _block_path([start, up, over, g]),                     # all the way
-    ]
-    phi = np.stack([np.concatenate([p, np.broadcast_to(g, p.shape)], -1) for p in paths])
-    opening = np.array([1.0, 1.0, 1.0, 0.2, 1.0, 1.0])
-    success = np.array([False, False, False, False, False, True])
-    st = A.task_stages("pick_place", phi, opening, success)
-    got = np.stack([st[k] for k in A.STAGES], 1).sum(1)  # how many stages each episode passed
-    np.testing.assert_array_equal(got, [0, 1, 2, 3, 4, 5])
-    np.testing.assert_allclose(st["xy_err"], [np.hypot(0.05, 0.2), np.hypot(0.1, 0.2), 0.05, 0.01, 0.01, 0.0], atol=1e-12)
-    assert st["closest_xy"][0] == np.inf and st["closest_xy"][-1] == pytest.approx(0.0, abs=1e-12)
-    summary = A.stage_summary(st)
-    assert summary["grasped"] == 5 / 6 and summary["success"] == 1 / 6
-    assert summary["xy_err_cm_median_grasped"] == pytest.approx(1.0)
-    assert "grasped 83.3% > carried 66.7%" in A.stage_line(summary)
-
-
-def test_stack_stages_need_the_block_on_top():
-    base = np.array([0.6, 0.1, 0.025])
-    start, up = np.array([0.5, -0.1, 0.025]), np.array([0.5, -0.1, 0.15])
-    on_top, beside = base + [0.005, 0, 0.05], base + [0.01, 0, 0]  # beside: pushed into the base's place
-    paths = [_block_path([start, up, base + [0.005, 0, 0.1], end]) for end in (on_top, beside)]
-    phi = np.stack([np.concatenate([p, np.broadcast_to(base, p.shape)], -1) for p in paths])
-    st = A.task_stages("stack", phi, np.ones(2), np.array([True, False]))
-    assert st["carried"].all() and st["placed"].tolist() == [True, False] and st["success"].tolist() == [True, False]
-    with pytest.raises(ValueError, match="phi"):
-        A.task_stages("stack", phi[..., :3], np.ones(2), np.ones(2, bool))
-    with pytest.raises(ValueError, match="scene"):
-        A.task_stages("reach", phi, np.ones(2), np.ones(2, bool))
-    assert A.stage_summary({}) == {} and A.stage_line({}) == ""
-
-
-def test_stage_tolerances_are_the_scenes():
-    import envs
-    from envs import sawyer
-
-    assert A.place_tolerance("pick_place") == envs.default_config("pick_place").success_radius
-    assert A.place_tolerance("stack") == envs.default_config("stack").xy_tolerance
-    assert A.BLOCK_HEIGHT == 2 * sawyer.BLOCK_HALF
 
 
 def test_change_step():
@@ -117,28 +45,6 @@ def test_configs_reject_bad_input(tmp_path):
         E.Config(run=str(tmp_path))
     with pytest.raises(ValueError, match="run"):
         PL.Config(run=str(tmp_path / "nope"))
-
-
-def test_all_seeds_in_one_rollout_equal_one_rollout_per_seed():
-    """rollout_seeds (S seeds x n episodes in one program) gives each seed's envs.rollout episodes."""
-    import envs
-    from armdn import model as M
-    from armdn.policy import make_policy, policy_params
-
-    cfg = A.train_config("ac_lstm_mdn", "pick_place", A.Hyper(hidden=8, n_components=2)).model
-    params = [policy_params(M.init(jax.random.key(s), cfg), M.identity_normalizer(cfg)) for s in range(2)]
-    stacked = jax.tree.map(lambda *x: np.stack(x), *params)
-    env = A.make_env("pick_place", batch=6, horizon=4)
-    pol = make_policy(cfg, how="sample")
-    key = jax.random.key(3)
-    together = A.rollout_seeds(env, pol, stacked, key, 3)
-    assert together.action.shape == (2, 3, 4, 8)
-    for s in range(2):
-        alone = envs.rollout(env, pol, params[s], key, 3)[0]
-        assert_trees_close(jax.tree.map(lambda x: x[s], together), alone, rtol=1e-5, atol=1e-6)
-    assert not np.allclose(together.action[0], together.action[1])  # the seeds' policies differ
-    with pytest.raises(ValueError, match="naconmax"):
-        A.rollout_seeds(A.make_env("pick_place", batch=2, horizon=4, backend="warp"), pol, stacked, key, 3)
 
 
 def test_head_groups_pair_the_variants_of_one_head():

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hsmm.validate import check_array, check_int, check_keys, check_positive
+from lfd_common.validate import check_array, check_int, check_keys, check_positive
 
 
 def test_symbolic_dims_bind_across_arguments():

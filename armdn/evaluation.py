@@ -1,0 +1,230 @@
+"""Closed-loop evaluation of trained armdn seeds in the MJX scenes, and how far episodes got.
+
+`evaluate` rolls each seed's policy out closed loop in fresh episodes of the scene's protocol
+(`envs.make(..., protocol=...)`: "paper" presets or "random" scenes; goal or target changes
+mid-episode, horizons longer than every demonstration) and returns per-episode success, final
+distance and, for the manipulation scenes, the task stages reached (`task_stages`); rates and
+intervals: `lfd_common.stats.success_summary`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from armdn import train as T
+from armdn.policy import make_policy, policy_params
+from envs import sawyer
+from envs.core import episode
+from lfd_common.sharding import run_sweep, sweep_mesh
+
+# evaluation horizons (control steps), each longer than every demonstration of the scene
+EVAL_HORIZON = {"reach": 160, "pick_place": 360, "stack": 360}
+STAGES = ("grasped", "carried", "placed", "released", "success")
+MANIPULATION = ("pick_place", "stack")  # the scenes with task stages
+BLOCK_HEIGHT = 2 * sawyer.BLOCK_HALF  # (m)
+
+
+class EvalResult(NamedTuple):
+    """Closed-loop evaluation of S seeds on E episodes (the same episodes for every seed).
+
+    Fields:
+      success: [S, E] bool, the scene's success test at the last step.
+      final_dist: [S, E] metres, end effector to goal (reach) or block to target / to the
+        top of the bottom block (pick_place, stack) at the last step.
+      horizon: control steps per episode.
+      stages: {stage: [S, E] bool} and "xy_err" [S, E] m (`task_stages`); empty for reach.
+    """
+
+    success: np.ndarray
+    final_dist: np.ndarray
+    horizon: int
+    stages: dict[str, np.ndarray] = {}
+
+
+def final_distance(scene: str, final_obs: dict, goal: np.ndarray) -> np.ndarray:
+    """[E] metres at the end of the episode (EvalResult.final_dist)."""
+    if scene == "reach":
+        return np.linalg.norm(np.asarray(final_obs["ee_pos"]) - goal, axis=-1)
+    phi = np.asarray(final_obs["phi"])  # block xyz + target xyz (pick_place) / bottom block xyz (stack)
+    target = phi[:, 3:6] + (np.array([0.0, 0.0, BLOCK_HEIGHT]) if scene == "stack" else 0.0)
+    return np.linalg.norm(phi[:, :3] - target, axis=-1)
+
+
+def place_tolerance(scene: str) -> float:
+    """The scene's success tolerance (m): pick_place's `success_radius` (3D), stack's
+    `xy_tolerance`, from the scene's default config."""
+    config = envs.default_config(scene)
+    return float(config.success_radius if scene == "pick_place" else config.xy_tolerance)
+
+
+def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.ndarray) -> dict[str, np.ndarray]:
+    """Where each manipulation episode got to: {stage: [E] bool}, each stage implying the ones before.
+
+    phi [E, T, F] (block xyz, target xyz (pick_place) / bottom block xyz (stack), then the
+    block's yaw; the last step included), opening [E] the final finger opening, success [E] the scene's test. With b the
+    block, g the goal (the target, or the bottom block raised one block height) and tol the
+    scene's tolerance (3 cm, 3D / 1.5 cm, xy):
+      grasped:  max_t b_z(t) - b_z(0) > the lift trigger's `lift_height` (2 cm);
+      carried:  grasped and some step has the lifted block (> 1 cm up) within tol of g in xy;
+      placed:   carried and the final block within tol of g (pick_place: 3D; stack: xy, and
+                |b_z - g_z| < 1 cm);
+      released: placed and the final opening > the scene's `release_opening` (0.7);
+      success:  released and the scene's success test (which also asks for rest).
+    Also "xy_err" [E] (m): the final xy distance of block to goal, and "closest_xy" [E] (m): the
+    least xy distance of the lifted block to the goal (inf when it was never lifted 1 cm).
+    """
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: task stages are defined for {MANIPULATION}, got {scene!r}")
+    phi = np.asarray(phi, np.float64)
+    if phi.ndim != 3 or phi.shape[-1] < 6 or phi.shape[1] < 1:
+        raise ValueError(f"phi: expected [E, T, >= 6] with T >= 1, got shape {phi.shape}")
+    tol = place_tolerance(scene)
+    block = phi[..., :3]
+    goal = phi[..., 3:6] + (np.array([0.0, 0.0, BLOCK_HEIGHT]) if scene == "stack" else 0.0)
+    rise = block[..., 2] - block[:, :1, 2]
+    xy = np.linalg.norm(block[..., :2] - goal[..., :2], axis=-1)
+    grasped = rise.max(axis=1) > envs.default_config(scene).lift_height
+    closest = np.where(rise > 0.01, xy, np.inf).min(axis=1)
+    carried = grasped & (closest < tol)
+    if scene == "stack":
+        at_goal = (xy[:, -1] < tol) & (np.abs(block[:, -1, 2] - goal[:, -1, 2]) < 0.01)
+    else:
+        at_goal = np.linalg.norm(block[:, -1] - goal[:, -1], axis=-1) < tol
+    placed = carried & at_goal
+    released = placed & (np.asarray(opening) > envs.default_config(scene).release_opening)
+    return {"grasped": grasped, "carried": carried, "placed": placed, "released": released,
+            "success": released & np.asarray(success, bool), "xy_err": xy[:, -1], "closest_xy": closest}
+
+
+def make_env(scene: str, *, protocol: str = "random", backend: str = "auto", batch: int = 256,
+             horizon: int | None = None):
+    """The evaluation env of the protocol, goal changes always on (reach: the goal mid-way;
+    pick_place: the target, after the grasp under "paper", at 2.7-3.7 s under "random")."""
+    if scene not in envs.TASKS:
+        raise ValueError(f"scene: expected one of {envs.TASKS}, got {scene!r}")
+    horizon = EVAL_HORIZON[scene] if horizon is None else horizon
+    over = {"goal_change_prob": 1.0} if scene in ("reach", "pick_place") else {}
+    return envs.make(scene, protocol=protocol, impl=backend, horizon=horizon, max_batch=batch, **over)
+
+
+def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes: int, *, seed: int = 1000,
+             protocol: str = "random", backend: str = "auto", batch: int = 256, horizon: int | None = None,
+             how: str = "mean",
+             progress: Callable[[int], None] | None = None, keep: int = 0, mesh=None) -> tuple[EvalResult, dict]:
+    """Roll every seed's policy out on the same `n_episodes` episodes, in chunks of `batch`.
+
+    On one device every chunk runs all S seeds in one program (`rollout_seeds`: S x batch
+    episodes side by side). With several devices (or a given `mesh` with a 'sweep' axis) each
+    chunk's episodes are sharded over the devices (`rollout_chunk`), one seed at a time; the
+    episodes and results are the same either way.
+
+    Episodes are `envs.rollout` episodes of key(seed) chunk by chunk (chunk c uses
+    fold_in(key(seed), c)), so every seed and method sees the same resets and schedules.
+    `keep` > 0 returns the first `keep` trajectories of every seed (for plots; leading axes
+    [S, keep]) in the second output.
+    """
+    if n_episodes < 1 or batch < 1:
+        raise ValueError(f"n_episodes, batch: expected >= 1, got {n_episodes}, {batch}")
+    n_seeds = int(jax.tree.leaves(states.step)[0].shape[0])
+    batch = min(batch, n_episodes)
+    mesh = None if mesh is None and jax.device_count() == 1 else mesh
+    if mesh is None and jax.device_count() > 1:
+        mesh = sweep_mesh()
+    together = mesh is None
+    env = make_env(scene, protocol=protocol, backend=backend, batch=batch * (n_seeds if together else 1),
+                   horizon=horizon)
+    policy = make_policy(config.model, how=how)
+    all_params = policy_params(states.params, states.norm)
+    n_chunks = math.ceil(n_episodes / batch)
+    succ = np.zeros((n_seeds, n_chunks * batch), bool)
+    dist = np.zeros((n_seeds, n_chunks * batch))
+    kept: dict[str, Any] = {}
+    stages: dict[str, np.ndarray] = {}
+    for c in range(n_chunks):
+        key = jax.random.fold_in(jax.random.key(seed), c)
+        if together:
+            trajs = rollout_seeds(env, policy, all_params, key, batch)
+        else:
+            per_seed = [rollout_chunk(env, policy, jax.tree.map(lambda x: jnp.asarray(x[s]), all_params), key,
+                                      batch, mesh) for s in range(n_seeds)]
+            trajs = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *per_seed)
+        sl = slice(c * batch, (c + 1) * batch)
+        for s in range(n_seeds):
+            traj = jax.tree.map(lambda x: np.asarray(x[s]), trajs)
+            succ[s, sl] = traj.success[:, -1]
+            dist[s, sl] = final_distance(scene, traj.final_obs, traj.goal[:, -1])
+            if scene in MANIPULATION:
+                phi = np.concatenate([traj.obs["phi"], traj.final_obs["phi"][:, None]], 1)
+                for k, v in task_stages(scene, phi, traj.final_obs["gripper"][:, 0], succ[s, sl]).items():
+                    stages.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
+        if c == 0 and keep:
+            kept = {"ee_pos": trajs.obs["ee_pos"][:, :keep], "goal": trajs.goal[:, :keep],
+                    "phi": trajs.obs["phi"][:, :keep], "qpos": trajs.obs["qpos"][:, :keep],
+                    "gripper": trajs.action[:, :keep, :, 7]}
+            kept = {k: np.asarray(v) for k, v in kept.items()}
+        if progress is not None:
+            progress(batch * n_seeds)
+    return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon,
+                      {k: v[:, :n_episodes] for k, v in stages.items()}), kept
+
+
+def stage_summary(stages: dict[str, np.ndarray]) -> dict[str, Any]:
+    """{stage: fraction of episodes that got that far} plus the median final xy error (cm) of
+    the grasped episodes (None without stages, or when none was grasped)."""
+    if not stages:
+        return {}
+    out: dict[str, Any] = {k: float(np.mean(stages[k])) for k in STAGES}
+    g = np.asarray(stages["grasped"], bool)
+    out["xy_err_cm_median_grasped"] = float(100 * np.median(stages["xy_err"][g])) if g.any() else None
+    return out
+
+
+def stage_line(summary: dict[str, Any]) -> str:
+    """'grasped 80% > carried 40% > ...; grasped blocks end 2.1 cm (median) from the goal'."""
+    if not summary:
+        return ""
+    line = " > ".join(f"{k} {100 * summary[k]:.1f}%" for k in STAGES)
+    err = summary["xy_err_cm_median_grasped"]
+    return line + ("" if err is None else f"; grasped blocks end {err:.1f} cm (median, xy) from the goal")
+
+
+@functools.lru_cache(maxsize=8)
+def _seeds_rollout(env, policy, n: int):
+    horizon = env.config.horizon
+
+    def run(params, key):
+        keys = jax.random.split(key, n)
+        return jax.vmap(lambda p: jax.vmap(lambda k: episode(env, policy, p, k, horizon))(keys))(params)
+
+    return jax.jit(run)
+
+
+def rollout_seeds(env, policy, params, key: jax.Array, n: int):
+    """The `n` episodes of `envs.rollout(env, policy, params_s, key, n)` for every seed s of
+    `params` (leaves with a leading seed axis S) in one jit(vmap(vmap(episode))): a Trajectory
+    with leading axes [S, n] (numpy). Episode i starts from split(key, n)[i] for every seed.
+    The env must hold S * n worlds (`max_batch`, for the Warp backend's contact buffer)."""
+    n_seeds = int(jax.tree.leaves(params)[0].shape[0])
+    if env.impl == "warp" and n_seeds * n * env.contacts_per_env > env.naconmax:
+        raise ValueError(f"n: {n_seeds} seeds x {n} episodes need naconmax >= "
+                         f"{n_seeds * n * env.contacts_per_env}, the env has {env.naconmax}")
+    return jax.tree.map(np.asarray, _seeds_rollout(env, policy, int(n))(params, key))
+
+
+def rollout_chunk(env, policy, params, key: jax.Array, n: int, mesh=None):
+    """The `n` episodes of `envs.rollout(env, policy, params, key, n)` (episode i starts from
+    split(key, n)[i]); with a mesh, the episodes are sharded over its 'sweep' axis
+    (`lfd_common.sharding.run_sweep`, params replicated) and gathered as numpy arrays."""
+    if mesh is None:
+        return envs.rollout(env, policy, params, key, n, env.config.horizon)[0]
+    horizon = env.config.horizon
+    return run_sweep(lambda p, k: episode(env, policy, p, k, horizon), params, jax.random.split(key, n),
+                     in_axes=(None, 0), mesh=mesh)

@@ -1,0 +1,192 @@
+"""armdn in the MJX scenes: the paper's variants, their train configs, datasets, training of seeds.
+
+The four variants of the paper's comparison (Zhang et al. 2019) differ in the head and the
+training schedule:
+
+    variant        head   schedule
+    lstm           mse    teacher forcing (v = 0)
+    ac_lstm        mse    auto-conditioning (u ground-truth steps, v self-fed steps)
+    lstm_mdn       mdn    teacher forcing
+    ac_lstm_mdn    mdn    auto-conditioning (the paper's model)
+
+`train_seeds` trains one variant on one scene's demonstrations for several seeds as one
+`jax.jit(jax.vmap(train))`, sharded over the local devices (`lfd_common.sharding.run_sweep`);
+`train_group` trains the variants of one head together. Closed-loop evaluation in the scenes:
+`armdn.evaluation`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from armdn import model as M
+from armdn import train as T
+from armdn.unroll import UnrollConfig
+from envs import data
+from envs.data import PER_STEP
+from lfd_common.sharding import run_sweep
+
+VARIANTS: dict[str, tuple[str, bool]] = {  # name -> (head, auto-conditioned)
+    "lstm": ("mse", False),
+    "ac_lstm": ("mse", True),
+    "lstm_mdn": ("mdn", False),
+    "ac_lstm_mdn": ("mdn", True),
+}
+MAX_DEMOS = 500  # the largest demonstration budget of the experiments (the paper used a few)
+# the dataset fields with one entry per demonstration (the first n of a dataset are its first n demos)
+PER_DEMO = PER_STEP + ("lengths", "psi", "grasp_mode", "frames_A", "frames_b", "success")
+
+
+@dataclasses.dataclass(frozen=True)
+class Hyper:
+    """Hyperparameters shared by the variants (the paper's comparison holds them fixed)."""
+
+    hidden: int = dataclasses.field(default=64, metadata={"help": "LSTM hidden units per layer (3 layers)"})
+    n_components: int = dataclasses.field(default=5, metadata={"help": "mixture components m (mdn heads)"})
+    u: int = dataclasses.field(default=5, metadata={"help": "auto-conditioning: ground-truth steps per period"})
+    v: int = dataclasses.field(default=10, metadata={"help": "auto-conditioning: self-fed steps per period"})
+    n_steps: int = dataclasses.field(default=1500, metadata={"help": "optimiser steps"})
+    batch_size: int = dataclasses.field(default=16, metadata={"help": "sequences per minibatch"})
+    learning_rate: float = dataclasses.field(default=3e-3, metadata={"help": "Adam learning rate"})
+    lr_schedule: str = dataclasses.field(default="constant", metadata={
+        "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})
+    nll_beta: float = dataclasses.field(default=0.0, metadata={"help": "beta-NLL weight exponent (MDN heads; 0: plain NLL)"})
+    min_scale: float = dataclasses.field(default=0.1, metadata={
+        "help": "lower bound on the MDN sigmas (normalised units; caps the NLL's precision weight 1/sigma^2)"})
+    feedback: str = dataclasses.field(default="mean", metadata={
+        "help": "auto-conditioning: the prediction fed back (mixture mean, a sample, or the mode)",
+        "choices": ("mean", "sample", "mode")})
+    stop_gradient: bool = dataclasses.field(default=True, metadata={
+        "help": "auto-conditioning: fed-back predictions are constants for the gradient (False: backpropagate through them)"})
+    hold_steps: int = dataclasses.field(default=0, metadata={
+        "help": "training sequences held at their final state for this many steps past the demonstration's end "
+                "(armdn.train.hold_at_end)"})
+
+
+def hyper_of(config: Any) -> Hyper:
+    """The Hyper of a command's config: its fields of the same names, the defaults elsewhere."""
+    return Hyper(**{f.name: getattr(config, f.name) for f in dataclasses.fields(Hyper) if hasattr(config, f.name)})
+
+
+def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> T.TrainConfig:
+    """The TrainConfig of one variant (module docstring) for a scene's observations (`envs.state_dims`)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {variant!r}")
+    if scene not in envs.TASKS:
+        raise ValueError(f"scene: expected one of {envs.TASKS}, got {scene!r}")
+    head, ac = VARIANTS[variant]
+    model = M.ModelConfig(**envs.state_dims(scene), hidden=hyper.hidden, n_components=hyper.n_components, head=head,
+                          min_scale=hyper.min_scale)
+    unroll = UnrollConfig(u=hyper.u, v=hyper.v if ac else 0, feedback=hyper.feedback, stop_gradient=hyper.stop_gradient)
+    return T.TrainConfig(model=model, unroll=unroll,
+                         batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
+                         nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps,
+                         lr_schedule=hyper.lr_schedule)
+
+
+def load_demos(scene: str, path: str = "", n_demos: int = 50, *, protocol: str = "random", backend: str = "auto"):
+    """(Demos, n): the first n_demos of the dataset at `path` (envs.data format; it must be of
+    `scene` and `protocol`), or fresh successful expert demonstrations of the protocol when
+    `path` is empty (goal / target changes always on, except in stack, which has none)."""
+    if scene not in envs.TASKS:
+        raise ValueError(f"scene: expected one of {envs.TASKS}, got {scene!r}")
+    if protocol not in envs.PROTOCOLS:
+        raise ValueError(f"protocol: expected one of {envs.PROTOCOLS}, got {protocol!r}")
+    if path:
+        demos = data.load(path)
+        if str(demos.task) != scene:
+            raise ValueError(f"{path}: holds demonstrations of {str(demos.task)!r}, not {scene!r}")
+        if str(demos.protocol) != protocol:
+            raise ValueError(f"{path}: holds demonstrations of the {str(demos.protocol)!r} protocol, not {protocol!r}")
+    else:
+        demos, _ = data.generate(scene, n_demos, protocol=protocol, seed=0, backend=backend, only_success=True,
+                                 goal_change_prob=1.0 if scene != "stack" else -1.0)
+    n = min(n_demos, len(np.asarray(demos.lengths)))
+    return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in PER_DEMO}), n
+
+
+def dataset_hash(demos) -> str:
+    """sha256 (hex, first 16 digits) of a dataset's arrays in field order: names the exact
+    demonstrations a result was trained on."""
+    h = hashlib.sha256()
+    for k, v in demos._asdict().items():
+        a = np.ascontiguousarray(np.asarray(v))
+        h.update(k.encode())
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def seed_keys(seeds: Sequence[int]) -> jax.Array:
+    """One training key per seed: key(seed)."""
+    return jnp.stack([jax.random.key(int(s)) for s in seeds])
+
+
+def train_seeds(config: T.TrainConfig, data: T.TrainData, seeds: Sequence[int]) -> T.TrainResult:
+    """Train `config` once per seed as one vmapped, jitted program sharded over the devices.
+
+    Returns the TrainResult with a leading seed axis on every leaf (numpy)."""
+    if len(seeds) < 1:
+        raise ValueError("seeds: expected at least one seed")
+    return run_sweep(T.make_train(config), seed_keys(seeds), data, in_axes=(0, None))
+
+
+def head_groups(variants: Sequence[str]) -> list[tuple[str, ...]]:
+    """The variants grouped by head, in order of first appearance (('lstm', 'ac_lstm'),
+    ('lstm_mdn', 'ac_lstm_mdn')): the variants of a group share one model and differ only in
+    auto-conditioning, a traced switch of `armdn.train.make_train`, so a group trains as one program."""
+    groups: dict[str, list[str]] = {}
+    for v in variants:
+        if v not in VARIANTS:
+            raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {v!r}")
+        groups.setdefault(VARIANTS[v][0], []).append(v)
+    return [tuple(g) for g in groups.values()]
+
+
+class Point(NamedTuple):
+    """One trained model of a group: its variant, learning-rate scale and seed."""
+
+    variant: str
+    lr_scale: float
+    seed: int
+
+
+def group_config(group: Sequence[str], scene: str, hyper: Hyper = Hyper()) -> T.TrainConfig:
+    """The TrainConfig one program of `group` trains with: an auto-conditioned variant's if the
+    group has one (its teacher-forced points switch self-feeding off), else the group's own."""
+    ac = [v for v in group if VARIANTS[v][1]]
+    return train_config(ac[0] if ac else group[0], scene, hyper)
+
+
+def train_group(group: Sequence[str], scene: str, data: T.TrainData, seeds: Sequence[int],
+                lr_scales: Sequence[float] = (1.0,), hyper: Hyper = Hyper(), mesh=None) -> tuple[list[Point], T.TrainResult]:
+    """Train every (variant, lr scale, seed) point of a head group as one jit(vmap(train)),
+    sharded over the devices (`lfd_common.sharding.run_sweep`).
+
+    Points run variant by variant, then lr scale, then seed; each trains as `train_config(variant)`
+    would alone (the same init and minibatches for a seed). Returns (points, TrainResult with a
+    leading point axis, numpy)."""
+    if len(seeds) < 1 or len(lr_scales) < 1 or len(group) < 1:
+        raise ValueError("group, seeds, lr_scales: expected at least one each")
+    if len({VARIANTS[v][0] for v in group}) != 1:
+        raise ValueError(f"group: expected variants of one head, got {tuple(group)}")
+    points = [Point(v, float(lr), int(s)) for v in group for lr in lr_scales for s in seeds]
+    keys = seed_keys([p.seed for p in points])
+    scales = np.array([p.lr_scale for p in points], np.float32)
+    self_fed = np.array([VARIANTS[p.variant][1] for p in points])
+    res = run_sweep(T.make_train(group_config(group, scene, hyper)), keys, data, scales, self_fed,
+                    in_axes=(0, None, 0, 0), mesh=mesh)
+    return points, res
+
+
+def seed_state(states: T.TrainState, i: int) -> T.TrainState:
+    """The i-th seed's TrainState from a seed-stacked one."""
+    return jax.tree.map(lambda x: jnp.asarray(x[i]), states)

@@ -1,0 +1,5 @@
+"""Helpers shared by `armdn`, `hsmm`, `envs` and `experiments`; they depend on numpy and jax only.
+
+Modules: `validate` (argument checks at the public entry points), `io` (atomic file writes),
+`geometry` (rotations, the minimum-jerk profile).
+"""

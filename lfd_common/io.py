@@ -1,0 +1,58 @@
+"""Atomic file writes: a temporary file beside the target, then a rename.
+
+A failed or interrupted write leaves any earlier file at the target path as it was.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+
+def write_atomic(path: str | os.PathLike, write: Callable[[IO], None], *, binary: bool = True) -> Path:
+    """Call `write(f)` on a temporary file beside `path`, then rename it to `path` (mode 0644).
+
+    Creates the parent folder; on any exception the temporary file is removed and `path` is
+    untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            write(f)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def savez_atomic(path: str | os.PathLike, arrays: dict) -> Path:
+    """np.savez(`path`, **arrays), atomically."""
+    return write_atomic(path, lambda f: np.savez(f, **arrays))
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
+    """JSON of `obj` (a dataclass instance is written as its dict; arrays as lists) at `path`, atomically."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        obj = dataclasses.asdict(obj)
+    return write_atomic(path, lambda f: json.dump(obj, f, indent=1, default=to_jsonable), binary=False)
+
+
+def to_jsonable(x: Any) -> Any:
+    """`json.dump`'s fallback: arrays and numpy scalars as (lists of) Python numbers, paths as str."""
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
