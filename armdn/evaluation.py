@@ -21,15 +21,12 @@ import numpy as np
 import envs
 from armdn import train as T
 from armdn.policy import make_policy, policy_params
-from envs import sawyer
-from envs.core import episode
+from envs.core import MANIPULATION, block_goal, block_goal_distance, episode
 from lfd_common.sharding import run_sweep, sweep_mesh
 
 # evaluation horizons (control steps), each longer than every demonstration of the scene
 EVAL_HORIZON = {"reach": 160, "pick_place": 360, "stack": 360}
 STAGES = ("grasped", "carried", "placed", "released", "success")
-MANIPULATION = ("pick_place", "stack")  # the scenes with task stages
-BLOCK_HEIGHT = 2 * sawyer.BLOCK_HALF  # (m)
 
 
 class EvalResult(NamedTuple):
@@ -53,9 +50,7 @@ def final_distance(scene: str, final_obs: dict, goal: np.ndarray) -> np.ndarray:
     """[E] metres at the end of the episode (EvalResult.final_dist)."""
     if scene == "reach":
         return np.linalg.norm(np.asarray(final_obs["ee_pos"]) - goal, axis=-1)
-    phi = np.asarray(final_obs["phi"])  # block xyz + target xyz (pick_place) / bottom block xyz (stack)
-    target = phi[:, 3:6] + (np.array([0.0, 0.0, BLOCK_HEIGHT]) if scene == "stack" else 0.0)
-    return np.linalg.norm(phi[:, :3] - target, axis=-1)
+    return block_goal_distance(scene, np.asarray(final_obs["phi"]))
 
 
 def place_tolerance(scene: str) -> float:
@@ -88,7 +83,7 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
         raise ValueError(f"phi: expected [E, T, >= 6] with T >= 1, got shape {phi.shape}")
     tol = place_tolerance(scene)
     block = phi[..., :3]
-    goal = phi[..., 3:6] + (np.array([0.0, 0.0, BLOCK_HEIGHT]) if scene == "stack" else 0.0)
+    goal = block_goal(scene, phi)
     rise = block[..., 2] - block[:, :1, 2]
     xy = np.linalg.norm(block[..., :2] - goal[..., :2], axis=-1)
     grasped = rise.max(axis=1) > envs.default_config(scene).lift_height

@@ -29,6 +29,7 @@ import optax
 from armdn import mdn
 from armdn import model as M
 from armdn.unroll import UnrollConfig, train_unroll
+from lfd_common.masks import valid_mask
 from lfd_common.validate import check_array, check_int, check_keys
 
 CHECKPOINT_VERSION = 1
@@ -207,11 +208,6 @@ def hold_at_end(data: TrainData, n_steps: int, n_dq: int) -> TrainData:
     states = jnp.concatenate([data.states, jnp.zeros((N, n_steps, S), data.states.dtype)], axis=1)
     held = ~valid_mask(data.lengths, T + n_steps)[..., None]
     return TrainData(jnp.where(held, last[:, None, :], states), data.lengths + n_steps)
-
-
-def valid_mask(lengths: jax.Array, T: int) -> jax.Array:
-    """[N, T] bool: step t is a valid state (t < length)."""
-    return jnp.arange(T)[None, :] < lengths[:, None]
 
 
 def fit_normalizer(data: TrainData, min_std: float | jax.Array = 1e-3) -> M.Normalizer:

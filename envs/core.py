@@ -33,8 +33,10 @@ from mujoco import mjx
 
 from envs import sawyer
 
-TASKS = ("reach", "pick_place", "stack")
+TASKS = ("reach", "pick_place", "stack")  # the scene names
+MANIPULATION = ("pick_place", "stack")  # the scenes with a block to move to a goal
 GRASP_MODES = ("top", "side")  # grasp_mode 0 / 1 of the manipulation scenes (-1: none, reach)
+ABOVE, SIDE = GRASP_MODES.index("top"), GRASP_MODES.index("side")
 PROTOCOLS = ("random", "paper")
 GOAL_CHANGE_TRIGGERS = ("time", "lift")
 ACTION_DIM = 8
@@ -188,6 +190,38 @@ def check_positive(**values: float) -> None:
     for name, v in values.items():
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name}: expected a finite value > 0, got {v}")
+
+
+def block_goal(scene: str, phi):
+    """Where a manipulation scene wants its block [..., 3], from phi [..., >= 6] (block xyz, then the
+    target xyz (pick_place) or the bottom block's xyz (stack)): the target, or the top of the
+    bottom block (one block height above its centre). numpy or jax arrays."""
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: expected one of {MANIPULATION}, got {scene!r}")
+    return phi[..., 3:6] + (np.array([0.0, 0.0, 2 * sawyer.BLOCK_HALF]) if scene == "stack" else 0.0)
+
+
+def block_goal_distance(scene: str, phi):
+    """||block - block_goal|| [...] (m) from phi [..., >= 6] (`block_goal`)."""
+    d = phi[..., :3] - block_goal(scene, phi)
+    return (d * d).sum(-1) ** 0.5
+
+
+def _replay_init(params, obs, key):
+    return jnp.zeros((), jnp.int32)
+
+
+def _replay_apply(params, obs, t, key):
+    acts = params["actions"]
+    return acts[jnp.minimum(t, acts.shape[0] - 1)], t + 1
+
+
+def replay_policy() -> Policy:
+    """Policy replaying params["actions"] [H, 8] open loop: action_t = actions[min(t, H-1)]; carry = t.
+
+    Equal calls give equal (hashable) Policies, so compiled rollouts are reused.
+    """
+    return Policy(_replay_init, _replay_apply)
 
 
 class Env:

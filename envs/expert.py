@@ -34,10 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import core, sawyer
+from envs.core import SIDE
 from lfd_common import geometry
 
 PHASE_NAMES = ("reach", "grasp", "transport", "place", "release")
-ABOVE, SIDE = core.GRASP_MODES.index("top"), core.GRASP_MODES.index("side")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -28,7 +28,6 @@ import numpy as np
 from lfd_common import geometry
 
 ASSETS = Path(__file__).resolve().parent / "assets"
-SCENES = ("reach", "pick_place", "stack")
 ARM_JOINTS = tuple(f"right_j{i}" for i in range(7))
 FINGER_JOINTS = ("finger_l", "finger_r")
 EE_SITE = "ee"
@@ -40,9 +39,10 @@ N_ARM = 7
 
 
 def load_model(scene: str) -> mujoco.MjModel:
-    """Compile `envs/assets/<scene>.xml` (one of SCENES, or "sawyer" for the arm alone)."""
-    if scene not in SCENES + ("sawyer",):
-        raise ValueError(f"scene: expected one of {SCENES + ('sawyer',)}, got {scene!r}")
+    """Compile `envs/assets/<scene>.xml` (a scene of `envs.TASKS`, or "sawyer" for the arm alone)."""
+    if not (ASSETS / f"{scene}.xml").is_file():
+        models = sorted(p.stem for p in ASSETS.glob("*.xml"))
+        raise ValueError(f"scene: expected the name of a model in {ASSETS} ({', '.join(models)}), got {scene!r}")
     return mujoco.MjModel.from_xml_path(str(ASSETS / f"{scene}.xml"))
 
 

@@ -40,10 +40,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs.core import MANIPULATION, TASKS, replay_policy
 from experiments.bench import RESULTS_DIR, device_info, markdown_table, skipped, time_fn, write_json
 
-SCENES = ("reach", "pick_place", "stack")
-HSMM_SCENES = ("pick_place", "stack")  # the hsmm skills are object-centric
 SUITES = {  # suite -> (MJX backend, batch sizes, horizon)
     "gpu": ("jax", (1, 64, 1024, 8192), 100),
     "cpu": ("warp", (1, 64, 512), 50),
@@ -56,8 +55,8 @@ def parse_scene_paths(items, what: str) -> dict[str, str]:
     out = {}
     for item in items or ():
         scene, sep, path = str(item).partition("=")
-        if not sep or scene not in SCENES or not path:
-            raise ValueError(f"{what}: expected SCENE=PATH with SCENE one of {SCENES}, got {item!r}")
+        if not sep or scene not in TASKS or not path:
+            raise ValueError(f"{what}: expected SCENE=PATH with SCENE one of {TASKS}, got {item!r}")
         out[scene] = path
     return out
 
@@ -88,14 +87,6 @@ def armdn_policy(env, checkpoint: str = ""):
         tcfg = train_config("ac_lstm_mdn", env.name, Hyper())
         params = policy_params(M.init(jax.random.key(0), tcfg.model), M.identity_normalizer(tcfg.model))
     return make_policy(tcfg.model, how="sample"), params, checkpoint or "freshly initialised"
-
-
-def replay_policy():
-    """Open-loop replay of per-episode joint targets + gripper [horizon, 8] by step index."""
-    import envs
-
-    return envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32),
-                       lambda p, o, c, k: (p[jnp.minimum(c, p.shape[0] - 1)], c + 1))
 
 
 def episode_keys(n: int, seed: int = 0) -> jax.Array:
@@ -172,10 +163,10 @@ def bench_scene(env, batch: int, horizon: int, n_runs: int, armdn, plan_actions=
     # The same physics without the policy: every episode replays the actions armdn sent in it,
     # from the same reset, so the states (contacts included) are those of the closed loop.
     replay = make_run(env, replay_policy(), horizon, per_env=True)
-    same = timed("armdn's actions replayed", replay, closed(params, keys)[2])
+    same = timed("armdn's actions replayed", replay, {"actions": closed(params, keys)[2]})
     recs = [raw, arm, same]
     if plan_actions is not None:
-        recs.append(timed("hsmm plan replayed", replay, plan_actions[:batch, :horizon]))
+        recs.append(timed("hsmm plan replayed", replay, {"actions": plan_actions[:batch, :horizon]}))
     else:
         recs.append(skipped(f"{scene} hsmm plan replayed {backend}", hsmm_reason, sizes))
     for r in recs[1:]:
@@ -252,7 +243,7 @@ def load_done(path: Path, resume: bool) -> list[dict]:
     return [r for r in records if "case" in r]
 
 
-def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=None, checkpoints=None,
+def run(suite: str = "cpu", out_dir: str | None = None, scenes=TASKS, batches=None, checkpoints=None,
         hsmm_skills=None, resume: bool = False) -> list[dict]:
     """Run the suite's cases (scene x batch) and write `<out>/closed_loop_<suite>.json` after each.
 
@@ -270,11 +261,11 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
     if min(batches) < 1:
         raise ValueError(f"batches: expected sizes >= 1, got {batches}")
     for what, paths in (("checkpoints", checkpoints), ("hsmm_skills", hsmm_skills)):
-        bad = {s: p for s, p in paths.items() if s not in SCENES or not Path(p).exists()}
+        bad = {s: p for s, p in paths.items() if s not in TASKS or not Path(p).exists()}
         if bad:
             raise ValueError(f"{what}: unknown scene or missing path: {bad}")
-    if set(hsmm_skills) - set(HSMM_SCENES):
-        raise ValueError(f"hsmm_skills: the hsmm skills exist for {HSMM_SCENES}, got {sorted(hsmm_skills)}")
+    if set(hsmm_skills) - set(MANIPULATION):
+        raise ValueError(f"hsmm_skills: the hsmm skills exist for {MANIPULATION}, got {sorted(hsmm_skills)}")
     models = {s: hsmm.scenes.load_model(p) for s, p in hsmm_skills.items()}  # a corrupt file fails here, before any run
     for s, m in models.items():
         if m.scene != s:
@@ -294,7 +285,7 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
             continue
         env = envs.make(scene, impl=impl, max_batch=max(todo), horizon=horizon)
         armdn = armdn_policy(env, checkpoints.get(scene, ""))
-        plans, reason = None, ("the hsmm skills are object-centric (pick_place, stack)" if scene not in HSMM_SCENES
+        plans, reason = None, ("the hsmm skills are object-centric (pick_place, stack)" if scene not in MANIPULATION
                                else f"no hsmm skills file for {scene} (--hsmm-skills {scene}=PATH)")
         if scene in models:
             t0 = time.perf_counter()
@@ -323,7 +314,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--suite", default="cpu", choices=sorted(SUITES))
     p.add_argument("--out", default=None, help="output folder (default experiments/results/bench)")
-    p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
+    p.add_argument("--scenes", nargs="+", default=list(TASKS), choices=TASKS)
     p.add_argument("--batches", nargs="+", type=int, default=None, help="override the suite's batch sizes")
     p.add_argument("--checkpoints", nargs="+", default=(), metavar="SCENE=PATH",
                    help="armdn checkpoints per scene (default: freshly initialised weights)")

@@ -27,9 +27,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs.core import TASKS
 from experiments.bench import markdown_table, skipped, time_fn, write_json
-
-SCENES = ("reach", "pick_place", "stack")
 
 
 def _actions(env, n_steps: int) -> np.ndarray:
@@ -84,7 +83,7 @@ def bench_c(scene: str, n_steps: int, n_runs: int) -> dict[str, Any]:
     return rec
 
 
-def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=None) -> list[dict[str, Any]]:
+def run(suite: str = "cpu", out_dir: str | None = None, scenes=TASKS, batches=None) -> list[dict[str, Any]]:
     """Run a suite; write `<out_dir>/envs_<suite>.json`; return the records."""
     if suite not in ("cpu", "gpu", "smoke"):
         raise ValueError(f"suite: expected 'cpu', 'gpu' or 'smoke', got {suite!r}")
@@ -127,7 +126,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--suite", default="cpu", choices=("cpu", "gpu", "smoke"))
     p.add_argument("--out", default=None, help="output folder (default experiments/results/bench)")
-    p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
+    p.add_argument("--scenes", nargs="+", default=list(TASKS), choices=TASKS)
     p.add_argument("--batches", nargs="+", type=int, default=None, help="override the suite's batch sizes")
     a = p.parse_args(argv)
     run(a.suite, a.out, tuple(a.scenes), tuple(a.batches) if a.batches else None)

@@ -16,13 +16,14 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from envs import data, render
+from envs.core import TASKS
 from lfd_common.io import write_json_atomic
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
     task: str = dataclasses.field(default="pick_place", metadata={
-        "help": "scene: reach, pick_place or stack", "choices": ("reach", "pick_place", "stack")})
+        "help": "scene: reach, pick_place or stack", "choices": TASKS})
     protocol: str = dataclasses.field(default="random", metadata={
         "help": "scene protocol: random (randomised scenes) or paper (the paper's presets; envs.make)",
         "choices": ("random", "paper")})

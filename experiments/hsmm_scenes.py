@@ -65,11 +65,12 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from envs import data
+from envs.core import ABOVE, MANIPULATION, SIDE
+from envs.expert import PHASE_NAMES
 from experiments import demos as demos_cmd
 from experiments.cli import add_config_arguments, config_from_args
 from hsmm import scene_planner, scenes
 from hsmm.scene_planner import Evaluation
-from hsmm.scenes import ABOVE, SCENES, SIDE, SKILL_NAMES
 from lfd_common.io import write_json_atomic
 from lfd_common.stats import wilson_interval
 
@@ -78,7 +79,7 @@ RESULTS = Path(__file__).resolve().parent / "results" / "hsmm_scenes"
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    scenes: tuple[str, ...] = dataclasses.field(default=SCENES, metadata={
+    scenes: tuple[str, ...] = dataclasses.field(default=MANIPULATION, metadata={
         "help": "scenes to run (pick_place, stack)"})
     pick_place_demos: str = dataclasses.field(default="", metadata={
         "help": "pick_place dataset (.npz, envs.data); empty: generate with the expert (seed --demo-seed)"})
@@ -114,13 +115,13 @@ class Config:
     out: str = dataclasses.field(default=str(RESULTS), metadata={"help": "output folder (results.json, plots)"})
 
     def __post_init__(self):
-        bad = [s for s in self.scenes if s not in SCENES]
+        bad = [s for s in self.scenes if s not in MANIPULATION]
         if not self.scenes or bad:
-            raise ValueError(f"scenes: expected some of {SCENES}, got {self.scenes!r}")
+            raise ValueError(f"scenes: expected some of {MANIPULATION}, got {self.scenes!r}")
         if not 1 <= self.n_demos <= 50:
             raise ValueError(f"n_demos: expected 1..50, got {self.n_demos}")
-        if len(self.n_states) != len(SKILL_NAMES) or min(self.n_states) < 2:
-            raise ValueError(f"n_states: expected {len(SKILL_NAMES)} ints >= 2 ({SKILL_NAMES}), got {self.n_states}")
+        if len(self.n_states) != len(PHASE_NAMES) or min(self.n_states) < 2:
+            raise ValueError(f"n_states: expected {len(PHASE_NAMES)} ints >= 2 ({PHASE_NAMES}), got {self.n_states}")
         for name in ("n_episodes", "batch", "n_iter", "n_init"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
@@ -275,7 +276,7 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
                           "side_fraction": np.round(model.side_fraction[j], 3).tolist(),
                           "em_log_likelihood_first_last": [float(model.log_likelihood[j][0]),
                                                            float(model.log_likelihood[j][-1])]}
-                   for j, (name, s) in enumerate(zip(SKILL_NAMES, model.skills))},
+                   for j, (name, s) in enumerate(zip(PHASE_NAMES, model.skills))},
         "grasp_rotation_in_object_frame": {m: np.round(model.grasp_rotation[i], 4).tolist()
                                            for i, m in ((ABOVE, "above"), (SIDE, "side"))},
         "learn_seconds": t_learn, "plan_horizon": scene_planner.plan_horizon(model),

@@ -42,6 +42,7 @@ import numpy as np
 from rich.console import Console
 
 from armdn import scenes as A
+from envs.core import MANIPULATION
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
 
@@ -50,7 +51,7 @@ EPISODE_TOL = 1e-4  # max |phi_eval(reset) - phi_demo(0)| below which two episod
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    scene: str = dataclasses.field(default="pick_place", metadata={"help": "scene", "choices": ("pick_place", "stack")})
+    scene: str = dataclasses.field(default="pick_place", metadata={"help": "scene", "choices": MANIPULATION})
     variant: str = dataclasses.field(default="ac_lstm", metadata={"help": "armdn variant", "choices": tuple(A.VARIANTS)})
     demos: str = dataclasses.field(default="", metadata={"help": "dataset (.npz; empty: generate 50 with the expert)"})
     train_seed: int = dataclasses.field(default=0, metadata={"help": "armdn training seed"})

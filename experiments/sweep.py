@@ -40,7 +40,7 @@ from lfd_common.sharding import is_main_process, maybe_initialize
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    scenes: tuple[str, ...] = dataclasses.field(default=("reach", "pick_place", "stack"), metadata={"help": "scenes"})
+    scenes: tuple[str, ...] = dataclasses.field(default=envs.TASKS, metadata={"help": "scenes"})
     variants: tuple[str, ...] = dataclasses.field(default=tuple(A.VARIANTS), metadata={"help": "variants"})
     seeds: int = dataclasses.field(default=3, metadata={"help": "training seeds 0 .. SEEDS-1"})
     lr_scales: tuple[float, ...] = dataclasses.field(default=(1.0,), metadata={

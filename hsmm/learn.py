@@ -27,6 +27,7 @@ from jax.scipy.special import logsumexp
 from hsmm import gaussian as G
 from hsmm import tpgmm
 from hsmm.inference import HSMMParams, duration_logpmf, forward, posterior
+from lfd_common.masks import valid_mask
 from lfd_common.validate import check_int, check_positive
 
 MIN_TRANSITIONS = 1e-3  # expected number of transitions out of a state below which it is terminal
@@ -118,7 +119,7 @@ def _e_step(params: HSMMParams, emissions, x_local, lengths) -> _Stats:
         return post, post.log_gamma[L - 1]
 
     post, last = jax.vmap(one)(x_local, lengths)
-    mask = tpgmm.valid_mask(lengths, T)
+    mask = valid_mask(lengths, T)
     gamma = jnp.where(mask[..., None], jnp.exp(post.log_gamma), 0.0)
     return _Stats(logsumexp(post.log_init_counts, 0), logsumexp(post.log_trans_counts, 0),
                   logsumexp(post.log_dur_counts, 0), logsumexp(last, 0), gamma, jnp.sum(post.log_likelihood))
@@ -171,7 +172,7 @@ def _fit_em(demos, lengths, frames, key, *, n_states, max_duration, n_iter, init
     N, T = demos.shape[:2]
     K, D = n_states, max_duration
     x_local = tpgmm.local_data(demos, frames)
-    mask = tpgmm.valid_mask(lengths, T)
+    mask = valid_mask(lengths, T)
     if init == "kbins":
         w0 = tpgmm.kbins_weights(lengths, T, K, demos.dtype)
     else:

@@ -18,7 +18,7 @@ Guo et al.) in the scenes of `envs`, batched over episodes:
    the episode's object frame (R_g = A_obj R_rel, `SceneModel.grasp_rotation`), slerped from
    the home orientation R_0 by s, and IK (`envs.sawyer.ik_path`): joint targets + gripper
    commands per control step.
-3. Execution (`run_episodes` with `replay_policy`): an open-loop replay of those actions by step
+3. Execution (`run_episodes` with `envs.core.replay_policy`): an open-loop replay of those actions by step
    index, each episode reset with its own key, so that the plans made from its reset state are
    replayed in the same episode.
 4. Replanning when the target moves (`hsmm.scene_replan`): the episodes run their reset plans,
@@ -26,7 +26,7 @@ Guo et al.) in the scenes of `envs`, batched over episodes:
    reset plan's first transport step), the skills after the grasp are planned again from the
    state it is in at the new target frame, and it continues with the new plan.
 5. Evaluation (`evaluate`): per-episode success and final distance of the block to its goal
-   (`block_distance`; goal_1 once the target moved) for the plan, the independent skills or the
+   (`envs.core.block_goal_distance`; goal_1 once the target moved) for the plan, the independent skills or the
    scripted expert on the episodes of given reset keys, so that other methods can be run on the
    same episodes.
 """
@@ -42,8 +42,9 @@ import numpy as np
 
 import envs
 from envs import expert, sawyer
+from envs.core import MANIPULATION, SIDE, block_goal_distance, replay_policy
 from hsmm import lqt, sequence
-from hsmm.scenes import D_DATA, MODE_SHARE, SCENES, SIDE, SceneModel, check_scene, frames5
+from hsmm.scenes import D_DATA, MODE_SHARE, SceneModel, check_scene, frames5
 from lfd_common import geometry
 
 
@@ -206,23 +207,6 @@ def initial_conditions(env: envs.Env, reset_keys: jax.Array) -> dict:
 # --------------------------------------------------------------------------- execution
 
 
-def _replay_init(params, obs, key):
-    return jnp.zeros((), jnp.int32)
-
-
-def _replay_apply(params, obs, t, key):
-    acts = params["actions"]
-    return acts[jnp.minimum(t, acts.shape[0] - 1)], t + 1
-
-
-def replay_policy() -> envs.Policy:
-    """Policy replaying params["actions"] [H, 8] open loop: action_t = actions[min(t, H-1)]; carry = t.
-
-    Equal calls give equal (hashable) Policies, so compiled rollouts are reused.
-    """
-    return envs.Policy(_replay_init, _replay_apply)
-
-
 class Episodes(NamedTuple):
     """Outcome of a batch of episodes (B episodes, H steps).
 
@@ -240,12 +224,6 @@ class Episodes(NamedTuple):
     ee_pos: jax.Array
 
 
-def block_distance(scene: str, phi: jax.Array) -> jax.Array:
-    """Distance of the (moved) block to its goal from phi = (block [3], target or base [3])."""
-    goal = phi[3:6] if scene == "pick_place" else phi[3:6] + jnp.array([0.0, 0.0, 2 * sawyer.BLOCK_HALF])
-    return jnp.linalg.norm(phi[:3] - goal)
-
-
 @functools.lru_cache(maxsize=8)
 def _compiled_episodes(env, policy, horizon: int):
     def one(params, key):
@@ -261,7 +239,7 @@ def _compiled_episodes(env, policy, horizon: int):
 
         (final, _), (act, ee) = jax.lax.scan(body, (state, carry), jax.random.split(jax.random.fold_in(key, 2),
                                                                                     horizon))
-        return Episodes(final.metrics["success"], block_distance(env.name, final.obs["phi"]), act, ee)
+        return Episodes(final.metrics["success"], block_goal_distance(env.name, final.obs["phi"]), act, ee)
 
     return jax.jit(jax.vmap(one))
 
@@ -338,7 +316,7 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
 
     For each chunk of `batch` keys: read the reset states (`initial_conditions`), plan
     (`plan_batch`, or the expert's plan), then replay the joint targets open loop
-    (`run_episodes` with `replay_policy`) or, with `replan`, execute them replacing the plan of
+    (`run_episodes` with `envs.core.replay_policy`) or, with `replan`, execute them replacing the plan of
     every episode whose target moves (`hsmm.scene_replan.run_replanned`). The episode i is
     `env.reset(reset_keys[i])`, so another method given the same keys (e.g.
     `jax.random.split(jax.random.key(seed), n)`) sees the same object and target poses.
@@ -355,8 +333,8 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
     """
     if method not in ("plan", "independent", "expert"):
         raise ValueError(f"method: expected 'plan', 'independent' or 'expert', got {method!r}")
-    if env.name not in SCENES:
-        raise ValueError(f"env: expected a {SCENES} scene, got {env.name!r}")
+    if env.name not in MANIPULATION:
+        raise ValueError(f"env: expected a {MANIPULATION} scene, got {env.name!r}")
     n = int(reset_keys.shape[0])
     if n < 1:
         raise ValueError(f"reset_keys: expected >= 1 keys, got {n}")

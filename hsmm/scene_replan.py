@@ -53,12 +53,14 @@ import numpy as np
 
 import envs
 from envs import sawyer
+from envs.core import block_goal_distance
+from envs.expert import PHASE_NAMES
 from hsmm.scene_planner import (_STATIC, Episodes, ScenePlan, _check_batch, _planner_args, _sequence, _task_frames,
-                                _track, block_distance, grasp_orientation)
-from hsmm.scenes import SKILL_NAMES, SceneModel
+                                _track, grasp_orientation)
+from hsmm.scenes import SceneModel
 from lfd_common import geometry
 
-POST_GRASP = SKILL_NAMES.index("transport")  # the first skill after the grasp, the first that sees the target
+POST_GRASP = PHASE_NAMES.index("transport")  # the first skill after the grasp, the first that sees the target
 
 
 def _replan_one(casc, frac, grasp_rot, frames_A, frames_b, q_cmd, g_cmd, qpos, qvel, q_home, mode, skill_now, *,
@@ -187,7 +189,7 @@ def run_replanned(env: envs.Env, model: SceneModel, plan: ScenePlan, init: dict,
     """Execute the reset plans `plan` (`plan_batch` of `init` = `initial_conditions(env, reset_keys)`)
     in the episodes of `reset_keys`, replacing each episode's plan when its target moves: passes
     (a)-(c) of the module docstring. An episode whose target does not move gets the actions of
-    `run_episodes` with `replay_policy` exactly."""
+    `run_episodes` with `envs.core.replay_policy` exactly."""
     if method not in ("plan", "independent"):
         raise ValueError(f"method: expected 'plan' or 'independent', got {method!r}")
     H = int(env.config.horizon)
@@ -202,14 +204,14 @@ def run_replanned(env: envs.Env, model: SceneModel, plan: ScenePlan, init: dict,
     need = (step < H) & np.asarray(_moved(state.info))
     new = None
     if need.any():
-        now = np.clip(skill[np.arange(n), np.minimum(step, skill.shape[1] - 1)], POST_GRASP, len(SKILL_NAMES) - 1)
+        now = np.clip(skill[np.arange(n), np.minimum(step, skill.shape[1] - 1)], POST_GRASP, len(PHASE_NAMES) - 1)
         new = replan_batch(model, env, state, init, now, method, alpha=alpha, lqt_r=lqt_r)
         t_r = np.where(need, step, H)[:, None]
         t = np.arange(H)[None]
         rows = jnp.take_along_axis(new.actions, jnp.asarray(np.clip(t - t_r, 0, H - 1))[..., None], axis=1)
         actions = jnp.where(jnp.asarray(t >= t_r)[..., None], rows, plan.actions)
         state, act, ee = _compiled_advance(env, False)(state, act, ee, actions, replan_from)
-    dist = jax.vmap(functools.partial(block_distance, env.name))(state.obs["phi"])
+    dist = jax.vmap(functools.partial(block_goal_distance, env.name))(state.obs["phi"])
     return Replanned(Episodes(state.metrics["success"], dist, act, ee), jnp.asarray(need),
                      jnp.asarray(np.where(need, step, -1), jnp.int32), state.info["change_step"], new)
 

@@ -40,23 +40,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import data, expert, sawyer
+from envs.core import ABOVE, MANIPULATION, SIDE
+from envs.expert import PHASE_NAMES
 from hsmm import gaussian, learn, tpgmm
 from lfd_common import geometry
 from lfd_common.io import savez_atomic
 
-SCENES = ("pick_place", "stack")
-SKILL_NAMES = ("reach", "grasp", "transport", "place", "release")
 D_DATA = 5  # (x, y, z, gripper, rotation progress)
-ABOVE, SIDE = 0, 1
 MODE_SHARE = 0.25  # a state belongs to a grasp mode when at least this share of its data has that mode
 MAX_DEMOS = 50  # demonstrations per scene the skills are learned from, at most
 INLIER_ANGLE = 0.25  # rad: demonstrations' grasp rotations this close to their medoid enter its mean
 
 
 def check_scene(scene: str) -> str:
-    """Return `scene` if it is one of SCENES; ValueError naming `scene` otherwise."""
-    if scene not in SCENES:
-        raise ValueError(f"scene: expected one of {SCENES}, got {scene!r}")
+    """Return `scene` if it is one of MANIPULATION; ValueError naming `scene` otherwise."""
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: expected one of {MANIPULATION}, got {scene!r}")
     return scene
 
 
@@ -169,7 +168,7 @@ def segment(x: np.ndarray, phase: np.ndarray, lengths: np.ndarray, label: int):
     for n in range(len(lengths)):
         idx = np.flatnonzero(phase[n, :lengths[n]] == label)
         if idx.size == 0 or np.any(np.diff(idx) != 1):
-            raise ValueError(f"demos: demonstration {n} has phase {label} ({SKILL_NAMES[label]}) "
+            raise ValueError(f"demos: demonstration {n} has phase {label} ({PHASE_NAMES[label]}) "
                              f"{'missing' if idx.size == 0 else 'in several pieces'}")
         rows.append(x[n, idx])
         lens.append(idx.size)
@@ -189,7 +188,7 @@ class SceneModel(NamedTuple):
 
     Fields:
       scene: "pick_place" or "stack".
-      skills: the 5 Skills in SKILL_NAMES order (frames `skill_frames(scene)`).
+      skills: the 5 Skills in PHASE_NAMES order (frames `skill_frames(scene)`).
       side_fraction: per skill, [K_j] the fraction of the data that state k explains (hard
         assignment by emission likelihood) coming from side-grasp demonstrations.
       log_likelihood: per skill, the EM log-likelihood trace [n_iter + 1].
@@ -218,7 +217,7 @@ def learn_skills(scene: str, demos: data.Demos, n_states=(10, 3, 6, 3, 6), *, n_
     names = tuple(str(n) for n in demos.frame_names)
     frames = skill_frames(scene)
     skills, side, lls = [], [], []
-    for j, name in enumerate(SKILL_NAMES):
+    for j, name in enumerate(PHASE_NAMES):
         xs, ls = segment(x, phase, lengths, j)
         idx = [names.index(f) for f in frames[name]]
         fr = frames5(np.asarray(demos.frames_A)[:, idx], np.asarray(demos.frames_b)[:, idx])
@@ -300,8 +299,8 @@ def load_model(path: str | Path) -> SceneModel:
             skills.append(sk)
             side.append(arrays[f"{j}/side_fraction"])
             lls.append(arrays[f"{j}/log_likelihood"])
-        if len(skills) != len(SKILL_NAMES):
-            raise ValueError(f"{len(skills)} skills, expected {len(SKILL_NAMES)} ({SKILL_NAMES})")
+        if len(skills) != len(PHASE_NAMES):
+            raise ValueError(f"{len(skills)} skills, expected {len(PHASE_NAMES)} ({PHASE_NAMES})")
         rot = np.asarray(arrays["grasp_rotation"])
         if rot.shape != (2, 3, 3) or not np.all(np.isfinite(rot)):
             raise ValueError(f"grasp_rotation: expected finite [2, 3, 3], got shape {rot.shape}")

@@ -22,6 +22,7 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from hsmm import gaussian as G
+from lfd_common.masks import valid_mask
 from lfd_common.validate import check_array, check_int, check_positive
 
 
@@ -92,11 +93,6 @@ def check_demos(demos, lengths, frames: G.Frames, *, name: str = "demos"):
 def local_data(demos: jax.Array, frames: G.Frames) -> jax.Array:
     """Every demo seen from every one of its frames: [N, T, d] -> [N, T, P, d]."""
     return jax.vmap(lambda x, A, b: G.all_frames_local(x, G.Frames(A, b)))(demos, frames.A, frames.b)
-
-
-def valid_mask(lengths: jax.Array, T: int) -> jax.Array:
-    """[N, T] bool: step t exists in demo n (t < lengths[n])."""
-    return jnp.arange(T)[None, :] < lengths[:, None]
 
 
 # --------------------------------------------------------------------------- model pieces

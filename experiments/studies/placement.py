@@ -66,7 +66,7 @@ def rollout_phi(checkpoint: str, scene: str, n: int, batch: int):
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint")
-    p.add_argument("--scene", required=True, choices=("pick_place", "stack"))
+    p.add_argument("--scene", required=True, choices=envs.core.MANIPULATION)
     p.add_argument("--demos", required=True, help="the demonstrations the checkpoint was trained on (.npz)")
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--batch", type=int, default=100)

@@ -30,6 +30,8 @@ import jax
 import mujoco
 import numpy as np
 
+import envs
+
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
 
@@ -98,7 +100,7 @@ def main(argv=None) -> dict:
     from experiments import bench_closed_loop as CL
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scene", required=True, choices=CL.SCENES)
+    p.add_argument("--scene", required=True, choices=envs.TASKS)
     p.add_argument("--checkpoint", default="", help="the scene's armdn checkpoint (default: fresh weights)")
     p.add_argument("--skills", default="", help="the scene's hsmm skills (skills_<scene>.npz); no hsmm row without")
     p.add_argument("--episodes", type=int, default=64)
@@ -106,8 +108,8 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
     if a.episodes < 1 or a.horizon < 1:
         p.error(f"--episodes, --horizon: expected >= 1, got {a.episodes}, {a.horizon}")
-    if a.skills and a.scene not in CL.HSMM_SCENES:
-        p.error(f"--skills: the hsmm skills exist for {CL.HSMM_SCENES}, not {a.scene}")
+    if a.skills and a.scene not in envs.core.MANIPULATION:
+        p.error(f"--skills: the hsmm skills exist for {envs.core.MANIPULATION}, not {a.scene}")
     env = envs.make(a.scene, impl="warp", max_batch=a.episodes, horizon=a.horizon)
     keys = CL.episode_keys(a.episodes)
     qpos, qvel = reset_states(env, keys)

@@ -15,7 +15,6 @@ from armdn import evaluation as AE
 from armdn import model as M
 from armdn import scenes as A
 from armdn.policy import make_policy, policy_params
-from envs import sawyer
 from tests.helpers import assert_trees_close
 
 
@@ -77,7 +76,6 @@ def test_stage_tolerances_are_the_scenes():
 
     assert AE.place_tolerance("pick_place") == envs.default_config("pick_place").success_radius
     assert AE.place_tolerance("stack") == envs.default_config("stack").xy_tolerance
-    assert AE.BLOCK_HEIGHT == 2 * sawyer.BLOCK_HALF
 
 
 def test_all_seeds_in_one_rollout_equal_one_rollout_per_seed():

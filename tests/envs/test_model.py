@@ -8,10 +8,11 @@ import mujoco
 import numpy as np
 import pytest
 
+import envs
 from envs import sawyer
 
 
-@pytest.mark.parametrize("scene", sawyer.SCENES)
+@pytest.mark.parametrize("scene", envs.TASKS)
 def test_scene_compiles_with_mjx_friendly_settings(scene):
     m = sawyer.load_model(scene)
     assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST

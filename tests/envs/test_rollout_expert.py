@@ -9,6 +9,7 @@ import pytest
 
 import envs
 from envs import expert, sawyer
+from envs.core import ABOVE, SIDE
 
 
 def _hold_policy():
@@ -60,7 +61,7 @@ def test_quintic_boundary_conditions():
     np.testing.assert_allclose(expert.quintic(0.0, 0.0, 0.0, 1.0, 1.0, t), 10 * t**3 - 15 * t**4 + 6 * t**5, atol=1e-6)
 
 
-@pytest.mark.parametrize("mode", [expert.ABOVE, expert.SIDE])
+@pytest.mark.parametrize("mode", [ABOVE, SIDE])
 def test_grasp_rotation_is_proper_and_aligned(mode):
     yaw = 0.3
     r = np.asarray(expert.grasp_rotation(mode, jnp.array([0.6, -0.1, 0.025]), jnp.array(yaw)))
@@ -69,7 +70,7 @@ def test_grasp_rotation_is_proper_and_aligned(mode):
     face = np.array([np.cos(yaw), np.sin(yaw), 0.0])
     # the finger axis is normal to a block face (parallel or perpendicular to the yaw direction)
     assert min(abs(abs(r[:, 1] @ face) - 1), abs(r[:, 1] @ face)) < 1e-6
-    if mode == expert.ABOVE:
+    if mode == ABOVE:
         np.testing.assert_allclose(r[:, 2], [0, 0, -1], atol=1e-6)
     else:
         assert abs(r[2, 2]) < 1e-6 and r[:, 2] @ np.array([0.6, -0.1, 0.0]) > 0

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs.core import replay_policy
 from experiments import bench
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "experiments" / "results" / "envs" / "pick_place_example.npz"
@@ -91,7 +92,7 @@ def test_replaying_armdns_actions_reproduces_its_closed_loop():
     success, qpos, sent = CL.make_run(env, pol, horizon, actions=True)(params, keys)
     assert weights == "freshly initialised"
     assert sent.shape == (n, horizon, 8) and float(np.abs(np.diff(np.asarray(sent[..., :7]), axis=1)).max()) > 0
-    _, qpos_replayed = CL.make_run(env, CL.replay_policy(), horizon, per_env=True)(sent, keys)
+    _, qpos_replayed = CL.make_run(env, replay_policy(), horizon, per_env=True)({"actions": sent}, keys)
     np.testing.assert_allclose(np.asarray(qpos_replayed), np.asarray(qpos), atol=1e-6)
 
 

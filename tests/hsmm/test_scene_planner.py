@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from envs import core, expert, sawyer
+from envs.core import SIDE, replay_policy
 from hsmm import scene_planner, scene_replan, scenes
 
 
@@ -41,7 +42,7 @@ def _assert_in_mode(model, plan):
     frac = np.concatenate([*map(np.asarray, model.side_fraction), [0.5]])  # the failure state last
     for states, mode in zip(np.asarray(plan.states), np.asarray(plan.mode)):
         share = frac[np.maximum(states, 0)]
-        share = share if mode == scenes.SIDE else 1 - share
+        share = share if mode == SIDE else 1 - share
         assert np.all(share >= scenes.MODE_SHARE), (mode, share.min())
 
 
@@ -74,7 +75,7 @@ def test_replay_policy_returns_exactly_the_planned_targets(tiny):
     plan, ep = tiny["plan"], tiny["episodes"]
     np.testing.assert_array_equal(np.asarray(ep.action), np.asarray(plan.actions))
     # past the plan's end the last row is held
-    policy = scene_planner.replay_policy()
+    policy = replay_policy()
     params = {"actions": plan.actions[0]}
     H_ = plan.actions.shape[1]
     a, t = policy.apply(params, None, jax.numpy.int32(H_ + 5), None)

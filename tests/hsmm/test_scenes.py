@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 from envs import expert
+from envs.core import ABOVE, SIDE
+from envs.expert import PHASE_NAMES
 from hsmm import scene_planner, scenes
 
 
@@ -17,7 +19,7 @@ def test_segments_are_the_phase_labels(tiny, c_mujoco_ee):
         t = int(demos.lengths[n]) // 2
         np.testing.assert_allclose(x[n, t, :3], c_mujoco_ee(env, demos.action[n, t, :7]), atol=1e-4)
     total = 0
-    for j in range(len(scenes.SKILL_NAMES)):
+    for j in range(len(PHASE_NAMES)):
         seg, lens = scenes.segment(x, np.asarray(demos.phase), np.asarray(demos.lengths), j)
         total += lens
         for n in range(len(lens)):
@@ -46,14 +48,14 @@ def test_the_grasp_orientation_is_learned_in_the_object_frame(tiny):
         assert np.arccos(np.clip((np.trace(want.T @ got) - 1) / 2, -1, 1)) < 0.02, (n, mode)
     # a fifth top demonstration grasping the face a quarter turn away: the mean stays
     turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
-    top = int(np.flatnonzero(np.asarray(demos.grasp_mode) == scenes.ABOVE)[0])
+    top = int(np.flatnonzero(np.asarray(demos.grasp_mode) == ABOVE)[0])
     odd = demos._replace(**{k: np.concatenate([getattr(demos, k), getattr(demos, k)[top:top + 1]])
                             for k in ("lengths", "action", "phase", "grasp_mode", "frames_b")},
                          frames_A=np.concatenate([demos.frames_A, demos.frames_A[top:top + 1] @ turn]))
     np.testing.assert_allclose(scenes.grasp_rotations(odd), rot, atol=1e-5)
     only_top = demos._replace(grasp_mode=np.zeros_like(demos.grasp_mode))
     got = scenes.grasp_rotations(only_top)
-    np.testing.assert_array_equal(got[scenes.SIDE], got[scenes.ABOVE])  # no side data: the top rotation
+    np.testing.assert_array_equal(got[SIDE], got[ABOVE])  # no side data: the top rotation
 
 
 def test_bad_demonstrations_are_a_value_error(tmp_path, example_path):

@@ -19,5 +19,5 @@ def test_armdn_and_envs_do_not_load_hsmm():
 
 
 def test_lfd_common_loads_no_method_package_and_no_optax():
-    code = "import lfd_common.validate, lfd_common.io, lfd_common.geometry"
+    code = "import lfd_common.validate, lfd_common.io, lfd_common.geometry, lfd_common.masks, lfd_common.stats"
     assert _loaded(code, ("optax", "flax", "armdn", "hsmm", "envs", "experiments")) == []
