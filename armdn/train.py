@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -484,9 +486,6 @@ def save_checkpoint(path: str | os.PathLike, state: TrainState, config: TrainCon
       ValueError: `state` does not have the arrays `config` implies, or `path` holds something
         other than a checkpoint or an empty directory (it is not replaced).
     """
-    import shutil
-    import tempfile
-
     import orbax.checkpoint as ocp
 
     path = Path(path).absolute()

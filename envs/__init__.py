@@ -18,6 +18,7 @@ import os
 if not os.environ.get("DISPLAY") and ctypes.util.find_library("EGL"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
+from envs import pick_place, reach, stack
 from envs.core import GRASP_MODES, PROTOCOLS, TASKS, Env, EnvConfig, Policy, State, Trajectory, default_impl, rollout
 
 __all__ = ["GRASP_MODES", "PROTOCOLS", "TASKS", "Env", "EnvConfig", "Policy", "State", "Trajectory", "default_config",
@@ -25,8 +26,6 @@ __all__ = ["GRASP_MODES", "PROTOCOLS", "TASKS", "Env", "EnvConfig", "Policy", "S
 
 
 def _registry():
-    from envs import pick_place, reach, stack
-
     return {
         "reach": (reach.Reach, reach.Config, reach.PROTOCOLS),
         "pick_place": (pick_place.PickPlace, pick_place.Config, pick_place.PROTOCOLS),

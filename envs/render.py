@@ -36,7 +36,7 @@ def gl_available(width: int = 64, height: int = 48) -> tuple[bool, str]:
     display, EGL is tried as a fallback.
     """
     if not os.environ.get("DISPLAY") and os.environ.get("MUJOCO_GL", "egl") == "egl":
-        try:
+        try:  # the GL backends import only where their native library exists, hence inside the try
             from mujoco.rendering.classic import gl_context
 
             if "glfw" in getattr(gl_context.GLContext, "__module__", ""):

@@ -28,6 +28,7 @@ from armdn import model as M
 from armdn import train as T
 from armdn import unroll as U
 from experiments import bench
+from experiments import bench_armdn_torch as peer
 
 SUITES = {
     # the full size: B=256, T=100, 3 x 256 LSTM, m=20 isotropic, state dim 16 (predicted whole)
@@ -149,8 +150,6 @@ def run(suite: str | Config = "cpu", out_dir: str | None = None, *, with_torch: 
     ok, why = (False, "not requested (the peer runs in the gpu suite, or with --torch)") if not with_torch else _torch_available()
     torch_recs = []
     if ok:
-        from experiments import bench_armdn_torch as peer
-
         tsz = {k: sz[k] for k in ("B", "T", "L", "H", "M", "S")}
         tsz["D"] = sz["S"]
         n = max(3, sz["n_runs"] // 2)
@@ -178,8 +177,6 @@ def run(suite: str | Config = "cpu", out_dir: str | None = None, *, with_torch: 
 
 
 def _torch_available() -> tuple[bool, str]:
-    from experiments import bench_armdn_torch as peer
-
     return peer.available()
 
 

@@ -31,6 +31,7 @@ suite can be run in pieces.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -40,8 +41,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from envs.core import MANIPULATION, TASKS, replay_policy
+import envs
+import hsmm.scenes
+from armdn import model as M
+from armdn import train as T
+from armdn.policy import make_policy, policy_params
+from armdn.scenes import Hyper, train_config
+from envs.core import MANIPULATION, TASKS, episode, replay_policy
 from experiments.bench import RESULTS_DIR, device_info, markdown_table, skipped, time_fn, write_json
+from hsmm import scene_planner
 
 SUITES = {  # suite -> (MJX backend, batch sizes, horizon)
     "gpu": ("jax", (1, 64, 1024, 8192), 100),
@@ -63,8 +71,6 @@ def parse_scene_paths(items, what: str) -> dict[str, str]:
 
 def hold_policy(env):
     """The raw-physics policy: the home joint targets, gripper open, every step (no computation)."""
-    import envs
-
     home = jnp.concatenate([jnp.asarray(env.home_qpos[:7]), jnp.zeros(1)]).astype(jnp.float32)
     return envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32), lambda p, o, c, k: (p, c)), home
 
@@ -72,11 +78,6 @@ def hold_policy(env):
 def armdn_policy(env, checkpoint: str = ""):
     """(Policy, params, weights): the auto-conditioned LSTM-MDN policy adapter, sampling, from a
     checkpoint of this scene, or freshly initialised (3 x 64 LSTM, 5 components, the sweep's size)."""
-    from armdn import model as M
-    from armdn import train as T
-    from armdn.policy import make_policy, policy_params
-    from armdn.scenes import Hyper, train_config
-
     if checkpoint:
         state, tcfg = T.restore_checkpoint(checkpoint)
         if tcfg.model.n_phi != env.n_phi:
@@ -98,8 +99,6 @@ def make_run(env, policy, horizon: int, *, per_env: bool = False, actions: bool 
     """jit(params, keys [n]) -> (success [n], final qpos [n, nq]) (and the actions [n, horizon, 8]
     with `actions`) of one episode per key (`envs.core.episode` under vmap); `per_env`: params
     has a leading [n] axis, one per episode."""
-    from envs.core import episode
-
     def run(params, keys):
         traj = jax.vmap(lambda p, k: episode(env, policy, p, k, horizon), in_axes=(0 if per_env else None, 0))(
             params, keys)
@@ -120,8 +119,6 @@ def hsmm_plans(env, model, keys: jax.Array, n_runs: int) -> tuple[dict, jax.Arra
     per grasp mode, LQT, grasp orientation, IK over the episode's steps) from the reset states of
     the episodes (`envs.core.episode`'s reset key), the step before the plan is replayed; on the
     CPU for the first CPU_PLAN_CHUNK episodes (the batch is planned in such chunks)."""
-    from hsmm import scene_planner
-
     init = scene_planner.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
     n = int(keys.shape[0])
     chunk = min(n, CPU_PLAN_CHUNK) if jax.default_backend() == "cpu" else n
@@ -185,8 +182,6 @@ def case_key(scene: str, backend: str, batch: int, horizon: int) -> str:
 
 def bench_c(scene: str, horizon: int, n_runs: int, checkpoint: str = "") -> list[dict]:
     """C MuJoCo, one thread, batch 1: fixed targets, and the armdn policy called per step."""
-    import envs
-
     env = envs.make(scene, impl="warp" if jax.default_backend() == "cpu" else "jax", max_batch=1, horizon=horizon)
     m, d = env.mj_model, mujoco.MjData(env.mj_model)
     pol, params, _ = armdn_policy(env, checkpoint)
@@ -227,8 +222,6 @@ def bench_c(scene: str, horizon: int, n_runs: int, checkpoint: str = "") -> list
 
 def load_done(path: Path, resume: bool) -> list[dict]:
     """The records of an earlier run to keep (`resume`), after checking they come from this device."""
-    import json
-
     if not resume or not path.exists():
         return []
     try:
@@ -250,9 +243,6 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=TASKS, batches=No
     checkpoints / hsmm_skills: {scene: path} of armdn checkpoints / `hsmm.scenes.save_model` files
     (a scene without a checkpoint uses fresh weights; without skills its hsmm rows are skipped).
     resume: keep the cases already in the JSON (same device kind) and run only the others."""
-    import envs
-    import hsmm.scenes
-
     if suite not in SUITES:
         raise ValueError(f"suite: expected one of {sorted(SUITES)}, got {suite!r}")
     checkpoints, hsmm_skills = dict(checkpoints or {}), dict(hsmm_skills or {})

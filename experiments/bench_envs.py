@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+import envs
 from envs.core import TASKS
 from experiments.bench import markdown_table, skipped, time_fn, write_json
 
@@ -39,8 +40,6 @@ def _actions(env, n_steps: int) -> np.ndarray:
 
 
 def bench_mjx(scene: str, impl: str, batch: int, n_steps: int, n_runs: int) -> dict[str, Any]:
-    import envs
-
     env = envs.make(scene, impl=impl, max_batch=max(batch, 1))
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
     acts = jnp.asarray(_actions(env, n_steps))
@@ -60,8 +59,6 @@ def bench_mjx(scene: str, impl: str, batch: int, n_steps: int, n_runs: int) -> d
 
 
 def bench_c(scene: str, n_steps: int, n_runs: int) -> dict[str, Any]:
-    import envs
-
     env = envs.make(scene, impl="warp" if jax.default_backend() == "cpu" else "jax", max_batch=1)
     m = env.mj_model
     d = mujoco.MjData(m)

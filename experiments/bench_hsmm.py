@@ -143,7 +143,7 @@ def _jitted(name: str):
 
 
 def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
-    from tests.hsmm import reference as ref  # the explicit numpy recursion of the tests
+    from tests.hsmm import reference as ref  # the tests' numpy recursion; tests/ is not installed with the package
 
     explicit = {"forward": ref.forward_ref, "posterior": ref.posterior_ref, "viterbi": ref.viterbi_ref}
     records = []

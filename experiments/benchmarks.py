@@ -15,6 +15,7 @@ import traceback
 from pathlib import Path
 
 from experiments import bench
+from experiments.bench_closed_loop import parse_scene_paths
 
 BENCHMARKS = {
     "ceilings": "experiments.bench_ceilings",
@@ -40,8 +41,6 @@ class Config:
                 "hsmm rows (skipped without)"})
 
     def __post_init__(self):
-        from experiments.bench_closed_loop import parse_scene_paths
-
         parse_scene_paths(self.checkpoints, "checkpoints")
         parse_scene_paths(self.hsmm_skills, "hsmm_skills")
 
@@ -102,8 +101,6 @@ def run(config: Config) -> list[dict]:
                 module = importlib.import_module(BENCHMARKS[name])
                 extra = {}
                 if name == "closed_loop":
-                    from experiments.bench_closed_loop import parse_scene_paths
-
                     extra = {"checkpoints": parse_scene_paths(config.checkpoints, "checkpoints"),
                              "hsmm_skills": parse_scene_paths(config.hsmm_skills, "hsmm_skills")}
                 got = module.run(suite, out, **extra)

@@ -18,11 +18,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
 from armdn import evaluation as AE
+from armdn import train as T
+from experiments.plot import plot_adaptation
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
 from lfd_common.sharding import is_main_process, maybe_initialize
@@ -48,10 +51,6 @@ class Config:
 
 def restore_seeds(run_dir: Path):
     """(TrainConfig, seed-stacked TrainState) from run_dir/checkpoints/seed_<i>."""
-    import jax
-
-    from armdn import train as T
-
     paths = sorted((run_dir / "checkpoints").glob("seed_*"), key=lambda p: int(p.name.split("_")[1]))
     if not paths:
         raise ValueError(f"{run_dir}/checkpoints: no seed_<i> checkpoints")
@@ -64,8 +63,6 @@ def restore_seeds(run_dir: Path):
 
 
 def run(config: Config) -> dict[str, Any]:
-    from experiments.plot import plot_adaptation
-
     maybe_initialize()
     main = is_main_process()  # only process 0 writes (and prints); the others compute their shards
     console = Console(quiet=not main)

@@ -316,7 +316,7 @@ def quiet_third_party(show_all: bool = False) -> None:
         import warp
     except ImportError:
         return
-    from envs.core import quiet_warp
+    from envs.core import quiet_warp  # envs (jax, mujoco) loads with Warp only, so `--help` stays light
 
     quiet_warp()
     with _stderr_without(NO_CUDA_DRIVER):

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from experiments import sweep
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
@@ -99,13 +101,11 @@ def plot_adaptation(ee_pos: np.ndarray, goal: np.ndarray, path: str | Path, *, t
 
 
 def run(config: Config) -> dict[str, Any]:
-    from experiments import sweep as S
-
     run_dir = Path(config.run)
     written = []
     results = json.loads((run_dir / "results.json").read_text()) if (run_dir / "results.json").exists() else None
     if results is not None and results.get("cells"):
-        written.append(S.plot_success(results, run_dir / "success.png"))
+        written.append(sweep.plot_success(results, run_dir / "success.png"))
     for ex in sorted(run_dir.glob("examples*.npz")):
         with np.load(ex) as f:
             if "ee_pos" not in f:
@@ -113,9 +113,9 @@ def run(config: Config) -> dict[str, Any]:
             name = ex.stem.replace("examples", "adaptation")
             cell, longest = ex.stem.removeprefix("examples_") if ex.stem != "examples" else "", None
             if results is not None:
-                match = next((c for c in results["cells"] if ex.stem == f"examples_{S.examples_name(c)}"), None)
+                match = next((c for c in results["cells"] if ex.stem == f"examples_{sweep.examples_name(c)}"), None)
                 if match is not None:
-                    cell, longest = S.row_label(match).replace("(", f"on {match['scene']} ("), match["longest_demo"]
+                    cell, longest = sweep.row_label(match).replace("(", f"on {match['scene']} ("), match["longest_demo"]
             written.append(plot_adaptation(f["ee_pos"], f["goal"], run_dir / f"{name}.png",
                                            title=f"{cell}: gripper path, goal changed mid-episode", longest_demo=longest,
                                            gripper=f["gripper"] if "gripper" in f else None))

@@ -28,13 +28,21 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from experiments import logs
+import armdn
+import envs
+from armdn import train as T
+from armdn.policy import make_policy, policy_params
+from armdn.scenes import Hyper, train_config
+from envs import data, render
+from envs.core import resolve_impl
+from experiments import demos as demos_cmd
+from experiments import hsmm_scenes, hsmm_skills_demo, logs
 from experiments.runs import make_run_dir
+from hsmm import scene_planner, scenes
 from lfd_common.io import write_json_atomic
 
 
@@ -62,13 +70,10 @@ class Config:
 
 def stage_demos(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """Expert demonstrations of `reach` (with goal changes), saved as a dataset."""
-    from experiments import demos as demos_cmd
-
     cfg = demos_cmd.Config(task="reach", n=config.n_demos, out=str(run_dir / "reach_demos.npz"), seed=config.seed,
                            backend=config.backend, batch=min(64, config.n_demos), plot=0,
                            goal_change_prob=1.0)
     demos, summary = demos_cmd.generate(cfg)
-    from envs import data
 
     data.save(cfg.out, demos)
     ctx["demos"] = demos
@@ -79,12 +84,9 @@ def stage_demos(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """Auto-conditioned LSTM-MDN (u = 5, v = 10) trained on the demonstrations."""
-    from armdn import train as T
-    from armdn.scenes import Hyper, train_config
-
     tcfg = train_config("ac_lstm_mdn", "reach", Hyper(hidden=config.hidden, n_steps=config.train_steps))
-    data = T.data_from_demos(ctx["demos"], tcfg.model)
-    result = jax.jit(T.make_train(tcfg))(jax.random.key(config.seed), data)
+    train_data = T.data_from_demos(ctx["demos"], tcfg.model)
+    result = jax.jit(T.make_train(tcfg))(jax.random.key(config.seed), train_data)
     loss = np.asarray(result.metrics["loss"])
     ckpt = T.save_checkpoint(run_dir / "armdn_checkpoint", result.state, tcfg)
     ctx["train"] = (tcfg, result.state)
@@ -94,9 +96,6 @@ def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 def stage_eval(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """Closed-loop rollouts in fresh reach episodes with goal changes, longer than the demos."""
-    import envs
-    from armdn.policy import make_policy, policy_params
-
     tcfg, state = ctx["train"]
     env = envs.make("reach", impl=config.backend, goal_change_prob=1.0, horizon=config.eval_horizon,
                     max_batch=config.n_eval)
@@ -107,7 +106,6 @@ def stage_eval(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     goal = np.asarray(traj.goal[:, -1])
     dist = np.linalg.norm(ee - goal, axis=-1)
     ctx["traj"] = traj
-    from envs import render
 
     png = render.plot_ee_path(np.asarray(traj.obs["ee_pos"][:4]), np.asarray(traj.goal[:4]), run_dir / "armdn_reach_paths.png",
                               title="armdn (auto-conditioned LSTM-MDN): end-effector paths, goal changed mid-episode",
@@ -118,8 +116,6 @@ def stage_eval(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 def stage_smooth(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """The trajectory optimiser on one generated joint trajectory (first point pinned)."""
-    import armdn
-
     q = np.asarray(ctx["traj"].obs["qpos"][0])
     qs = np.asarray(armdn.smooth(q, 10.0, q_start=q[0]))
     rough = lambda x: float(np.sum(np.diff(x, 2, axis=0) ** 2))
@@ -129,9 +125,7 @@ def stage_smooth(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 def stage_hsmm(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """TP-HSMM skills learned separately, cascaded, planned start-to-goal, retrieved by LQT."""
-    from experiments import hsmm_skills_demo as H
-
-    res = H.run(H.Config(compare_sgd=False, out=str(run_dir / "hsmm_sequencing.png")))
+    res = hsmm_skills_demo.run(hsmm_skills_demo.Config(compare_sgd=False, out=str(run_dir / "hsmm_sequencing.png")))
     out = {}
     for slot in ("left", "right"):
         out[f"{slot}_goal_plan_error"] = res[f"goal_{slot}"]["plan_final_error"]
@@ -141,18 +135,15 @@ def stage_hsmm(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 def stage_hsmm_scene(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """TP-HSMM skills of pick_place from expert demos, sequenced and executed at unseen poses."""
-    from experiments import hsmm_scenes as H
-    from hsmm import scene_planner, scenes
-
-    demos = H.load_demos("pick_place", "", config.hsmm_demos, seed=config.seed)
-    model = scenes.learn_skills("pick_place", demos, H.Config.n_states, n_iter=H.Config.n_iter, n_init=H.Config.n_init,
+    demos = hsmm_scenes.load_demos("pick_place", "", config.hsmm_demos, seed=config.seed)
+    model = scenes.learn_skills("pick_place", demos, hsmm_scenes.Config.n_states, n_iter=hsmm_scenes.Config.n_iter, n_init=hsmm_scenes.Config.n_init,
                            key=jax.random.key(config.seed))
     batch = min(32, config.hsmm_eval)
     env = scene_planner.make_env("pick_place", batch, config.backend)
     keys = jax.random.split(jax.random.key(config.seed + 1), config.hsmm_eval)  # not the demos' seed
     ev = scene_planner.evaluate(env, model, keys, "plan", batch=batch)
     init = scene_planner.initial_conditions(env, keys[:4])
-    png = H.plot_paths(run_dir / "hsmm_pick_place_paths.png", "pick_place", init, {"plan": ev}, 4)
+    png = hsmm_scenes.plot_paths(run_dir / "hsmm_pick_place_paths.png", "pick_place", init, {"plan": ev}, 4)
     return {"demos": config.hsmm_demos, "episodes": config.hsmm_eval, "success_rate": float(np.mean(ev.success)),
             "final_dist_mm_median": float(1e3 * np.median(ev.final_dist)), "plot": str(png)}
 
@@ -173,8 +164,6 @@ def run(config: Config) -> dict[str, Any]:
 
 
 def _run(config: Config, stdout_filter: logs.StdoutFilter) -> dict[str, Any]:
-    from envs.core import resolve_impl
-
     console = Console()
     warp = resolve_impl(config.backend) == "warp"
     any_hits = False

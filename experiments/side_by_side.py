@@ -42,7 +42,11 @@ import numpy as np
 from rich.console import Console
 
 from armdn import scenes as A
+from armdn import train as T
+from armdn.policy import make_policy, policy_params
+from envs import data
 from envs.core import MANIPULATION
+from hsmm import scene_planner
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
 
@@ -148,9 +152,6 @@ def hsmm_record(h: dict[str, Any], scene: str, results_path: str) -> dict[str, A
 def armdn_episodes(tcfg, state, scene: str, reset_keys, batch: int, env=None):
     """(success [n], final_dist [n]) of the armdn policy in the episodes of reset_keys (in
     `env`, by default the scene's env for `batch` episodes)."""
-    from armdn.policy import make_policy, policy_params
-    from hsmm import scene_planner
-
     env = scene_planner.make_env(scene, batch) if env is None else env
     pol = make_policy(tcfg.model, how="mean")
     params = policy_params(state.params, state.norm)
@@ -171,8 +172,6 @@ def armdn_episodes(tcfg, state, scene: str, reset_keys, batch: int, env=None):
 def hsmm_demos_apart(h: dict[str, Any], scene: str, eval_phi0) -> dict[str, Any]:
     """`check_episodes_apart` on the demonstrations the hsmm results name, when they name a
     dataset file that exists (the first `n` of it, as `hsmm-scenes` used); else why not."""
-    from envs import data
-
     demos = h.get(scene, {}).get("demos") or {}
     source = demos.get("source")
     if not source or not Path(source).is_file():
@@ -185,9 +184,6 @@ def hsmm_demos_apart(h: dict[str, Any], scene: str, eval_phi0) -> dict[str, Any]
 
 
 def run(config: Config) -> dict[str, Any]:
-    from armdn import train as T
-    from hsmm import scene_planner
-
     console = Console()
     demos, n = A.load_demos(config.scene, config.demos, 50)
     env = scene_planner.make_env(config.scene, config.batch)

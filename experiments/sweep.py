@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -32,10 +33,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 import envs
 from armdn import evaluation as AE
 from armdn import scenes as A
+from armdn import train as T
 from experiments.runs import make_run_dir
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
-from lfd_common.sharding import is_main_process, maybe_initialize
+from lfd_common.sharding import is_main_process, maybe_initialize, sweep_mesh
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,11 +214,6 @@ def plot_success(results: dict[str, Any], path: Path) -> Path:
 
 
 def run(config: Config) -> dict[str, Any]:
-    import jax
-
-    from armdn import train as T
-    from lfd_common.sharding import sweep_mesh
-
     maybe_initialize()
     main = is_main_process()  # only process 0 writes (and prints); the others compute their shards
     console = Console(quiet=not main)

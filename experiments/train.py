@@ -20,6 +20,7 @@ from rich.console import Console
 
 import envs
 from armdn import scenes as A
+from armdn import train as T
 from experiments.runs import make_run_dir
 from lfd_common.io import write_json_atomic
 
@@ -94,8 +95,6 @@ def plot_loss(loss: np.ndarray, path: Path, title: str) -> Path:
 
 
 def run(config: Config) -> dict[str, Any]:
-    from armdn import train as T
-
     console = Console()
     run_dir = make_run_dir(config.out, f"train-{config.scene}-{config.variant}")
     write_json_atomic(run_dir / "config.json", config)

@@ -358,7 +358,7 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
             pl = jax.block_until_ready(plan_batch(model, env, init, method, alpha=alpha, lqt_r=lqt_r))
             mode, path = np.asarray(pl.mode), np.asarray(pl.path)
             if replan:
-                from hsmm import scene_replan  # it builds on this module's planner
+                from hsmm import scene_replan  # here: a module-top import would be a cycle (it imports this module)
 
                 r = scene_replan.run_replanned(env, model, pl, init, keys, method, alpha=alpha, lqt_r=lqt_r)
                 ep, rp, rstep = r.episodes, np.asarray(r.replanned), np.asarray(r.replan_step)

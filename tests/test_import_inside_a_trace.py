@@ -1,5 +1,5 @@
-"""Every library module can be imported for the first time inside a jit trace (functions import
-lazily) without leaving a tracer behind as a module-level constant."""
+"""Every library module can be imported for the first time inside a jit trace (its imports run
+there too) without leaving a tracer behind as a module-level constant."""
 
 import subprocess
 import sys

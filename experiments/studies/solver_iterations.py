@@ -31,15 +31,15 @@ import mujoco
 import numpy as np
 
 import envs
+from envs import sawyer
+from experiments import bench_closed_loop as CL
+from hsmm import scenes
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
 
 def row_actions(env, keys, checkpoint: str = "", skills: str = "") -> dict[str, np.ndarray]:
     """{row: actions [n, horizon, 8]} for the benchmark's rows in the episodes of `keys`."""
-    from experiments import bench_closed_loop as CL
-    from hsmm import scenes
-
     n, horizon = int(keys.shape[0]), int(env.config.horizon)
     _, home = CL.hold_policy(env)
     pol, params, _ = CL.armdn_policy(env, checkpoint)
@@ -58,8 +58,6 @@ def reset_states(env, keys) -> tuple[np.ndarray, np.ndarray]:
 
 def ctrl_of(env, action: np.ndarray) -> np.ndarray:
     """`Env.action_to_ctrl` in numpy: clipped joint targets, both fingers at FINGER_OPEN (1 - g)."""
-    from envs import sawyer
-
     f = sawyer.FINGER_OPEN * (1.0 - np.clip(action[7], 0.0, 1.0))
     return np.concatenate([np.clip(action[:7], env.ctrl_lo, env.ctrl_hi), [f, f]])
 
@@ -96,9 +94,6 @@ def summary(iters: np.ndarray, limit: int) -> dict:
 
 
 def main(argv=None) -> dict:
-    import envs
-    from experiments import bench_closed_loop as CL
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scene", required=True, choices=envs.TASKS)
     p.add_argument("--checkpoint", default="", help="the scene's armdn checkpoint (default: fresh weights)")
