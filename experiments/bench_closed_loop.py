@@ -44,7 +44,7 @@ import numpy as np
 import envs
 import hsmm.scenes
 from armdn import model as M
-from armdn import train as T
+from armdn.checkpoint import restore_checkpoint
 from armdn.policy import make_policy, policy_params
 from armdn.scenes import Hyper, train_config
 from envs.core import MANIPULATION, TASKS, episode, replay_policy
@@ -79,7 +79,7 @@ def armdn_policy(env, checkpoint: str = ""):
     """(Policy, params, weights): the auto-conditioned LSTM-MDN policy adapter, sampling, from a
     checkpoint of this scene, or freshly initialised (3 x 64 LSTM, 5 components, the sweep's size)."""
     if checkpoint:
-        state, tcfg = T.restore_checkpoint(checkpoint)
+        state, tcfg = restore_checkpoint(checkpoint)
         if tcfg.model.n_phi != env.n_phi:
             raise ValueError(f"checkpoint {checkpoint}: a model with n_phi = {tcfg.model.n_phi}, the {env.name} "
                              f"scene has n_phi = {env.n_phi} (a checkpoint of another scene?)")

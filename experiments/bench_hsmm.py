@@ -36,7 +36,7 @@ from jax import lax
 
 import hsmm
 from experiments import bench
-from hsmm import inference
+from hsmm import kernels
 from lfd_common.io import write_json_atomic
 
 CPU_SIZES = ((200, 10, 40), (1000, 20, 100))
@@ -267,7 +267,7 @@ def _kernel(name: str, layout: str | None = None, unroll: int | None = None):
     """The public kernel, or (with a layout) the jitted forward / Viterbi kernel of that layout."""
     if layout is None:
         return _public(name)
-    k = {"forward": inference._forward_kernel, "viterbi": inference._viterbi_kernel}[name]
+    k = {"forward": kernels.forward_kernel, "viterbi": kernels.viterbi_kernel}[name]
     return lambda p, x, m=None, n=None: k(p, x, jnp.ones(x.shape[0], bool) if m is None else m,
                                           x.shape[0] if n is None else n, censored=False, layout=layout, unroll=unroll)
 
@@ -310,7 +310,7 @@ def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
             continue
         layout_used = layout or (PUBLIC_LAYOUT if name != "posterior" else "shifted")
         if layout_used == "auto":  # what `_segment_scan` picks on this platform
-            layout_used = inference._auto_layout(jax.default_backend())
+            layout_used = kernels.auto_layout(jax.default_backend())
         counts = _counts(name, T, K, D, B, layout=layout_used)
         floor = max(counts["flops"] / ceilings["flops_per_s"], counts["transcendentals"] / ceilings["exp_per_s"],
                     counts["bytes_floor"] / ceilings["bytes_per_s"])

@@ -24,7 +24,7 @@ from rich.console import Console
 from rich.progress import Progress
 
 from armdn import evaluation as AE
-from armdn import train as T
+from armdn.checkpoint import restore_checkpoint
 from experiments.plot import plot_adaptation
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
@@ -54,7 +54,7 @@ def restore_seeds(run_dir: Path):
     paths = sorted((run_dir / "checkpoints").glob("seed_*"), key=lambda p: int(p.name.split("_")[1]))
     if not paths:
         raise ValueError(f"{run_dir}/checkpoints: no seed_<i> checkpoints")
-    restored = [T.restore_checkpoint(p) for p in paths]
+    restored = [restore_checkpoint(p) for p in paths]
     configs = {c for _, c in restored}
     if len(configs) != 1:
         raise ValueError(f"{run_dir}: the checkpoints hold different configs")

@@ -35,6 +35,7 @@ from rich.table import Table
 import armdn
 import envs
 from armdn import train as T
+from armdn.checkpoint import save_checkpoint
 from armdn.policy import make_policy, policy_params
 from armdn.scenes import Hyper, train_config
 from envs import data, render
@@ -88,7 +89,7 @@ def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     train_data = T.data_from_demos(ctx["demos"], tcfg.model)
     result = jax.jit(T.make_train(tcfg))(jax.random.key(config.seed), train_data)
     loss = np.asarray(result.metrics["loss"])
-    ckpt = T.save_checkpoint(run_dir / "armdn_checkpoint", result.state, tcfg)
+    ckpt = save_checkpoint(run_dir / "armdn_checkpoint", result.state, tcfg)
     ctx["train"] = (tcfg, result.state)
     k = max(1, len(loss) // 20)
     return {"nll_first": float(loss[:k].mean()), "nll_last": float(loss[-k:].mean()), "checkpoint": str(ckpt)}

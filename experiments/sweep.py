@@ -34,6 +34,7 @@ import envs
 from armdn import evaluation as AE
 from armdn import scenes as A
 from armdn import train as T
+from armdn.checkpoint import save_checkpoint
 from experiments.runs import make_run_dir
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
@@ -251,7 +252,7 @@ def run(config: Config) -> dict[str, Any]:
                                 vcfg = A.train_config(v, scene, config.hyper())
                                 name = cell_name({"scene": scene, "variant": v, "protocol": protocol, "n_demos": n_demos})
                                 for j, i in enumerate(rows[v]):
-                                    T.save_checkpoint(run_dir / "checkpoints" / f"{name}_{j}",
+                                    save_checkpoint(run_dir / "checkpoints" / f"{name}_{j}",
                                                       A.seed_state(trained.state, i), vcfg)
                         loss = np.asarray(trained.metrics["loss"])
                         for how in config.how:

@@ -21,6 +21,7 @@ from rich.console import Console
 import envs
 from armdn import scenes as A
 from armdn import train as T
+from armdn.checkpoint import save_checkpoint
 from experiments.runs import make_run_dir
 from lfd_common.io import write_json_atomic
 
@@ -107,7 +108,7 @@ def run(config: Config) -> dict[str, Any]:
         result = A.train_seeds(tcfg, data, list(range(config.seeds)))
         wall = time.perf_counter() - t0
     for i in range(config.seeds):
-        T.save_checkpoint(run_dir / "checkpoints" / f"seed_{i}", A.seed_state(result.state, i), tcfg)
+        save_checkpoint(run_dir / "checkpoints" / f"seed_{i}", A.seed_state(result.state, i), tcfg)
     loss = np.asarray(result.metrics["loss"])
     metrics = {"scene": config.scene, "protocol": config.protocol, "variant": config.variant, "n_demos": n,
                "dataset_hash": A.dataset_hash(demos), "hyper": dataclasses.asdict(config.hyper()),

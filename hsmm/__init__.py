@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING
 
 # public name -> the submodule that defines it
 _ATTRIBUTES = {
-    "ForwardResult": "hsmm.inference",
-    "HSMMParams": "hsmm.inference",
-    "Posterior": "hsmm.inference",
-    "ViterbiResult": "hsmm.inference",
+    "ForwardResult": "hsmm.kernels",
+    "HSMMParams": "hsmm.kernels",
+    "Posterior": "hsmm.kernels",
+    "ViterbiResult": "hsmm.kernels",
     "duration_logpmf": "hsmm.inference",
     "forward": "hsmm.inference",
     "posterior": "hsmm.inference",
@@ -31,7 +31,7 @@ _ATTRIBUTES = {
     "plan": "hsmm.sequence",
     "reproduce": "hsmm.sequence",
 }
-_SUBMODULES = ("gaussian", "inference", "learn", "lqt", "scene_planner", "scene_replan", "scenes", "sequence", "tpgmm")
+_SUBMODULES = ("gaussian", "inference", "kernels", "learn", "lqt", "scene_planner", "scene_replan", "scenes", "sequence", "tpgmm")
 
 __all__ = [
     "ForwardResult",
@@ -58,16 +58,8 @@ __all__ = [
 if TYPE_CHECKING:
     from hsmm import gaussian, learn, lqt, sequence, tpgmm
     from hsmm.gaussian import Frames
-    from hsmm.inference import (
-        ForwardResult,
-        HSMMParams,
-        Posterior,
-        ViterbiResult,
-        duration_logpmf,
-        forward,
-        posterior,
-        viterbi,
-    )
+    from hsmm.inference import duration_logpmf, forward, posterior, viterbi
+    from hsmm.kernels import ForwardResult, HSMMParams, Posterior, ViterbiResult
     from hsmm.learn import Skill
     from hsmm.sequence import cascade, independent, plan, reproduce
 

@@ -26,7 +26,8 @@ from jax.scipy.special import logsumexp
 
 from hsmm import gaussian as G
 from hsmm import tpgmm
-from hsmm.inference import HSMMParams, duration_logpmf, forward, posterior
+from hsmm.inference import duration_logpmf, forward, posterior
+from hsmm.kernels import HSMMParams
 from lfd_common.masks import valid_mask
 from lfd_common.validate import check_int, check_positive
 

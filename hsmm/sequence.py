@@ -30,7 +30,8 @@ import numpy as np
 
 from hsmm import gaussian as G
 from hsmm import tpgmm
-from hsmm.inference import HSMMParams, duration_logpmf, forward, viterbi
+from hsmm.inference import duration_logpmf, forward, viterbi
+from hsmm.kernels import HSMMParams
 from hsmm.learn import Skill, hsmm_params
 from lfd_common.validate import check_array, check_int, check_positive, is_concrete
 

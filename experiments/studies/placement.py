@@ -25,7 +25,7 @@ import numpy as np
 import envs
 from armdn import evaluation as AE
 from armdn import scenes as A
-from armdn import train as T
+from armdn.checkpoint import restore_checkpoint
 from armdn.policy import make_policy, policy_params
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
@@ -51,7 +51,7 @@ def describe(name: str, fit: dict, err: np.ndarray) -> str:
 
 def rollout_phi(checkpoint: str, scene: str, n: int, batch: int):
     """[E, T+1, 6] phi (the final one included), final finger opening [E], success [E]."""
-    state, tcfg = T.restore_checkpoint(checkpoint)
+    state, tcfg = restore_checkpoint(checkpoint)
     env = AE.make_env(scene, batch=min(batch, n))
     policy, params = make_policy(tcfg.model, how="mean"), policy_params(state.params, state.norm)
     phis, opening, success = [], [], []

@@ -6,6 +6,7 @@ import jax
 import numpy as np
 import pytest
 
+from armdn import checkpoint as C
 from armdn import scenes as A
 from armdn import train as T
 from experiments import evaluate as E
@@ -93,7 +94,7 @@ def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_dem
     for v in ("ac_lstm_mdn", "lstm_mdn"):
         tcfg = A.train_config(v, "reach", cfg.hyper())
         direct = jax.jit(T.make_train(tcfg))(jax.random.key(1), T.data_from_demos(demos, tcfg.model), 0.5)
-        saved, saved_cfg = T.restore_checkpoint(run_dir / "checkpoints" / f"reach_{v}_random_n4_3")
+        saved, saved_cfg = C.restore_checkpoint(run_dir / "checkpoints" / f"reach_{v}_random_n4_3")
         assert saved_cfg == tcfg
         assert_trees_close(saved.params, direct.state.params, rtol=1e-4, atol=1e-6)
     plots = PL.run(PL.Config(run=str(run_dir)))["plots"]

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from armdn import checkpoint as C
 from armdn import model as M
 from armdn import policy as P
 from armdn import synthetic
@@ -99,8 +100,8 @@ def test_checkpoint_save_restore_resume(tmp_path):
     full = jax.jit(T.make_train(cfg))(key, data)
     half_cfg = _config(n_steps=8, v=0, n_layers=1)
     half = jax.jit(T.make_train(half_cfg))(key, data)
-    path = T.save_checkpoint(tmp_path / "ckpt", half.state, cfg)
-    state, cfg2 = T.restore_checkpoint(path)
+    path = C.save_checkpoint(tmp_path / "ckpt", half.state, cfg)
+    state, cfg2 = C.restore_checkpoint(path)
     assert cfg2 == cfg
     assert_trees_close(state, half.state, rtol=0, atol=0)
     assert int(state.step) == 8
@@ -111,7 +112,7 @@ def test_checkpoint_save_restore_resume(tmp_path):
     # the normaliser travels with the checkpoint
     assert_trees_close(state.norm, T.fit_normalizer(data, cfg.min_std), rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="not an armdn checkpoint"):
-        T.restore_checkpoint(tmp_path / "nothing")
+        C.restore_checkpoint(tmp_path / "nothing")
 
 
 def test_checkpoint_restores_on_other_devices(tmp_path):
@@ -124,17 +125,18 @@ def test_checkpoint_restores_on_other_devices(tmp_path):
     script = f"""
 import jax, numpy as np
 from tests.armdn import test_train as tt
+from armdn import checkpoint as C
 from armdn import train as T
 cfg = tt._config(n_steps=3, v=0, n_layers=1)
 state = jax.jit(T.make_train(cfg))(jax.random.key(3), tt._data()).state
 state = jax.device_put(state, jax.devices()[1])
-T.save_checkpoint({str(tmp_path / "ckpt")!r}, state, cfg)
+C.save_checkpoint({str(tmp_path / "ckpt")!r}, state, cfg)
 np.save({str(tmp_path / "w_in.npy")!r}, np.asarray(state.params.w_in))
 """
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     subprocess.run([sys.executable, "-c", script], env=env, cwd=root, check=True, timeout=600)
-    state, _ = T.restore_checkpoint(tmp_path / "ckpt")
+    state, _ = C.restore_checkpoint(tmp_path / "ckpt")
     assert state.params.w_in.devices() == {jax.devices()[0]}
     np.testing.assert_array_equal(np.asarray(state.params.w_in), np.load(tmp_path / "w_in.npy"))
 
