@@ -33,8 +33,10 @@ from mujoco import mjx
 
 from envs import sawyer
 
-TASKS = ("reach", "pick_place", "stack")
+TASKS = ("reach", "pick_place", "stack")  # the scene names
+MANIPULATION = ("pick_place", "stack")  # the scenes with a block to move to a goal
 GRASP_MODES = ("top", "side")  # grasp_mode 0 / 1 of the manipulation scenes (-1: none, reach)
+ABOVE, SIDE = GRASP_MODES.index("top"), GRASP_MODES.index("side")
 PROTOCOLS = ("random", "paper")
 GOAL_CHANGE_TRIGGERS = ("time", "lift")
 ACTION_DIM = 8
@@ -190,32 +192,36 @@ def check_positive(**values: float) -> None:
             raise ValueError(f"{name}: expected a finite value > 0, got {v}")
 
 
-def yaw_of(quat: jax.Array) -> jax.Array:
-    """Heading (rad) of a body's x axis in the world xy plane, from its quaternion (w, x, y, z)."""
-    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
-    return jnp.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+def block_goal(scene: str, phi):
+    """Where a manipulation scene wants its block [..., 3], from phi [..., >= 6] (block xyz, then the
+    target xyz (pick_place) or the bottom block's xyz (stack)): the target, or the top of the
+    bottom block (one block height above its centre). numpy or jax arrays."""
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: expected one of {MANIPULATION}, got {scene!r}")
+    return phi[..., 3:6] + (np.array([0.0, 0.0, 2 * sawyer.BLOCK_HALF]) if scene == "stack" else 0.0)
 
 
-def yaw_rotation(yaw: jax.Array) -> jax.Array:
-    """R_z(yaw) [3, 3]."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    z, o = jnp.zeros_like(yaw), jnp.ones_like(yaw)
-    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+def block_goal_distance(scene: str, phi):
+    """||block - block_goal|| [...] (m) from phi [..., >= 6] (`block_goal`)."""
+    d = phi[..., :3] - block_goal(scene, phi)
+    return (d * d).sum(-1) ** 0.5
 
 
-def yaw_quat(yaw: jax.Array) -> jax.Array:
-    """Quaternion (w, x, y, z) of R_z(yaw)."""
-    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
+def _replay_init(params, obs, key):
+    return jnp.zeros((), jnp.int32)
 
 
-def quat_to_mat(q: jax.Array) -> jax.Array:
-    """Rotation matrix [3, 3] of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
-        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
-        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
-    ])
+def _replay_apply(params, obs, t, key):
+    acts = params["actions"]
+    return acts[jnp.minimum(t, acts.shape[0] - 1)], t + 1
+
+
+def replay_policy() -> Policy:
+    """Policy replaying params["actions"] [H, 8] open loop: action_t = actions[min(t, H-1)]; carry = t.
+
+    Equal calls give equal (hashable) Policies, so compiled rollouts are reused.
+    """
+    return Policy(_replay_init, _replay_apply)
 
 
 class Env:

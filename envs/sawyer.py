@@ -25,8 +25,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from lfd_common import geometry
+
 ASSETS = Path(__file__).resolve().parent / "assets"
-SCENES = ("reach", "pick_place", "stack")
 ARM_JOINTS = tuple(f"right_j{i}" for i in range(7))
 FINGER_JOINTS = ("finger_l", "finger_r")
 EE_SITE = "ee"
@@ -38,9 +39,10 @@ N_ARM = 7
 
 
 def load_model(scene: str) -> mujoco.MjModel:
-    """Compile `envs/assets/<scene>.xml` (one of SCENES, or "sawyer" for the arm alone)."""
-    if scene not in SCENES + ("sawyer",):
-        raise ValueError(f"scene: expected one of {SCENES + ('sawyer',)}, got {scene!r}")
+    """Compile `envs/assets/<scene>.xml` (a scene of `envs.TASKS`, or "sawyer" for the arm alone)."""
+    if not (ASSETS / f"{scene}.xml").is_file():
+        models = sorted(p.stem for p in ASSETS.glob("*.xml"))
+        raise ValueError(f"scene: expected the name of a model in {ASSETS} ({', '.join(models)}), got {scene!r}")
     return mujoco.MjModel.from_xml_path(str(ASSETS / f"{scene}.xml"))
 
 
@@ -63,12 +65,6 @@ class ArmKinematics(NamedTuple):
     site_rot: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
-
-
-def _quat_to_mat_np(q: np.ndarray) -> np.ndarray:
-    out = np.zeros(9)
-    mujoco.mju_quat2Mat(out, np.asarray(q, np.float64))
-    return out.reshape(3, 3)
 
 
 def arm_kinematics(m: mujoco.MjModel) -> ArmKinematics:
@@ -96,10 +92,10 @@ def arm_kinematics(m: mujoco.MjModel) -> ArmKinematics:
     f32 = lambda x: np.asarray(x, np.float64)  # cast to the dtype of q in fk
     return ArmKinematics(
         body_pos=f32(m.body_pos[chain]),
-        body_rot=f32(np.stack([_quat_to_mat_np(m.body_quat[b]) for b in chain])),
+        body_rot=f32(np.stack([geometry.quat_to_mat(np.asarray(m.body_quat[b], np.float64)) for b in chain])),
         joint_index=np.asarray(joint_index, np.int32),
         site_pos=f32(m.site_pos[site.id]),
-        site_rot=f32(_quat_to_mat_np(m.site_quat[site.id])),
+        site_rot=f32(geometry.quat_to_mat(np.asarray(m.site_quat[site.id], np.float64))),
         lower=f32(m.jnt_range[arm_ids, 0]),
         upper=f32(m.jnt_range[arm_ids, 1]),
     )
@@ -109,12 +105,6 @@ def arm_kinematics(m: mujoco.MjModel) -> ArmKinematics:
 def default_kinematics() -> ArmKinematics:
     """The chain of the project's Sawyer model (cached)."""
     return arm_kinematics(load_model("sawyer"))
-
-
-def _rot_z(a: jax.Array) -> jax.Array:
-    c, s = jnp.cos(a), jnp.sin(a)
-    z, o = jnp.zeros_like(a), jnp.ones_like(a)
-    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
 
 
 def fk(kin: ArmKinematics, q: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -130,7 +120,7 @@ def fk(kin: ArmKinematics, q: jax.Array) -> tuple[jax.Array, jax.Array]:
         rot = rot @ jnp.asarray(kin.body_rot[i], dtype)
         j = int(kin.joint_index[i])
         if j >= 0:
-            rot = rot @ _rot_z(q[j])
+            rot = rot @ geometry.yaw_rotation(q[j])
     pos = pos + rot @ jnp.asarray(kin.site_pos, dtype)
     rot = rot @ jnp.asarray(kin.site_rot, dtype)
     return pos, rot

@@ -31,6 +31,7 @@ suite can be run in pieces.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -40,10 +41,16 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+import envs
+import hsmm.scenes
+from armdn import model as M
+from armdn.checkpoint import restore_checkpoint
+from armdn.policy import make_policy, policy_params
+from armdn.scenes import Hyper, train_config
+from envs.core import MANIPULATION, TASKS, episode, replay_policy
 from experiments.bench import RESULTS_DIR, device_info, markdown_table, skipped, time_fn, write_json
+from hsmm import scene_planner
 
-SCENES = ("reach", "pick_place", "stack")
-HSMM_SCENES = ("pick_place", "stack")  # the hsmm skills are object-centric
 SUITES = {  # suite -> (MJX backend, batch sizes, horizon)
     "gpu": ("jax", (1, 64, 1024, 8192), 100),
     "cpu": ("warp", (1, 64, 512), 50),
@@ -56,16 +63,14 @@ def parse_scene_paths(items, what: str) -> dict[str, str]:
     out = {}
     for item in items or ():
         scene, sep, path = str(item).partition("=")
-        if not sep or scene not in SCENES or not path:
-            raise ValueError(f"{what}: expected SCENE=PATH with SCENE one of {SCENES}, got {item!r}")
+        if not sep or scene not in TASKS or not path:
+            raise ValueError(f"{what}: expected SCENE=PATH with SCENE one of {TASKS}, got {item!r}")
         out[scene] = path
     return out
 
 
 def hold_policy(env):
     """The raw-physics policy: the home joint targets, gripper open, every step (no computation)."""
-    import envs
-
     home = jnp.concatenate([jnp.asarray(env.home_qpos[:7]), jnp.zeros(1)]).astype(jnp.float32)
     return envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32), lambda p, o, c, k: (p, c)), home
 
@@ -73,13 +78,8 @@ def hold_policy(env):
 def armdn_policy(env, checkpoint: str = ""):
     """(Policy, params, weights): the auto-conditioned LSTM-MDN policy adapter, sampling, from a
     checkpoint of this scene, or freshly initialised (3 x 64 LSTM, 5 components, the sweep's size)."""
-    from armdn import model as M
-    from armdn import train as T
-    from armdn.policy import make_policy, policy_params
-    from experiments.armdn_paper import Hyper, train_config
-
     if checkpoint:
-        state, tcfg = T.restore_checkpoint(checkpoint)
+        state, tcfg = restore_checkpoint(checkpoint)
         if tcfg.model.n_phi != env.n_phi:
             raise ValueError(f"checkpoint {checkpoint}: a model with n_phi = {tcfg.model.n_phi}, the {env.name} "
                              f"scene has n_phi = {env.n_phi} (a checkpoint of another scene?)")
@@ -88,14 +88,6 @@ def armdn_policy(env, checkpoint: str = ""):
         tcfg = train_config("ac_lstm_mdn", env.name, Hyper())
         params = policy_params(M.init(jax.random.key(0), tcfg.model), M.identity_normalizer(tcfg.model))
     return make_policy(tcfg.model, how="sample"), params, checkpoint or "freshly initialised"
-
-
-def replay_policy():
-    """Open-loop replay of per-episode joint targets + gripper [horizon, 8] by step index."""
-    import envs
-
-    return envs.Policy(lambda p, o, k: jnp.zeros((), jnp.int32),
-                       lambda p, o, c, k: (p[jnp.minimum(c, p.shape[0] - 1)], c + 1))
 
 
 def episode_keys(n: int, seed: int = 0) -> jax.Array:
@@ -107,8 +99,6 @@ def make_run(env, policy, horizon: int, *, per_env: bool = False, actions: bool 
     """jit(params, keys [n]) -> (success [n], final qpos [n, nq]) (and the actions [n, horizon, 8]
     with `actions`) of one episode per key (`envs.core.episode` under vmap); `per_env`: params
     has a leading [n] axis, one per episode."""
-    from envs.core import episode
-
     def run(params, keys):
         traj = jax.vmap(lambda p, k: episode(env, policy, p, k, horizon), in_axes=(0 if per_env else None, 0))(
             params, keys)
@@ -129,8 +119,6 @@ def hsmm_plans(env, model, keys: jax.Array, n_runs: int) -> tuple[dict, jax.Arra
     per grasp mode, LQT, grasp orientation, IK over the episode's steps) from the reset states of
     the episodes (`envs.core.episode`'s reset key), the step before the plan is replayed; on the
     CPU for the first CPU_PLAN_CHUNK episodes (the batch is planned in such chunks)."""
-    from hsmm import scene_planner
-
     init = scene_planner.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
     n = int(keys.shape[0])
     chunk = min(n, CPU_PLAN_CHUNK) if jax.default_backend() == "cpu" else n
@@ -172,10 +160,10 @@ def bench_scene(env, batch: int, horizon: int, n_runs: int, armdn, plan_actions=
     # The same physics without the policy: every episode replays the actions armdn sent in it,
     # from the same reset, so the states (contacts included) are those of the closed loop.
     replay = make_run(env, replay_policy(), horizon, per_env=True)
-    same = timed("armdn's actions replayed", replay, closed(params, keys)[2])
+    same = timed("armdn's actions replayed", replay, {"actions": closed(params, keys)[2]})
     recs = [raw, arm, same]
     if plan_actions is not None:
-        recs.append(timed("hsmm plan replayed", replay, plan_actions[:batch, :horizon]))
+        recs.append(timed("hsmm plan replayed", replay, {"actions": plan_actions[:batch, :horizon]}))
     else:
         recs.append(skipped(f"{scene} hsmm plan replayed {backend}", hsmm_reason, sizes))
     for r in recs[1:]:
@@ -194,8 +182,6 @@ def case_key(scene: str, backend: str, batch: int, horizon: int) -> str:
 
 def bench_c(scene: str, horizon: int, n_runs: int, checkpoint: str = "") -> list[dict]:
     """C MuJoCo, one thread, batch 1: fixed targets, and the armdn policy called per step."""
-    import envs
-
     env = envs.make(scene, impl="warp" if jax.default_backend() == "cpu" else "jax", max_batch=1, horizon=horizon)
     m, d = env.mj_model, mujoco.MjData(env.mj_model)
     pol, params, _ = armdn_policy(env, checkpoint)
@@ -236,8 +222,6 @@ def bench_c(scene: str, horizon: int, n_runs: int, checkpoint: str = "") -> list
 
 def load_done(path: Path, resume: bool) -> list[dict]:
     """The records of an earlier run to keep (`resume`), after checking they come from this device."""
-    import json
-
     if not resume or not path.exists():
         return []
     try:
@@ -252,16 +236,13 @@ def load_done(path: Path, resume: bool) -> list[dict]:
     return [r for r in records if "case" in r]
 
 
-def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=None, checkpoints=None,
+def run(suite: str = "cpu", out_dir: str | None = None, scenes=TASKS, batches=None, checkpoints=None,
         hsmm_skills=None, resume: bool = False) -> list[dict]:
     """Run the suite's cases (scene x batch) and write `<out>/closed_loop_<suite>.json` after each.
 
     checkpoints / hsmm_skills: {scene: path} of armdn checkpoints / `hsmm.scenes.save_model` files
     (a scene without a checkpoint uses fresh weights; without skills its hsmm rows are skipped).
     resume: keep the cases already in the JSON (same device kind) and run only the others."""
-    import envs
-    import hsmm.scenes
-
     if suite not in SUITES:
         raise ValueError(f"suite: expected one of {sorted(SUITES)}, got {suite!r}")
     checkpoints, hsmm_skills = dict(checkpoints or {}), dict(hsmm_skills or {})
@@ -270,11 +251,11 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
     if min(batches) < 1:
         raise ValueError(f"batches: expected sizes >= 1, got {batches}")
     for what, paths in (("checkpoints", checkpoints), ("hsmm_skills", hsmm_skills)):
-        bad = {s: p for s, p in paths.items() if s not in SCENES or not Path(p).exists()}
+        bad = {s: p for s, p in paths.items() if s not in TASKS or not Path(p).exists()}
         if bad:
             raise ValueError(f"{what}: unknown scene or missing path: {bad}")
-    if set(hsmm_skills) - set(HSMM_SCENES):
-        raise ValueError(f"hsmm_skills: the hsmm skills exist for {HSMM_SCENES}, got {sorted(hsmm_skills)}")
+    if set(hsmm_skills) - set(MANIPULATION):
+        raise ValueError(f"hsmm_skills: the hsmm skills exist for {MANIPULATION}, got {sorted(hsmm_skills)}")
     models = {s: hsmm.scenes.load_model(p) for s, p in hsmm_skills.items()}  # a corrupt file fails here, before any run
     for s, m in models.items():
         if m.scene != s:
@@ -294,7 +275,7 @@ def run(suite: str = "cpu", out_dir: str | None = None, scenes=SCENES, batches=N
             continue
         env = envs.make(scene, impl=impl, max_batch=max(todo), horizon=horizon)
         armdn = armdn_policy(env, checkpoints.get(scene, ""))
-        plans, reason = None, ("the hsmm skills are object-centric (pick_place, stack)" if scene not in HSMM_SCENES
+        plans, reason = None, ("the hsmm skills are object-centric (pick_place, stack)" if scene not in MANIPULATION
                                else f"no hsmm skills file for {scene} (--hsmm-skills {scene}=PATH)")
         if scene in models:
             t0 = time.perf_counter()
@@ -323,7 +304,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--suite", default="cpu", choices=sorted(SUITES))
     p.add_argument("--out", default=None, help="output folder (default experiments/results/bench)")
-    p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
+    p.add_argument("--scenes", nargs="+", default=list(TASKS), choices=TASKS)
     p.add_argument("--batches", nargs="+", type=int, default=None, help="override the suite's batch sizes")
     p.add_argument("--checkpoints", nargs="+", default=(), metavar="SCENE=PATH",
                    help="armdn checkpoints per scene (default: freshly initialised weights)")

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -35,7 +36,8 @@ from jax import lax
 
 import hsmm
 from experiments import bench
-from hsmm import inference
+from hsmm import kernels
+from lfd_common.io import write_json_atomic
 
 CPU_SIZES = ((200, 10, 40), (1000, 20, 100))
 # A compiled Cython/Eigen HSMM's timings (forward-backward messages, Viterbi), ms: measured
@@ -141,7 +143,7 @@ def _jitted(name: str):
 
 
 def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
-    from tests.hsmm import reference as ref  # the explicit numpy recursion of the tests
+    from tests.hsmm import reference as ref  # the tests' numpy recursion; tests/ is not installed with the package
 
     explicit = {"forward": ref.forward_ref, "posterior": ref.posterior_ref, "viterbi": ref.viterbi_ref}
     records = []
@@ -202,16 +204,9 @@ def write_results(suite: str, records: Sequence[dict[str, Any]], out_dir: str | 
     path = bench.write_json(f"hsmm_kernels_{suite}", records, out_dir)
     if suite != "cpu":
         return path
-    import json
-    import tempfile
-
     doc = json.loads(path.read_text())
     doc["external_reference"] = external_reference(records)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(doc, f, indent=1, default=float)
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(path, doc)
 
 
 def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4,
@@ -272,7 +267,7 @@ def _kernel(name: str, layout: str | None = None, unroll: int | None = None):
     """The public kernel, or (with a layout) the jitted forward / Viterbi kernel of that layout."""
     if layout is None:
         return _public(name)
-    k = {"forward": inference._forward_kernel, "viterbi": inference._viterbi_kernel}[name]
+    k = {"forward": kernels.forward_kernel, "viterbi": kernels.viterbi_kernel}[name]
     return lambda p, x, m=None, n=None: k(p, x, jnp.ones(x.shape[0], bool) if m is None else m,
                                           x.shape[0] if n is None else n, censored=False, layout=layout, unroll=unroll)
 
@@ -315,7 +310,7 @@ def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
             continue
         layout_used = layout or (PUBLIC_LAYOUT if name != "posterior" else "shifted")
         if layout_used == "auto":  # what `_segment_scan` picks on this platform
-            layout_used = inference._auto_layout(jax.default_backend())
+            layout_used = kernels.auto_layout(jax.default_backend())
         counts = _counts(name, T, K, D, B, layout=layout_used)
         floor = max(counts["flops"] / ceilings["flops_per_s"], counts["transcendentals"] / ceilings["exp_per_s"],
                     counts["bytes_floor"] / ceilings["bytes_per_s"])

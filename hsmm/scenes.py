@@ -40,21 +40,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import data, expert, sawyer
+from envs.core import ABOVE, MANIPULATION, SIDE
+from envs.expert import PHASE_NAMES
 from hsmm import gaussian, learn, tpgmm
+from lfd_common import geometry
+from lfd_common.io import savez_atomic
 
-SCENES = ("pick_place", "stack")
-SKILL_NAMES = ("reach", "grasp", "transport", "place", "release")
 D_DATA = 5  # (x, y, z, gripper, rotation progress)
-ABOVE, SIDE = 0, 1
 MODE_SHARE = 0.25  # a state belongs to a grasp mode when at least this share of its data has that mode
 MAX_DEMOS = 50  # demonstrations per scene the skills are learned from, at most
 INLIER_ANGLE = 0.25  # rad: demonstrations' grasp rotations this close to their medoid enter its mean
 
 
 def check_scene(scene: str) -> str:
-    """Return `scene` if it is one of SCENES; ValueError naming `scene` otherwise."""
-    if scene not in SCENES:
-        raise ValueError(f"scene: expected one of {SCENES}, got {scene!r}")
+    """Return `scene` if it is one of MANIPULATION; ValueError naming `scene` otherwise."""
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: expected one of {MANIPULATION}, got {scene!r}")
     return scene
 
 
@@ -86,11 +87,6 @@ def load_demos(scene: str, path: str | Path, n: int = MAX_DEMOS) -> data.Demos:
                         ("phase_names", "frame_names") else x for k, x in demos._asdict().items()))
 
 
-def rotation_angle(r0: jax.Array, r1: jax.Array) -> jax.Array:
-    """Geodesic angle between rotations: arccos((tr(R0^T R1) - 1) / 2)."""
-    return jnp.arccos(jnp.clip((jnp.trace(r0.T @ r1) - 1.0) / 2.0, -1.0, 1.0))
-
-
 def task_space(demos: data.Demos) -> np.ndarray:
     """World data xi_t = (FK position of the joint targets [3], gripper command, rotation progress s) [N, T, 5].
 
@@ -105,8 +101,8 @@ def task_space(demos: data.Demos) -> np.ndarray:
     first_grasp = np.argmax(phase == 1, axis=1)
     rg = rot[jnp.arange(q.shape[0]), first_grasp]
     r0 = rot[:, 0]
-    ang = jax.vmap(jax.vmap(rotation_angle, (None, 0)))(r0, rot)
-    total = jax.vmap(rotation_angle)(r0, rg)
+    ang = jax.vmap(jax.vmap(geometry.rotation_angle, (None, 0)))(r0, rot)
+    total = jax.vmap(geometry.rotation_angle)(r0, rg)
     s = jnp.clip(ang / jnp.maximum(total, 1e-6)[:, None], 0.0, 1.0)
     return np.concatenate([np.asarray(pos), np.asarray(demos.action[..., 7:8]), np.asarray(s)[..., None]],
                           axis=-1).astype(np.float32)
@@ -172,7 +168,7 @@ def segment(x: np.ndarray, phase: np.ndarray, lengths: np.ndarray, label: int):
     for n in range(len(lengths)):
         idx = np.flatnonzero(phase[n, :lengths[n]] == label)
         if idx.size == 0 or np.any(np.diff(idx) != 1):
-            raise ValueError(f"demos: demonstration {n} has phase {label} ({SKILL_NAMES[label]}) "
+            raise ValueError(f"demos: demonstration {n} has phase {label} ({PHASE_NAMES[label]}) "
                              f"{'missing' if idx.size == 0 else 'in several pieces'}")
         rows.append(x[n, idx])
         lens.append(idx.size)
@@ -192,7 +188,7 @@ class SceneModel(NamedTuple):
 
     Fields:
       scene: "pick_place" or "stack".
-      skills: the 5 Skills in SKILL_NAMES order (frames `skill_frames(scene)`).
+      skills: the 5 Skills in PHASE_NAMES order (frames `skill_frames(scene)`).
       side_fraction: per skill, [K_j] the fraction of the data that state k explains (hard
         assignment by emission likelihood) coming from side-grasp demonstrations.
       log_likelihood: per skill, the EM log-likelihood trace [n_iter + 1].
@@ -221,7 +217,7 @@ def learn_skills(scene: str, demos: data.Demos, n_states=(10, 3, 6, 3, 6), *, n_
     names = tuple(str(n) for n in demos.frame_names)
     frames = skill_frames(scene)
     skills, side, lls = [], [], []
-    for j, name in enumerate(SKILL_NAMES):
+    for j, name in enumerate(PHASE_NAMES):
         xs, ls = segment(x, phase, lengths, j)
         idx = [names.index(f) for f in frames[name]]
         fr = frames5(np.asarray(demos.frames_A)[:, idx], np.asarray(demos.frames_b)[:, idx])
@@ -271,7 +267,7 @@ def save_model(path: str | Path, model: SceneModel) -> Path:
                         "end_states": list(sk.end_states), "max_duration": int(sk.max_duration)})
     meta = {"format": MODEL_FORMAT, "scene": model.scene, "frame_names": list(model.frame_names), "skills": statics}
     arrays["grasp_rotation"] = np.asarray(model.grasp_rotation, np.float32)
-    return data.savez_atomic(path, {"meta": np.asarray(json.dumps(meta)), **arrays})
+    return savez_atomic(path, {"meta": np.asarray(json.dumps(meta)), **arrays})
 
 
 def load_model(path: str | Path) -> SceneModel:
@@ -303,8 +299,8 @@ def load_model(path: str | Path) -> SceneModel:
             skills.append(sk)
             side.append(arrays[f"{j}/side_fraction"])
             lls.append(arrays[f"{j}/log_likelihood"])
-        if len(skills) != len(SKILL_NAMES):
-            raise ValueError(f"{len(skills)} skills, expected {len(SKILL_NAMES)} ({SKILL_NAMES})")
+        if len(skills) != len(PHASE_NAMES):
+            raise ValueError(f"{len(skills)} skills, expected {len(PHASE_NAMES)} ({PHASE_NAMES})")
         rot = np.asarray(arrays["grasp_rotation"])
         if rot.shape != (2, 3, 3) or not np.all(np.isfinite(rot)):
             raise ValueError(f"grasp_rotation: expected finite [2, 3, 3], got shape {rot.shape}")

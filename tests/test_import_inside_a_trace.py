@@ -1,12 +1,12 @@
-"""Every library module can be imported for the first time inside a jit trace (functions import
-lazily) without leaving a tracer behind as a module-level constant."""
+"""Every library module can be imported for the first time inside a jit trace (its imports run
+there too) without leaving a tracer behind as a module-level constant."""
 
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("armdn", "envs", "hsmm")
+PACKAGES = ("armdn", "envs", "hsmm", "lfd_common")
 
 CHECK = """
 import importlib, sys
