@@ -10,7 +10,7 @@
 # Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch]] (variants
 # comma-separated: those of one head train as one program; `--hold-steps`, default 0; the
 # last three default to HIDDEN, STEPS, BATCH); LR, SCHEDULE (constant / cosine), SEEDS,
-# EPISODES set the rest; DEMOS names a
+# EPISODES and LRS set the rest; DEMOS names a
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
 # summaries and the logs. Deterministic GPU ops (XLA_FLAGS) so a rerun gives the same table.
@@ -24,6 +24,7 @@ LR=${LR:-1e-3}
 SEEDS=${SEEDS:-3}
 SCHEDULE=${SCHEDULE:-constant}
 BATCH=${BATCH:-16}
+LRS=${LRS:-1}                  # learning-rate multipliers trained together (--lr-scales), space-separated
 NMAX=${NMAX:-200}
 start=$(date +%s)
 if [ -d .whl ]; then
@@ -55,7 +56,7 @@ for c in $CELLS; do
   h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}
   tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b"
   timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
-    --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$LR" --lr-schedule "$SCHEDULE" \
+    --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$LR" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
     --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
     --demos-dir "$D" --out "$R/$tag" > "$L/sweep_$tag.log" 2>&1 &
 done
