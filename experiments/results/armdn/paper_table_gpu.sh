@@ -7,9 +7,9 @@
 #   CELLS="paper:pick_place:ac_lstm_mdn:200 paper:stack:ac_lstm_mdn:200:124" \
 #     bash experiments/results/armdn/paper_table_gpu.sh
 #
-# Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch]] (variants
+# Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch[:lr]]] (variants
 # comma-separated: those of one head train as one program; `--hold-steps`, default 0; the
-# last three default to HIDDEN, STEPS, BATCH); LR, SCHEDULE (constant / cosine), SEEDS,
+# last four default to HIDDEN, STEPS, BATCH, LR); LR, SCHEDULE (constant / cosine), SEEDS,
 # EPISODES and LRS set the rest; DEMOS names a
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
@@ -52,11 +52,11 @@ cp "$D"/*.summary.json "$L"/ 2>/dev/null
 
 left=$(( LIMIT - ($(date +%s) - start) - 20 ))
 for c in $CELLS; do
-  IFS=: read -r p s v n h w k b <<< "$c"
-  h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}
-  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b"
+  IFS=: read -r p s v n h w k b r <<< "$c"
+  h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}; r=${r:-$LR}
+  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r"
   timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
-    --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$LR" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
+    --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$r" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
     --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
     --demos-dir "$D" --out "$R/$tag" > "$L/sweep_$tag.log" 2>&1 &
 done
