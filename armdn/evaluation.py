@@ -9,7 +9,6 @@ intervals: `lfd_common.stats.success_summary`.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -21,8 +20,9 @@ import numpy as np
 import envs
 from armdn import train as T
 from armdn.policy import make_policy, policy_params
-from envs.core import MANIPULATION, block_goal, block_goal_distance, episode
-from lfd_common.sharding import run_sweep, sweep_mesh
+from envs.core import MANIPULATION, block_goal, block_goal_distance
+from envs.run import episode_chunks
+from lfd_common.sharding import sweep_mesh
 
 # evaluation horizons (control steps), each longer than every demonstration of the scene
 EVAL_HORIZON = {"reach": 160, "pick_place": 360, "stack": 360}
@@ -116,13 +116,13 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
              progress: Callable[[int], None] | None = None, keep: int = 0, mesh=None) -> tuple[EvalResult, dict]:
     """Roll every seed's policy out on the same `n_episodes` episodes, in chunks of `batch`.
 
-    On one device every chunk runs all S seeds in one program (`rollout_seeds`: S x batch
-    episodes side by side). With several devices (or a given `mesh` with a 'sweep' axis) each
-    chunk's episodes are sharded over the devices (`rollout_chunk`), one seed at a time; the
-    episodes and results are the same either way.
+    On one device every chunk runs all S seeds in one program (`envs.run.episode_chunks` with
+    params_axis "seed": S x batch episodes side by side). With several devices (or a given `mesh`
+    with a 'sweep' axis) each chunk's episodes are sharded over the devices, one seed at a time;
+    the episodes and results are the same either way.
 
-    Episodes are `envs.rollout` episodes of key(seed) chunk by chunk (chunk c uses
-    fold_in(key(seed), c)), so every seed and method sees the same resets and schedules.
+    Chunk c holds the `envs.rollout` episodes of fold_in(key(seed), c) (episode keys
+    split(fold_in(key(seed), c), batch)), so every seed and method sees the same resets and schedules.
     `keep` > 0 returns the first `keep` trajectories of every seed (for plots; leading axes
     [S, keep]) in the second output.
     """
@@ -139,19 +139,22 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
     policy = make_policy(config.model, how=how)
     all_params = policy_params(states.params, states.norm)
     n_chunks = math.ceil(n_episodes / batch)
+    keys = jnp.concatenate([jax.random.split(jax.random.fold_in(jax.random.key(seed), c), batch)
+                            for c in range(n_chunks)])
+    if together:
+        chunks = episode_chunks(env, policy, all_params, keys, params_axis="seed", max_batch=batch)
+    else:
+        per_seed = [episode_chunks(env, policy, jax.tree.map(lambda x: jnp.asarray(x[s]), all_params), keys,
+                                   max_batch=batch, mesh=mesh) for s in range(n_seeds)]
+        chunks = ((parts[0][0], parts[0][1], jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]),
+                                                          *(t for _, _, t in parts)))
+                  for parts in zip(*per_seed))
     succ = np.zeros((n_seeds, n_chunks * batch), bool)
     dist = np.zeros((n_seeds, n_chunks * batch))
     kept: dict[str, Any] = {}
     stages: dict[str, np.ndarray] = {}
-    for c in range(n_chunks):
-        key = jax.random.fold_in(jax.random.key(seed), c)
-        if together:
-            trajs = rollout_seeds(env, policy, all_params, key, batch)
-        else:
-            per_seed = [rollout_chunk(env, policy, jax.tree.map(lambda x: jnp.asarray(x[s]), all_params), key,
-                                      batch, mesh) for s in range(n_seeds)]
-            trajs = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *per_seed)
-        sl = slice(c * batch, (c + 1) * batch)
+    for lo, hi, trajs in chunks:
+        sl = slice(lo, hi)
         for s in range(n_seeds):
             traj = jax.tree.map(lambda x: np.asarray(x[s]), trajs)
             succ[s, sl] = traj.success[:, -1]
@@ -160,7 +163,7 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
                 phi = np.concatenate([traj.obs["phi"], traj.final_obs["phi"][:, None]], 1)
                 for k, v in task_stages(scene, phi, traj.final_obs["gripper"][:, 0], succ[s, sl]).items():
                     stages.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
-        if c == 0 and keep:
+        if lo == 0 and keep:
             kept = {"ee_pos": trajs.obs["ee_pos"][:, :keep], "goal": trajs.goal[:, :keep],
                     "phi": trajs.obs["phi"][:, :keep], "qpos": trajs.obs["qpos"][:, :keep],
                     "gripper": trajs.action[:, :keep, :, 7]}
@@ -189,37 +192,3 @@ def stage_line(summary: dict[str, Any]) -> str:
     line = " > ".join(f"{k} {100 * summary[k]:.1f}%" for k in STAGES)
     err = summary["xy_err_cm_median_grasped"]
     return line + ("" if err is None else f"; grasped blocks end {err:.1f} cm (median, xy) from the goal")
-
-
-@functools.lru_cache(maxsize=8)
-def _seeds_rollout(env, policy, n: int):
-    horizon = env.config.horizon
-
-    def run(params, key):
-        keys = jax.random.split(key, n)
-        return jax.vmap(lambda p: jax.vmap(lambda k: episode(env, policy, p, k, horizon))(keys))(params)
-
-    return jax.jit(run)
-
-
-def rollout_seeds(env, policy, params, key: jax.Array, n: int):
-    """The `n` episodes of `envs.rollout(env, policy, params_s, key, n)` for every seed s of
-    `params` (leaves with a leading seed axis S) in one jit(vmap(vmap(episode))): a Trajectory
-    with leading axes [S, n] (numpy). Episode i starts from split(key, n)[i] for every seed.
-    The env must hold S * n worlds (`max_batch`, for the Warp backend's contact buffer)."""
-    n_seeds = int(jax.tree.leaves(params)[0].shape[0])
-    if env.impl == "warp" and n_seeds * n * env.contacts_per_env > env.naconmax:
-        raise ValueError(f"n: {n_seeds} seeds x {n} episodes need naconmax >= "
-                         f"{n_seeds * n * env.contacts_per_env}, the env has {env.naconmax}")
-    return jax.tree.map(np.asarray, _seeds_rollout(env, policy, int(n))(params, key))
-
-
-def rollout_chunk(env, policy, params, key: jax.Array, n: int, mesh=None):
-    """The `n` episodes of `envs.rollout(env, policy, params, key, n)` (episode i starts from
-    split(key, n)[i]); with a mesh, the episodes are sharded over its 'sweep' axis
-    (`lfd_common.sharding.run_sweep`, params replicated) and gathered as numpy arrays."""
-    if mesh is None:
-        return envs.rollout(env, policy, params, key, n, env.config.horizon)[0]
-    horizon = env.config.horizon
-    return run_sweep(lambda p, k: episode(env, policy, p, k, horizon), params, jax.random.split(key, n),
-                     in_axes=(None, 0), mesh=mesh)

@@ -19,7 +19,8 @@ if not os.environ.get("DISPLAY") and ctypes.util.find_library("EGL"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 from envs import pick_place, reach, stack
-from envs.core import GRASP_MODES, PROTOCOLS, TASKS, Env, EnvConfig, Policy, State, Trajectory, default_impl, rollout
+from envs.core import GRASP_MODES, PROTOCOLS, TASKS, Env, EnvConfig, Policy, State, default_impl
+from envs.run import Trajectory, rollout
 
 __all__ = ["GRASP_MODES", "PROTOCOLS", "TASKS", "Env", "EnvConfig", "Policy", "State", "Trajectory", "default_config",
            "default_impl", "make", "protocol_overrides", "rollout", "state_dims"]

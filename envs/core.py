@@ -1,4 +1,4 @@
-"""Scene machinery shared by reach / pick_place / stack: State, the Env base, backends, rollout.
+"""Scene machinery shared by reach / pick_place / stack: State, the Env base, backends, policies.
 
 An env is a pure pair `reset(key) -> State`, `step(state, action) -> State` over one scene
 (batch with `jax.vmap`). The simulator is MJX with either backend, chosen by `config.impl`:
@@ -19,7 +19,6 @@ ranges) + 1 gripper command in [0, 1] (0 open, 1 closed). Each `step` holds the 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -383,79 +382,3 @@ def world_frame() -> tuple[jax.Array, jax.Array]:
 def stack_frames(*frames: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
     return (jnp.stack([a for a, _ in frames]).astype(jnp.float32),
             jnp.stack([b for _, b in frames]).astype(jnp.float32))
-
-
-# --------------------------------------------------------------------------- rollout
-class Trajectory(NamedTuple):
-    """A batch of rollouts (E envs, T = horizon steps).
-
-    Attributes:
-      obs: dict of [E, T, ...]: the observation the policy acted on at each step.
-      action: [E, T, 8] the actions.
-      reward: [E, T] reward after each step.
-      done: [E, T] done after each step.
-      success: [E, T] the success metric after each step.
-      goal: [E, T, 3] the current goal after each step (schedule applied).
-      final_obs: dict of [E, ...] the observation after the last step.
-    """
-
-    obs: dict[str, jax.Array]
-    action: jax.Array
-    reward: jax.Array
-    done: jax.Array
-    success: jax.Array
-    goal: jax.Array
-    final_obs: dict[str, jax.Array]
-
-
-def episode(env: Env, policy: Policy, params: Any, key: jax.Array, horizon: int) -> Trajectory:
-    """One episode: reset, then `horizon` policy steps in a lax.scan (unbatched)."""
-    k_reset, k_init, k_run = jax.random.split(key, 3)
-    state = env.reset(k_reset)
-    carry = policy.init(params, state.obs, k_init)
-
-    def body(c, k):
-        state, carry = c
-        action, carry = policy.apply(params, state.obs, carry, k)
-        nxt = env.step(state, jnp.asarray(action, jnp.float32))
-        out = (state.obs, action, nxt.reward, nxt.done, nxt.metrics["success"], nxt.info["goal"])
-        return (nxt, carry), out
-
-    (state, _), (obs, act, rew, done, succ, goal) = jax.lax.scan(
-        body, (state, carry), jax.random.split(k_run, horizon))
-    return Trajectory(obs, act, rew, done, succ, goal, state.obs)
-
-
-@functools.lru_cache(maxsize=32)
-def _compiled_rollout(env: Env, policy: Policy, n_envs: int, horizon: int):
-    def run(params, key):
-        keys = jax.random.split(key, n_envs)
-        traj = jax.vmap(lambda k: episode(env, policy, params, k, horizon))(keys)
-        metrics = {
-            "success": traj.success[:, -1],
-            "success_rate": jnp.mean(traj.success[:, -1].astype(jnp.float32)),
-            "return": jnp.sum(traj.reward, axis=1),
-        }
-        return traj, metrics
-
-    return jax.jit(run)
-
-
-def rollout(env: Env, policy: Policy, params: Any, key: jax.Array, n_envs: int, horizon: int | None = None):
-    """Roll `policy` out in `n_envs` independent episodes: jit(vmap(reset + lax.scan(step))).
-
-    Returns (Trajectory with leading axes [n_envs, horizon], metrics) where metrics has
-    "success" [n_envs] (success at the last step), "success_rate" [] and "return" [n_envs].
-    The env applies its own goal-change schedule inside `step`. Compiled functions are cached
-    per (env, policy, n_envs, horizon).
-    """
-    horizon = env.config.horizon if horizon is None else horizon
-    if not (callable(getattr(policy, "init", None)) and callable(getattr(policy, "apply", None))):
-        raise ValueError(f"policy: expected a Policy(init, apply) of two functions, got {type(policy).__name__}")
-    policy = Policy(policy.init, policy.apply)
-    if int(n_envs) < 1 or int(horizon) < 1:
-        raise ValueError(f"n_envs, horizon: expected >= 1, got {n_envs}, {horizon}")
-    if env.impl == "warp" and n_envs * env.contacts_per_env > env.naconmax:
-        raise ValueError(f"n_envs: {n_envs} envs need naconmax >= {n_envs * env.contacts_per_env}, "
-                         f"the env has {env.naconmax} (make it with a larger max_batch or naconmax)")
-    return _compiled_rollout(env, policy, int(n_envs), int(horizon))(params, key)

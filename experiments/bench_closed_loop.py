@@ -5,8 +5,8 @@
         --hsmm-skills pick_place=skills_pick_place.npz stack=skills_stack.npz [--resume]
 
 For each scene and batch size (gpu: 1, 64, 1024, 8192; cpu: 1, 64, 512) it times one jitted
-program of `horizon` steps of reset + (policy -> env.step) per episode (`envs.core.episode` under
-`jax.vmap`), compile apart. Episode i is the same episode at every batch size (`episode_keys`).
+program of `horizon` steps of reset + (policy -> env.step) per episode (`envs.run.run_episodes`),
+compile apart. Episode i is the same episode at every batch size (`episode_keys`).
 
 - "raw MJX": the home joint targets held (no computation): the physics limit of this design,
   the baseline of `fraction_of_raw` = throughput / raw throughput;
@@ -47,7 +47,8 @@ from armdn import model as M
 from armdn.checkpoint import restore_checkpoint
 from armdn.policy import make_policy, policy_params
 from armdn.scenes import Hyper, train_config
-from envs.core import MANIPULATION, TASKS, episode, replay_policy
+from envs.core import MANIPULATION, TASKS, replay_policy
+from envs.run import run_episodes
 from experiments.bench import RESULTS_DIR, device_info, markdown_table, skipped, time_fn, write_json
 from hsmm import scene_planner
 
@@ -95,18 +96,6 @@ def episode_keys(n: int, seed: int = 0) -> jax.Array:
     return jax.random.split(jax.random.key(seed), max(n, 8192))[:n]
 
 
-def make_run(env, policy, horizon: int, *, per_env: bool = False, actions: bool = False):
-    """jit(params, keys [n]) -> (success [n], final qpos [n, nq]) (and the actions [n, horizon, 8]
-    with `actions`) of one episode per key (`envs.core.episode` under vmap); `per_env`: params
-    has a leading [n] axis, one per episode."""
-    def run(params, keys):
-        traj = jax.vmap(lambda p, k: episode(env, policy, p, k, horizon), in_axes=(0 if per_env else None, 0))(
-            params, keys)
-        return traj.success[:, -1], traj.final_obs["qpos"], *((traj.action,) if actions else ())
-
-    return jax.jit(run)
-
-
 # On the CPU, XLA never returned (idle, no error) from one plan_batch of 512 episodes; 64 at a
 # time works (hsmm-scenes also plans in chunks of 64 there). The GPU plans 8192 at once.
 CPU_PLAN_CHUNK = 64
@@ -117,7 +106,7 @@ def hsmm_plans(env, model, keys: jax.Array, n_runs: int) -> tuple[dict, jax.Arra
 
     What is timed: the batched `hsmm.scene_planner.plan_batch` (cascade + modified Viterbi
     per grasp mode, LQT, grasp orientation, IK over the episode's steps) from the reset states of
-    the episodes (`envs.core.episode`'s reset key), the step before the plan is replayed; on the
+    the episodes (`envs.run.episode`'s reset key), the step before the plan is replayed; on the
     CPU for the first CPU_PLAN_CHUNK episodes (the batch is planned in such chunks)."""
     init = scene_planner.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
     n = int(keys.shape[0])
@@ -146,7 +135,10 @@ def bench_scene(env, batch: int, horizon: int, n_runs: int, armdn, plan_actions=
     keys = episode_keys(batch)
     sizes = {"batch": batch, "horizon": horizon}
 
-    def timed(name, fn, params):
+    def timed(name, policy, params, params_axis=None):
+        # the program timed: the episodes, reduced to their final success and joint positions
+        fn = jax.jit(lambda p, k: (lambda t: (t.success[:, -1], t.final_obs["qpos"]))(
+            run_episodes(env, policy, p, k, horizon, params_axis=params_axis)))
         rec = time_fn(f"{scene} {name} {backend}", fn, params, keys, n_runs=n_runs, n_warmup=1, sizes=sizes,
                       scene=scene, backend=backend, policy=name)
         rec["env_steps_per_s"] = batch * horizon / rec["median_s"]
@@ -154,16 +146,16 @@ def bench_scene(env, batch: int, horizon: int, n_runs: int, armdn, plan_actions=
 
     hold, home = hold_policy(env)
     pol, params, weights = armdn
-    closed = make_run(env, pol, horizon, actions=True)
-    raw, arm = timed("raw MJX", make_run(env, hold, horizon), home), timed("armdn", closed, params)
+    raw, arm = timed("raw MJX", hold, home), timed("armdn", pol, params)
     arm["weights"] = weights
     # The same physics without the policy: every episode replays the actions armdn sent in it,
     # from the same reset, so the states (contacts included) are those of the closed loop.
-    replay = make_run(env, replay_policy(), horizon, per_env=True)
-    same = timed("armdn's actions replayed", replay, {"actions": closed(params, keys)[2]})
+    sent = run_episodes(env, pol, params, keys, horizon).action
+    same = timed("armdn's actions replayed", replay_policy(), {"actions": sent}, "episode")
     recs = [raw, arm, same]
     if plan_actions is not None:
-        recs.append(timed("hsmm plan replayed", replay, {"actions": plan_actions[:batch, :horizon]}))
+        recs.append(timed("hsmm plan replayed", replay_policy(), {"actions": plan_actions[:batch, :horizon]},
+                          "episode"))
     else:
         recs.append(skipped(f"{scene} hsmm plan replayed {backend}", hsmm_reason, sizes))
     for r in recs[1:]:

@@ -27,7 +27,7 @@ et al.) in the Sawyer scenes, with `experiments/hsmm_skills_demo.py`'s structure
    at least 25% of a mode belongs to it), LQT (`hsmm.lqt.track`) for a smooth path, the learned
    grasp orientation of that mode at the episode's object frame (A_obj R_rel, slerped from R_0
    by s), IK (`envs.sawyer.ik_path`), and an open-loop replay of the joint targets + gripper
-   commands by step index (`hsmm.scene_planner.plan_batch`, `hsmm.scene_planner.run_episodes`).
+   commands by step index (`hsmm.scene_planner.plan_batch`, `hsmm.scene_planner.replay`).
    When the target moves mid-episode (`--protocol paper`: in every episode, once the block is
    lifted 2 cm; `--goal-change-prob P`: at a random time), the skills after the grasp are
    planned again from the episode's state at the moved target (`--replan true`, the default;

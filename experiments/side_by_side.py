@@ -46,6 +46,7 @@ from armdn import train as T
 from armdn.policy import make_policy, policy_params
 from envs import data
 from envs.core import MANIPULATION
+from envs.run import run_episodes
 from hsmm import scene_planner
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
@@ -155,18 +156,8 @@ def armdn_episodes(tcfg, state, scene: str, reset_keys, batch: int, env=None):
     env = scene_planner.make_env(scene, batch) if env is None else env
     pol = make_policy(tcfg.model, how="mean")
     params = policy_params(state.params, state.norm)
-    n = int(reset_keys.shape[0])
-    succ, dist = [], []
-    for lo in range(0, n, batch):
-        keys = reset_keys[lo:lo + batch]
-        m = int(keys.shape[0])
-        if m < batch and n > batch:
-            keys = jax.numpy.concatenate([keys, reset_keys[:batch - m]])
-        tiled = jax.tree.map(lambda x: jax.numpy.broadcast_to(x, (keys.shape[0],) + x.shape), params)
-        ep = scene_planner.run_episodes(env, pol, tiled, keys)
-        succ.append(np.asarray(ep.success)[:m])
-        dist.append(np.asarray(ep.final_dist)[:m])
-    return np.concatenate(succ), np.concatenate(dist)
+    ep = scene_planner.episodes_of(env, run_episodes(env, pol, params, reset_keys, exact_reset=True, max_batch=batch))
+    return np.asarray(ep.success), np.asarray(ep.final_dist)
 
 
 def hsmm_demos_apart(h: dict[str, Any], scene: str, eval_phi0) -> dict[str, Any]:

@@ -18,7 +18,7 @@ Guo et al.) in the scenes of `envs`, batched over episodes:
    the episode's object frame (R_g = A_obj R_rel, `SceneModel.grasp_rotation`), slerped from
    the home orientation R_0 by s, and IK (`envs.sawyer.ik_path`): joint targets + gripper
    commands per control step.
-3. Execution (`run_episodes` with `envs.core.replay_policy`): an open-loop replay of those actions by step
+3. Execution (`replay`, with `envs.core.replay_policy`): an open-loop replay of those actions by step
    index, each episode reset with its own key, so that the plans made from its reset state are
    replayed in the same episode.
 4. Replanning when the target moves (`hsmm.scene_replan`): the episodes run their reset plans,
@@ -43,6 +43,7 @@ import numpy as np
 import envs
 from envs import expert, sawyer
 from envs.core import MANIPULATION, SIDE, block_goal_distance, replay_policy
+from envs.run import Trajectory, run_episodes
 from hsmm import lqt, sequence
 from hsmm.scenes import D_DATA, MODE_SHARE, SceneModel, check_scene, frames5
 from lfd_common import geometry
@@ -224,45 +225,19 @@ class Episodes(NamedTuple):
     ee_pos: jax.Array
 
 
-@functools.lru_cache(maxsize=8)
-def _compiled_episodes(env, policy, horizon: int):
-    def one(params, key):
-        state = env.reset(key)
-        carry = policy.init(params, state.obs, jax.random.fold_in(key, 1))
-
-        def body(c, k):
-            s, pc = c
-            a, pc = policy.apply(params, s.obs, pc, k)
-            a = jnp.asarray(a, jnp.float32)
-            nxt = env.step(s, a)
-            return (nxt, pc), (a, nxt.obs["ee_pos"])
-
-        (final, _), (act, ee) = jax.lax.scan(body, (state, carry), jax.random.split(jax.random.fold_in(key, 2),
-                                                                                    horizon))
-        return Episodes(final.metrics["success"], block_goal_distance(env.name, final.obs["phi"]), act, ee)
-
-    return jax.jit(jax.vmap(one))
+def episodes_of(env: envs.Env, traj: Trajectory) -> Episodes:
+    """The Episodes of a Trajectory [B, H] of `env` (ee_pos after step t: the observation before step t + 1)."""
+    ee = jnp.concatenate([traj.obs["ee_pos"][:, 1:], traj.final_obs["ee_pos"][:, None]], axis=1)
+    return Episodes(traj.success[:, -1], block_goal_distance(env.name, traj.final_obs["phi"]), traj.action, ee)
 
 
-def _check_batch(env: envs.Env, n: int, horizon: int) -> None:
-    if n < 1 or horizon < 1:
-        raise ValueError(f"reset_keys, horizon: expected >= 1 episodes and steps, got {n}, {horizon}")
-    if env.impl == "warp" and n * env.contacts_per_env > env.naconmax:
-        raise ValueError(f"reset_keys: {n} envs need naconmax >= {n * env.contacts_per_env}, the env has "
-                         f"{env.naconmax} (make it with max_batch >= {n})")
-
-
-def run_episodes(env: envs.Env, policy: envs.Policy, params, reset_keys: jax.Array,
-                 horizon: int | None = None) -> Episodes:
-    """Execute a batch of episodes from explicit reset keys: jit(vmap(reset(key_i) + lax.scan(step))).
-
-    Unlike `envs.rollout` (one params for the whole batch, reset keys derived from one key), each
-    episode i resets with `reset_keys[i]` exactly and gets its own params (leading axis B), so that
-    plans made from `initial_conditions(env, reset_keys)` are replayed in the same episodes.
-    """
-    horizon = int(env.config.horizon if horizon is None else horizon)
-    _check_batch(env, int(reset_keys.shape[0]), horizon)
-    return _compiled_episodes(env, policy, horizon)(params, reset_keys)
+def replay(env: envs.Env, actions: jax.Array, reset_keys: jax.Array) -> Episodes:
+    """Replay actions [B, H, 8] open loop by step index (`envs.core.replay_policy`) in the episodes
+    `env.reset(reset_keys[i])` (`envs.run.run_episodes` with exact_reset), so that plans made from
+    `initial_conditions(env, reset_keys)` are replayed in the same episodes."""
+    traj = run_episodes(env, replay_policy(), {"actions": actions}, reset_keys, params_axis="episode",
+                        exact_reset=True, max_batch=int(reset_keys.shape[0]))
+    return episodes_of(env, traj)
 
 
 def expert_actions(env: envs.Env, reset_keys: jax.Array, key: jax.Array) -> jax.Array:
@@ -316,7 +291,7 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
 
     For each chunk of `batch` keys: read the reset states (`initial_conditions`), plan
     (`plan_batch`, or the expert's plan), then replay the joint targets open loop
-    (`run_episodes` with `envs.core.replay_policy`) or, with `replan`, execute them replacing the plan of
+    (`replay`) or, with `replan`, execute them replacing the plan of
     every episode whose target moves (`hsmm.scene_replan.run_replanned`). The episode i is
     `env.reset(reset_keys[i])`, so another method given the same keys (e.g.
     `jax.random.split(jax.random.key(seed), n)`) sees the same object and target poses.
@@ -351,7 +326,7 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
         rp, rstep = np.zeros(k, bool), np.full(k, -1)
         if method == "expert":
             acts = expert_actions(env, keys, jax.random.fold_in(jax.random.key(12345), lo))
-            ep = run_episodes(env, replay_policy(), {"actions": jax.block_until_ready(acts)}, keys)
+            ep = replay(env, jax.block_until_ready(acts), keys)
             mode, path = np.full(k, -1), np.zeros((0,))
         else:
             init = jax.block_until_ready(initial_conditions(env, keys))
@@ -363,7 +338,7 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
                 r = scene_replan.run_replanned(env, model, pl, init, keys, method, alpha=alpha, lqt_r=lqt_r)
                 ep, rp, rstep = r.episodes, np.asarray(r.replanned), np.asarray(r.replan_step)
             else:
-                ep = run_episodes(env, replay_policy(), {"actions": pl.actions}, keys)
+                ep = replay(env, pl.actions, keys)
         ep = jax.block_until_ready(ep)
         succ.append(np.asarray(ep.success)[:m])
         dist.append(np.asarray(ep.final_dist)[:m])

@@ -39,7 +39,7 @@ each episode frozen once t >= t_r (its state kept by `mjx.Data.where`, which lea
 backend's contact buffer, shared by the batch, whole), until every episode is frozen or done;
 (b) one jit(vmap) replan from the frozen states (`replan_batch`); (c) the frozen episodes go on
 with the new actions. An episode whose target does not move runs in pass (a) alone, with the
-actions of the open-loop replay (`hsmm.scene_planner.run_episodes`).
+actions of the open-loop replay (`hsmm.scene_planner.replay`).
 """
 
 from __future__ import annotations
@@ -55,8 +55,9 @@ import envs
 from envs import sawyer
 from envs.core import block_goal_distance
 from envs.expert import PHASE_NAMES
-from hsmm.scene_planner import (_STATIC, Episodes, ScenePlan, _check_batch, _planner_args, _sequence, _task_frames,
-                                _track, grasp_orientation)
+from envs.run import check_batch
+from hsmm.scene_planner import (_STATIC, Episodes, ScenePlan, _planner_args, _sequence, _task_frames, _track,
+                                grasp_orientation)
 from hsmm.scenes import SceneModel
 from lfd_common import geometry
 
@@ -189,12 +190,12 @@ def run_replanned(env: envs.Env, model: SceneModel, plan: ScenePlan, init: dict,
     """Execute the reset plans `plan` (`plan_batch` of `init` = `initial_conditions(env, reset_keys)`)
     in the episodes of `reset_keys`, replacing each episode's plan when its target moves: passes
     (a)-(c) of the module docstring. An episode whose target does not move gets the actions of
-    `run_episodes` with `envs.core.replay_policy` exactly."""
+    `hsmm.scene_planner.replay` exactly."""
     if method not in ("plan", "independent"):
         raise ValueError(f"method: expected 'plan' or 'independent', got {method!r}")
     H = int(env.config.horizon)
     n = int(reset_keys.shape[0])
-    _check_batch(env, n, H)
+    check_batch(env, n, H)
     skill = np.asarray(plan.skill)
     replan_from = jnp.asarray(np.argmax(skill >= POST_GRASP, axis=1), jnp.int32)  # t_g
     state = _compiled_reset_states(env)(reset_keys)

@@ -32,6 +32,7 @@ import numpy as np
 
 import envs
 from envs import sawyer
+from envs.run import run_episodes
 from experiments import bench_closed_loop as CL
 from hsmm import scenes
 
@@ -44,14 +45,14 @@ def row_actions(env, keys, checkpoint: str = "", skills: str = "") -> dict[str, 
     _, home = CL.hold_policy(env)
     pol, params, _ = CL.armdn_policy(env, checkpoint)
     rows = {"raw MJX": np.broadcast_to(np.asarray(home), (n, horizon, 8)),
-            "armdn": np.asarray(CL.make_run(env, pol, horizon, actions=True)(params, keys)[2])}
+            "armdn": np.asarray(run_episodes(env, pol, params, keys, horizon).action)}
     if skills:  # the benchmark's planning (in chunks on the CPU)
         rows["hsmm plan"] = np.asarray(CL.hsmm_plans(env, scenes.load_model(skills), keys, n_runs=1)[1])
     return rows
 
 
 def reset_states(env, keys) -> tuple[np.ndarray, np.ndarray]:
-    """(qpos [n, nq], qvel [n, nv]) of each episode's reset (`envs.core.episode`'s reset key)."""
+    """(qpos [n, nq], qvel [n, nv]) of each episode's reset (`envs.run.episode`'s reset key)."""
     s = jax.jit(jax.vmap(lambda k: env.reset(jax.random.split(k, 3)[0])))(keys)
     return np.asarray(s.data.qpos, np.float64), np.asarray(s.data.qvel, np.float64)
 

@@ -15,6 +15,7 @@ from armdn import evaluation as AE
 from armdn import model as M
 from armdn import scenes as A
 from armdn.policy import make_policy, policy_params
+from envs.run import run_episodes
 from tests.helpers import assert_trees_close
 
 
@@ -79,7 +80,7 @@ def test_stage_tolerances_are_the_scenes():
 
 
 def test_all_seeds_in_one_rollout_equal_one_rollout_per_seed():
-    """rollout_seeds (S seeds x n episodes in one program) gives each seed's envs.rollout episodes."""
+    """The runner's "seed" axis (S seeds x n episodes in one program) gives each seed's envs.rollout episodes."""
 
     cfg = A.train_config("ac_lstm_mdn", "pick_place", A.Hyper(hidden=8, n_components=2)).model
     params = [policy_params(M.init(jax.random.key(s), cfg), M.identity_normalizer(cfg)) for s in range(2)]
@@ -87,14 +88,16 @@ def test_all_seeds_in_one_rollout_equal_one_rollout_per_seed():
     env = AE.make_env("pick_place", batch=6, horizon=4)
     pol = make_policy(cfg, how="sample")
     key = jax.random.key(3)
-    together = AE.rollout_seeds(env, pol, stacked, key, 3)
+    keys = jax.random.split(key, 3)
+    together = run_episodes(env, pol, stacked, keys, params_axis="seed")
     assert together.action.shape == (2, 3, 4, 8)
     for s in range(2):
         alone = envs.rollout(env, pol, params[s], key, 3)[0]
         assert_trees_close(jax.tree.map(lambda x: x[s], together), alone, rtol=1e-5, atol=1e-6)
     assert not np.allclose(together.action[0], together.action[1])  # the seeds' policies differ
     with pytest.raises(ValueError, match="naconmax"):
-        AE.rollout_seeds(AE.make_env("pick_place", batch=2, horizon=4, backend="warp"), pol, stacked, key, 3)
+        run_episodes(AE.make_env("pick_place", batch=2, horizon=4, backend="warp"), pol, stacked, keys,
+                     params_axis="seed", max_batch=3)
 
 
 EVAL_SCRIPT = textwrap.dedent(
@@ -102,6 +105,7 @@ EVAL_SCRIPT = textwrap.dedent(
     import json, jax, numpy as np
     from armdn import evaluation as AE
     from armdn import scenes as A
+    from envs.run import run_episodes
     from lfd_common.sharding import sweep_mesh
 
     env = envs.make("reach", impl="jax", horizon=3, goal_change_prob=1.0)
@@ -109,8 +113,9 @@ EVAL_SCRIPT = textwrap.dedent(
     params = policy_params(M.init(jax.random.key(0), cfg), M.identity_normalizer(cfg))
     pol = make_policy(cfg, how="sample")
     key = jax.random.key(5)
-    sharded = AE.rollout_chunk(env, pol, params, key, 6, sweep_mesh())     # 6 episodes over 8 devices
-    plain = AE.rollout_chunk(env, pol, params, key, 6, None)               # envs.rollout on one device
+    keys = jax.random.split(key, 6)
+    sharded = run_episodes(env, pol, params, keys, mesh=sweep_mesh())     # 6 episodes over 8 devices
+    plain = run_episodes(env, pol, params, keys)                          # one program on one device
     diff = max(float(np.max(np.abs(np.asarray(a, float) - np.asarray(b, float))))
                for a, b in zip(jax.tree.leaves(sharded), jax.tree.leaves(plain)))
     print(json.dumps({"n_devices": jax.device_count(), "shape": list(np.shape(sharded.action)), "max_diff": diff}))

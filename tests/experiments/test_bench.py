@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from envs.core import replay_policy
+from envs.run import run_episodes
 from experiments import bench
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "experiments" / "results" / "envs" / "pick_place_example.npz"
@@ -89,10 +90,12 @@ def test_replaying_armdns_actions_reproduces_its_closed_loop():
     env = envs.make("pick_place", impl="warp", max_batch=n, horizon=horizon)
     pol, params, weights = CL.armdn_policy(env)
     keys = CL.episode_keys(n, seed=3)
-    success, qpos, sent = CL.make_run(env, pol, horizon, actions=True)(params, keys)
+    traj = run_episodes(env, pol, params, keys, horizon)
+    qpos, sent = traj.final_obs["qpos"], traj.action
     assert weights == "freshly initialised"
     assert sent.shape == (n, horizon, 8) and float(np.abs(np.diff(np.asarray(sent[..., :7]), axis=1)).max()) > 0
-    _, qpos_replayed = CL.make_run(env, replay_policy(), horizon, per_env=True)({"actions": sent}, keys)
+    qpos_replayed = run_episodes(env, replay_policy(), {"actions": sent}, keys, horizon,
+                                 params_axis="episode").final_obs["qpos"]
     np.testing.assert_allclose(np.asarray(qpos_replayed), np.asarray(qpos), atol=1e-6)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 
 import envs
 from envs.core import replay_policy
+from envs.run import run_episodes
 from experiments import bench_closed_loop as CL
 from experiments.studies import solver_iterations as S
 
@@ -18,7 +19,8 @@ def test_c_mujoco_replay_reaches_the_mjx_episodes_states_and_counts_iterations()
     keys = CL.episode_keys(n)
     rows = S.row_actions(env, keys)
     assert set(rows) == {"raw MJX", "armdn"} and rows["armdn"].shape == (n, horizon, 8)
-    _, qpos_mjx = CL.make_run(env, replay_policy(), horizon, per_env=True)({"actions": rows["armdn"]}, keys)
+    qpos_mjx = run_episodes(env, replay_policy(), {"actions": rows["armdn"]}, keys, horizon,
+                            params_axis="episode").final_obs["qpos"]
     qpos, qvel = S.reset_states(env, keys)
     iters = S.count_iterations(env, qpos, qvel, rows["armdn"])
     assert iters.shape == (n, horizon * env.config.n_substeps)

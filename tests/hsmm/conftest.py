@@ -6,7 +6,6 @@ import jax
 import mujoco
 import pytest
 
-from envs.core import replay_policy
 from hsmm import scene_planner, scene_replan, scenes
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "experiments" / "results" / "envs" / "pick_place_example.npz"
@@ -27,7 +26,7 @@ def tiny():
     keys = jax.random.split(jax.random.key(7), 2)
     init = scene_planner.initial_conditions(env, keys)
     plan = scene_planner.plan_batch(model, env, init, "plan")
-    episodes = scene_planner.run_episodes(env, replay_policy(), {"actions": plan.actions}, keys)
+    episodes = scene_planner.replay(env, plan.actions, keys)
     return dict(demos=demos, model=model, env=env, keys=keys, init=init, plan=plan, episodes=episodes)
 
 
@@ -55,6 +54,6 @@ def moved(tiny):
     init = scene_planner.initial_conditions(env, keys)
     plan = scene_planner.plan_batch(tiny["model"], env, init, "plan")
     replanned = scene_replan.run_replanned(env, tiny["model"], plan, init, keys)
-    plain = scene_planner.run_episodes(env, replay_policy(), {"actions": plan.actions}, keys)
+    plain = scene_planner.replay(env, plan.actions, keys)
     reset = jax.jit(jax.vmap(env.reset))(keys)
     return dict(env=env, keys=keys, init=init, plan=plan, replanned=replanned, plain=plain, reset=reset)
