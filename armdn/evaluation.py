@@ -3,7 +3,7 @@
 `evaluate` rolls each seed's policy out closed loop in fresh episodes of the scene's protocol
 (`envs.make(..., protocol=...)`: "paper" presets or "random" scenes; goal or target changes
 mid-episode, horizons longer than every demonstration) and returns per-episode success, final
-distance and, for the manipulation scenes, the task stages reached (`task_stages`); rates and
+distance (the scene's "dist" metric) and, for the manipulation scenes, the task stages reached (`task_stages`); rates and
 intervals: `lfd_common.stats.success_summary`.
 """
 
@@ -20,7 +20,7 @@ import numpy as np
 import envs
 from armdn import train as T
 from armdn.policy import make_policy, policy_params
-from envs.core import MANIPULATION, block_goal, block_goal_distance
+from envs.core import MANIPULATION, block_goal
 from envs.run import episode_chunks
 from lfd_common.sharding import sweep_mesh
 
@@ -44,13 +44,6 @@ class EvalResult(NamedTuple):
     final_dist: np.ndarray
     horizon: int
     stages: dict[str, np.ndarray] = {}
-
-
-def final_distance(scene: str, final_obs: dict, goal: np.ndarray) -> np.ndarray:
-    """[E] metres at the end of the episode (EvalResult.final_dist)."""
-    if scene == "reach":
-        return np.linalg.norm(np.asarray(final_obs["ee_pos"]) - goal, axis=-1)
-    return block_goal_distance(scene, np.asarray(final_obs["phi"]))
 
 
 def place_tolerance(scene: str) -> float:
@@ -158,7 +151,7 @@ def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes
         for s in range(n_seeds):
             traj = jax.tree.map(lambda x: np.asarray(x[s]), trajs)
             succ[s, sl] = traj.success[:, -1]
-            dist[s, sl] = final_distance(scene, traj.final_obs, traj.goal[:, -1])
+            dist[s, sl] = traj.final_metrics["dist"]
             if scene in MANIPULATION:
                 phi = np.concatenate([traj.obs["phi"], traj.final_obs["phi"][:, None]], 1)
                 for k, v in task_stages(scene, phi, traj.final_obs["gripper"][:, 0], succ[s, sl]).items():

@@ -83,7 +83,9 @@ class State:
         TASKS, then one-hot over GRASP_MODES, all zero for reach).
       reward: [] float32, the scene's shaped reward (negative distances).
       done: [] bool, True once `step >= horizon`.
-      metrics: dict of [] arrays, including "success" (bool: the scene's success test now).
+      metrics: dict of [] arrays, including "success" (bool: the scene's success test now) and
+        "dist" (m, the goal distance: ||ee - goal|| (reach), ||block - target|| (pick_place),
+        ||block - (bottom block + one block height)|| (stack)).
       info: dict: "step" [] int32 (control steps taken), the goal schedule "goal_0" [3],
         "goal_1" [3], "change_armed" [] bool (the goal will change once), "change_step" []
         int32 (goal_1 applies from that step on; NO_CHANGE until it is known: drawn at reset
@@ -198,12 +200,6 @@ def block_goal(scene: str, phi):
     if scene not in MANIPULATION:
         raise ValueError(f"scene: expected one of {MANIPULATION}, got {scene!r}")
     return phi[..., 3:6] + (np.array([0.0, 0.0, 2 * sawyer.BLOCK_HALF]) if scene == "stack" else 0.0)
-
-
-def block_goal_distance(scene: str, phi):
-    """||block - block_goal|| [...] (m) from phi [..., >= 6] (`block_goal`)."""
-    d = phi[..., :3] - block_goal(scene, phi)
-    return (d * d).sum(-1) ** 0.5
 
 
 def _replay_init(params, obs, key):

@@ -40,6 +40,7 @@ class Trajectory(NamedTuple):
       success: [E, T] the success metric after each step.
       goal: [E, T, 3] the current goal after each step (schedule applied).
       final_obs: dict of [E, ...] the observation after the last step.
+      final_metrics: dict of [E] the scene's metrics after the last step (`State.metrics`).
     """
 
     obs: dict[str, jax.Array]
@@ -49,6 +50,7 @@ class Trajectory(NamedTuple):
     success: jax.Array
     goal: jax.Array
     final_obs: dict[str, jax.Array]
+    final_metrics: dict[str, jax.Array]
 
 
 def episode(env: Env, policy: Policy, params: Any, key: jax.Array, horizon: int, *,
@@ -67,7 +69,7 @@ def episode(env: Env, policy: Policy, params: Any, key: jax.Array, horizon: int,
 
     (state, _), (obs, act, rew, done, succ, goal) = jax.lax.scan(
         body, (state, carry), jax.random.split(k_run, horizon))
-    return Trajectory(obs, act, rew, done, succ, goal, state.obs)
+    return Trajectory(obs, act, rew, done, succ, goal, state.obs, state.metrics)
 
 
 def as_policy(policy) -> Policy:

@@ -119,7 +119,8 @@ class Stack(core.Env):
         frames = core.stack_frames(core.world_frame(),
                                    (geometry.yaw_rotation(info["block_yaw0"]), info["block_pos0"]),
                                    (geometry.yaw_rotation(info["base_yaw0"]), info["base_pos0"]))
-        metrics = {"xy_dist": xy, "on_top": on_top, "released": released, "resting": resting}
+        metrics = {"dist": jnp.linalg.norm(a - top), "xy_dist": xy, "on_top": on_top, "released": released,
+                   "resting": resting}
         yaw = geometry.yaw_of(data.qpos[self.a_qadr + 3:self.a_qadr + 7])
         phi = jnp.concatenate([a, b, jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])])
         return phi, reward, success, metrics, frames

@@ -26,7 +26,7 @@ Guo et al.) in the scenes of `envs`, batched over episodes:
    reset plan's first transport step), the skills after the grasp are planned again from the
    state it is in at the new target frame, and it continues with the new plan.
 5. Evaluation (`evaluate`): per-episode success and final distance of the block to its goal
-   (`envs.core.block_goal_distance`; goal_1 once the target moved) for the plan, the independent skills or the
+   (the scene's "dist" metric; goal_1 once the target moved) for the plan, the independent skills or the
    scripted expert on the episodes of given reset keys, so that other methods can be run on the
    same episodes.
 """
@@ -42,7 +42,7 @@ import numpy as np
 
 import envs
 from envs import expert, sawyer
-from envs.core import MANIPULATION, SIDE, block_goal_distance, replay_policy
+from envs.core import MANIPULATION, SIDE, replay_policy
 from envs.run import Trajectory, run_episodes
 from hsmm import lqt, sequence
 from hsmm.scenes import D_DATA, MODE_SHARE, SceneModel, check_scene, frames5
@@ -228,7 +228,7 @@ class Episodes(NamedTuple):
 def episodes_of(env: envs.Env, traj: Trajectory) -> Episodes:
     """The Episodes of a Trajectory [B, H] of `env` (ee_pos after step t: the observation before step t + 1)."""
     ee = jnp.concatenate([traj.obs["ee_pos"][:, 1:], traj.final_obs["ee_pos"][:, None]], axis=1)
-    return Episodes(traj.success[:, -1], block_goal_distance(env.name, traj.final_obs["phi"]), traj.action, ee)
+    return Episodes(traj.success[:, -1], traj.final_metrics["dist"], traj.action, ee)
 
 
 def replay(env: envs.Env, actions: jax.Array, reset_keys: jax.Array) -> Episodes:

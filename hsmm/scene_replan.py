@@ -53,7 +53,6 @@ import numpy as np
 
 import envs
 from envs import sawyer
-from envs.core import block_goal_distance
 from envs.expert import PHASE_NAMES
 from envs.run import check_batch
 from hsmm.scene_planner import (_STATIC, Episodes, ScenePlan, _planner_args, _sequence, _task_frames, _track,
@@ -212,8 +211,7 @@ def run_replanned(env: envs.Env, model: SceneModel, plan: ScenePlan, init: dict,
         rows = jnp.take_along_axis(new.actions, jnp.asarray(np.clip(t - t_r, 0, H - 1))[..., None], axis=1)
         actions = jnp.where(jnp.asarray(t >= t_r)[..., None], rows, plan.actions)
         state, act, ee = _compiled_advance(env, False)(state, act, ee, actions, replan_from)
-    dist = jax.vmap(functools.partial(block_goal_distance, env.name))(state.obs["phi"])
-    return Replanned(Episodes(state.metrics["success"], dist, act, ee), jnp.asarray(need),
+    return Replanned(Episodes(state.metrics["success"], state.metrics["dist"], act, ee), jnp.asarray(need),
                      jnp.asarray(np.where(need, step, -1), jnp.int32), state.info["change_step"], new)
 
 

@@ -19,13 +19,6 @@ from envs.run import run_episodes
 from tests.helpers import assert_trees_close
 
 
-def test_final_distance_per_scene():
-    obs = {"ee_pos": np.array([[0.0, 0.0, 0.0]]), "phi": np.array([[0.1, 0.0, 0.3, 0.1, 0.0, 0.25]])}
-    np.testing.assert_allclose(AE.final_distance("reach", obs, np.array([[0.3, 0.4, 0.0]])), [0.5])
-    np.testing.assert_allclose(AE.final_distance("pick_place", obs, None), [0.05])
-    np.testing.assert_allclose(AE.final_distance("stack", obs, None), [0.0], atol=1e-12)  # on top of the bottom block
-
-
 def _block_path(points, steps=10, length=31):
     """[length, 3] piecewise-linear block path through `points`, resting at the last one."""
     pts = np.asarray(points, float)

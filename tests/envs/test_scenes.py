@@ -46,6 +46,19 @@ def test_reset_obs_contract(scene):
     np.testing.assert_allclose(np.asarray(p), np.asarray(s.obs["ee_pos"]), atol=1e-5)
 
 
+def test_dist_metric_is_the_goal_distance(scene):
+    """metrics["dist"]: end effector to goal (reach), block to target (pick_place), block to the top
+    of the bottom block (stack), from phi's block and goal entries."""
+    env, _, _, s = scene
+    phi, ee = np.asarray(s.obs["phi"], float), np.asarray(s.obs["ee_pos"], float)
+    if env.name == "reach":
+        want = np.linalg.norm(ee - np.asarray(s.info["goal"]), axis=-1)
+    else:
+        want = np.linalg.norm(phi[:, :3] - np.asarray(core.block_goal(env.name, phi)), axis=-1)
+    np.testing.assert_allclose(np.asarray(s.metrics["dist"]), want, atol=1e-5)
+    assert want.min() > 0.01
+
+
 def test_random_actions_no_nan(scene):
     env, _, step, s = scene
     key = jax.random.key(1)
