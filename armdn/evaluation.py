@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from armdn import train as T
+from armdn import train
 from armdn.policy import make_policy, policy_params
 from envs.core import MANIPULATION, block_goal
 from envs.run import episode_chunks
@@ -103,7 +103,7 @@ def make_env(scene: str, *, protocol: str = "random", backend: str = "auto", bat
     return envs.make(scene, protocol=protocol, impl=backend, horizon=horizon, max_batch=batch, **over)
 
 
-def evaluate(config: T.TrainConfig, states: T.TrainState, scene: str, n_episodes: int, *, seed: int = 1000,
+def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_episodes: int, *, seed: int = 1000,
              protocol: str = "random", backend: str = "auto", batch: int = 256, horizon: int | None = None,
              how: str = "mean",
              progress: Callable[[int], None] | None = None, keep: int = 0, mesh=None) -> tuple[EvalResult, dict]:

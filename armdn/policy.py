@@ -26,15 +26,15 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from armdn import model as M
+from armdn import model
 from envs.core import Policy
 
 
 class PolicyParams(NamedTuple):
     """Fields: model (armdn.model.Params), norm (Normalizer, mean/std [S])."""
 
-    model: M.Params
-    norm: M.Normalizer
+    model: model.Params
+    norm: model.Normalizer
 
 
 class PolicyCarry(NamedTuple):
@@ -42,28 +42,28 @@ class PolicyCarry(NamedTuple):
     target [n_dq] last joint target sent (the measured q_0 before the first step), delta [n_dq]
     the last predicted joint increment (0 before the first step)."""
 
-    lstm: M.Carry
+    lstm: model.Carry
     prev_qpos: jax.Array
     gripper: jax.Array
     target: jax.Array
     delta: jax.Array
 
 
-def policy_params(params: M.Params, norm: M.Normalizer) -> PolicyParams:
+def policy_params(params: model.Params, norm: model.Normalizer) -> PolicyParams:
     """Bundle trained parameters and the training set's normalisation statistics."""
     return PolicyParams(params, norm)
 
 
-def state_from_obs(config: M.ModelConfig, obs: dict, carry: PolicyCarry) -> jax.Array:
+def state_from_obs(config: model.ModelConfig, obs: dict, carry: PolicyCarry) -> jax.Array:
     """s_t [S] = (delta q, last gripper command, phi, psi) from a contract obs dict, in the layout
     of `config` (delta: carry.delta if commanded, qpos - carry.prev_qpos if measured)."""
     q = jnp.asarray(obs["qpos"])
     dq = carry.delta if config.delta == "commanded" else q - carry.prev_qpos
-    phi = M.task_input(jnp.asarray(obs["phi"]), jnp.asarray(obs["ee_pos"]), config.phi_frame, config.phi_points)
+    phi = model.task_input(jnp.asarray(obs["phi"]), jnp.asarray(obs["ee_pos"]), config.phi_frame, config.phi_points)
     return jnp.concatenate([dq, carry.gripper, phi, obs["psi"]]).astype(q.dtype)
 
 
-def make_policy(config: M.ModelConfig, *, how: str = "sample", temperature: float = 1.0,
+def make_policy(config: model.ModelConfig, *, how: str = "sample", temperature: float = 1.0,
                 targets: str = "integrate") -> Policy:
     """A Policy sampling (`how="sample"`, or "mean" / "mode") the next delta from the model;
     `targets` ("integrate" or "measured", module docstring) sets how joint targets are formed."""
@@ -75,14 +75,14 @@ def make_policy(config: M.ModelConfig, *, how: str = "sample", temperature: floa
     def init(params: PolicyParams, obs: dict, key: jax.Array) -> PolicyCarry:
         del key
         q = jnp.asarray(obs["qpos"])
-        return PolicyCarry(M.init_carry(config, (), q.dtype), q, jnp.zeros((config.n_gripper,), q.dtype), q,
+        return PolicyCarry(model.init_carry(config, (), q.dtype), q, jnp.zeros((config.n_gripper,), q.dtype), q,
                            jnp.zeros_like(q))
 
     def apply(params: PolicyParams, obs: dict, carry: PolicyCarry, key: jax.Array):
         q = jnp.asarray(obs["qpos"])
         s = state_from_obs(config, obs, carry)
-        lstm, out = M.step(params.model, carry.lstm, M.normalize(params.norm, s))
-        pred = M.denormalize(params.norm, M.predict(params.model, out, key, how=how, temperature=temperature))
+        lstm, out = model.step(params.model, carry.lstm, model.normalize(params.norm, s))
+        pred = model.denormalize(params.norm, model.predict(params.model, out, key, how=how, temperature=temperature))
         dq = pred[:config.n_dq]
         grip = jnp.clip(pred[config.n_dq:config.n_dq + config.n_gripper], 0.0, 1.0)
         target = (carry.target if targets == "integrate" else q) + dq

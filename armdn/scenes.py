@@ -27,8 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from armdn import model as M
-from armdn import train as T
+from armdn import model, train
 from armdn.unroll import UnrollConfig
 from envs import data
 from envs.data import PER_STEP
@@ -76,20 +75,20 @@ def hyper_of(config: Any) -> Hyper:
     return Hyper(**{f.name: getattr(config, f.name) for f in dataclasses.fields(Hyper) if hasattr(config, f.name)})
 
 
-def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> T.TrainConfig:
+def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> train.TrainConfig:
     """The TrainConfig of one variant (module docstring) for a scene's observations (`envs.state_dims`)."""
     if variant not in VARIANTS:
         raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {variant!r}")
     if scene not in envs.TASKS:
         raise ValueError(f"scene: expected one of {envs.TASKS}, got {scene!r}")
     head, ac = VARIANTS[variant]
-    model = M.ModelConfig(**envs.state_dims(scene), hidden=hyper.hidden, n_components=hyper.n_components, head=head,
-                          min_scale=hyper.min_scale)
+    model_config = model.ModelConfig(**envs.state_dims(scene), hidden=hyper.hidden, n_components=hyper.n_components,
+                                     head=head, min_scale=hyper.min_scale)
     unroll = UnrollConfig(u=hyper.u, v=hyper.v if ac else 0, feedback=hyper.feedback, stop_gradient=hyper.stop_gradient)
-    return T.TrainConfig(model=model, unroll=unroll,
-                         batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
-                         nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps,
-                         lr_schedule=hyper.lr_schedule)
+    return train.TrainConfig(model=model_config, unroll=unroll,
+                             batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
+                             nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps,
+                             lr_schedule=hyper.lr_schedule)
 
 
 def load_demos(scene: str, path: str = "", n_demos: int = 50, *, protocol: str = "random", backend: str = "auto"):
@@ -130,13 +129,13 @@ def seed_keys(seeds: Sequence[int]) -> jax.Array:
     return jnp.stack([jax.random.key(int(s)) for s in seeds])
 
 
-def train_seeds(config: T.TrainConfig, data: T.TrainData, seeds: Sequence[int]) -> T.TrainResult:
+def train_seeds(config: train.TrainConfig, data: train.TrainData, seeds: Sequence[int]) -> train.TrainResult:
     """Train `config` once per seed as one vmapped, jitted program sharded over the devices.
 
     Returns the TrainResult with a leading seed axis on every leaf (numpy)."""
     if len(seeds) < 1:
         raise ValueError("seeds: expected at least one seed")
-    return run_sweep(T.make_train(config), seed_keys(seeds), data, in_axes=(0, None))
+    return run_sweep(train.make_train(config), seed_keys(seeds), data, in_axes=(0, None))
 
 
 def head_groups(variants: Sequence[str]) -> list[tuple[str, ...]]:
@@ -159,15 +158,15 @@ class Point(NamedTuple):
     seed: int
 
 
-def group_config(group: Sequence[str], scene: str, hyper: Hyper = Hyper()) -> T.TrainConfig:
+def group_config(group: Sequence[str], scene: str, hyper: Hyper = Hyper()) -> train.TrainConfig:
     """The TrainConfig one program of `group` trains with: an auto-conditioned variant's if the
     group has one (its teacher-forced points switch self-feeding off), else the group's own."""
     ac = [v for v in group if VARIANTS[v][1]]
     return train_config(ac[0] if ac else group[0], scene, hyper)
 
 
-def train_group(group: Sequence[str], scene: str, data: T.TrainData, seeds: Sequence[int],
-                lr_scales: Sequence[float] = (1.0,), hyper: Hyper = Hyper(), mesh=None) -> tuple[list[Point], T.TrainResult]:
+def train_group(group: Sequence[str], scene: str, data: train.TrainData, seeds: Sequence[int],
+                lr_scales: Sequence[float] = (1.0,), hyper: Hyper = Hyper(), mesh=None) -> tuple[list[Point], train.TrainResult]:
     """Train every (variant, lr scale, seed) point of a head group as one jit(vmap(train)),
     sharded over the devices (`lfd_common.sharding.run_sweep`).
 
@@ -182,11 +181,11 @@ def train_group(group: Sequence[str], scene: str, data: T.TrainData, seeds: Sequ
     keys = seed_keys([p.seed for p in points])
     scales = np.array([p.lr_scale for p in points], np.float32)
     self_fed = np.array([VARIANTS[p.variant][1] for p in points])
-    res = run_sweep(T.make_train(group_config(group, scene, hyper)), keys, data, scales, self_fed,
+    res = run_sweep(train.make_train(group_config(group, scene, hyper)), keys, data, scales, self_fed,
                     in_axes=(0, None, 0, 0), mesh=mesh)
     return points, res
 
 
-def seed_state(states: T.TrainState, i: int) -> T.TrainState:
+def seed_state(states: train.TrainState, i: int) -> train.TrainState:
     """The i-th seed's TrainState from a seed-stacked one."""
     return jax.tree.map(lambda x: jnp.asarray(x[i]), states)

@@ -24,8 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from armdn import mdn
-from armdn import model as M
+from armdn import mdn, model
 from armdn.unroll import UnrollConfig, train_unroll
 from lfd_common.masks import valid_mask
 from lfd_common.validate import check_array, check_int, check_keys
@@ -35,7 +34,7 @@ from lfd_common.validate import check_array, check_int, check_keys
 class TrainConfig:
     """Static training configuration (model, schedule, optimiser, loop)."""
 
-    model: M.ModelConfig = dataclasses.field(default_factory=M.ModelConfig, metadata={"help": "model"})
+    model: model.ModelConfig = dataclasses.field(default_factory=model.ModelConfig, metadata={"help": "model"})
     unroll: UnrollConfig = dataclasses.field(default_factory=UnrollConfig, metadata={"help": "training schedule"})
     batch_size: int = dataclasses.field(default=32, metadata={"help": "sequences per minibatch (drawn with replacement)"})
     n_steps: int = dataclasses.field(default=2000, metadata={"help": "optimiser steps"})
@@ -91,10 +90,10 @@ class TrainState(NamedTuple):
       norm: `Normalizer` fitted on the training set (mean, std [S]).
     """
 
-    params: M.Params
+    params: model.Params
     opt_state: Any
     step: jax.Array
-    norm: M.Normalizer
+    norm: model.Normalizer
 
 
 class TrainResult(NamedTuple):
@@ -153,27 +152,27 @@ def states_from_arrays(qpos, gripper, phi, psi, lengths, *, action=None, ee_pos=
         if phi_points is None and phi.shape[-1] % 3 or phi_points is not None and 3 * phi_points > phi.shape[-1]:
             raise ValueError(f"phi: phi_frame='ee' needs {'xyz triples' if phi_points is None else phi_points} "
                              f"xyz points, got {phi.shape[-1]} entries")
-        phi = M.task_input(phi, np.asarray(ee_pos, qpos.dtype), "ee", phi_points)
+        phi = model.task_input(phi, np.asarray(ee_pos, qpos.dtype), "ee", phi_points)
     elif phi_frame != "world":
         raise ValueError(f"phi_frame: expected 'ee' or 'world', got {phi_frame!r}")
     psi = np.broadcast_to(np.asarray(psi)[:, None, :], qpos.shape[:2] + (np.shape(psi)[-1],))
     return np.concatenate([dq, grip, phi, psi.astype(qpos.dtype)], axis=-1)
 
 
-def data_from_demos(demos, model: M.ModelConfig | None = None, dtype=np.float32) -> TrainData:
+def data_from_demos(demos, model_config: model.ModelConfig | None = None, dtype=np.float32) -> TrainData:
     """TrainData from an object with the contract's demo fields (`envs.data.Demos`, a dict or
     an npz): qpos, gripper, phi, psi, lengths, and action / ee_pos where the state layout of
-    `model` (default `ModelConfig()`: commanded deltas, phi relative to the end effector) needs them."""
-    model = M.ModelConfig() if model is None else model
+    `model_config` (default `ModelConfig()`: commanded deltas, phi relative to the end effector) needs them."""
+    mc = model.ModelConfig() if model_config is None else model_config
     get = (lambda k: demos[k]) if hasattr(demos, "keys") else (lambda k: getattr(demos, k))
-    needed = ("qpos", "gripper", "phi", "psi", "lengths") + (("action",) if model.delta == "commanded" else ()) \
-        + (("ee_pos",) if model.phi_frame == "ee" else ())
+    needed = ("qpos", "gripper", "phi", "psi", "lengths") + (("action",) if mc.delta == "commanded" else ()) \
+        + (("ee_pos",) if mc.phi_frame == "ee" else ())
     if hasattr(demos, "keys"):
         check_keys("demos", demos, needed)
     extra = {"action": np.asarray(get("action")) if "action" in needed else None,
              "ee_pos": np.asarray(get("ee_pos")) if "ee_pos" in needed else None}
     states = states_from_arrays(*(np.asarray(get(k)) for k in needed[:5]), **extra,
-                                delta=model.delta, phi_frame=model.phi_frame, phi_points=model.phi_points)
+                                delta=mc.delta, phi_frame=mc.phi_frame, phi_points=mc.phi_points)
     return prepare_data(states.astype(dtype), np.asarray(get("lengths")).astype(np.int32))
 
 
@@ -208,7 +207,7 @@ def hold_at_end(data: TrainData, n_steps: int, n_dq: int) -> TrainData:
     return TrainData(jnp.where(held, last[:, None, :], states), jnp.full_like(data.lengths, horizon))
 
 
-def fit_normalizer(data: TrainData, min_std: float | jax.Array = 1e-3) -> M.Normalizer:
+def fit_normalizer(data: TrainData, min_std: float | jax.Array = 1e-3) -> model.Normalizer:
     """Mean and std of each state entry over the valid steps; std floored at `min_std` (a
     scalar, or [S] per entry), and set to 1 where an entry is (nearly) constant, so one-hot task
     descriptions stay as they are."""
@@ -219,7 +218,7 @@ def fit_normalizer(data: TrainData, min_std: float | jax.Array = 1e-3) -> M.Norm
     std = jnp.sqrt(var)
     min_std = jnp.asarray(min_std, std.dtype)
     std = jnp.where(std < min_std * 1e-3, 1.0, jnp.maximum(std, min_std))
-    return M.Normalizer(mean, std)
+    return model.Normalizer(mean, std)
 
 
 def std_floor(config: TrainConfig) -> np.ndarray:
@@ -232,7 +231,7 @@ def std_floor(config: TrainConfig) -> np.ndarray:
     return floor
 
 
-def sequence_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
+def sequence_loss(params: model.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
                   nll_beta: float = 0.0, self_fed: jax.Array | bool = True):
     """(sum of per-pair losses, number of valid pairs) over normalised sequences [.., T, S]
     with lengths [..]: pairs (x_t -> s*_{t+1}) for t + 1 < length.
@@ -243,15 +242,15 @@ def sequence_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: 
     squared-error gradient, weighted by its responsibility. `self_fed`: `train_unroll`'s switch."""
     D = params.config.out_dim
     un = train_unroll(params, states, key, config, self_fed)
-    out = M.head(params, un.features[..., :-1, :])
-    per = M.step_loss(params, out, states[..., 1:, :D])  # [.., T-1]
+    out = model.head(params, un.features[..., :-1, :])
+    per = model.step_loss(params, out, states[..., 1:, :D])  # [.., T-1]
     if nll_beta and params.config.head == "mdn":
         per = per * jax.lax.stop_gradient(mdn.mean_variance(out) ** nll_beta)
     w = (jnp.arange(1, states.shape[-2]) < lengths[..., None]).astype(per.dtype)
     return jnp.sum(per * w), jnp.sum(w)
 
 
-def batch_loss(params: M.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
+def batch_loss(params: model.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
                nll_beta: float = 0.0, self_fed: jax.Array | bool = True) -> jax.Array:
     """Mean loss over the valid pairs of a normalised batch [B, T, S] (one batched unroll)."""
     tot, cnt = sequence_loss(params, states, lengths, key, config, nll_beta, self_fed)
@@ -268,7 +267,7 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 def init_state(key: jax.Array, data: TrainData, config: TrainConfig) -> TrainState:
     """Fresh parameters, optimiser state, step 0 and the normaliser fitted on `data`."""
-    params = M.init(key, config.model, data.states.dtype)
+    params = model.init(key, config.model, data.states.dtype)
     return TrainState(params, make_optimizer(config).init(params), jnp.zeros((), jnp.int32),
                       fit_normalizer(data, std_floor(config)))
 
@@ -288,7 +287,7 @@ def make_train_step(config: TrainConfig):
 
     def train_step(state: TrainState, states: jax.Array, lengths: jax.Array, key: jax.Array, lr_scale=1.0,
                    self_fed=True):
-        x = M.normalize(state.norm, states)
+        x = model.normalize(state.norm, states)
         loss, grads = jax.value_and_grad(batch_loss)(state.params, x, lengths, key, config.unroll,
                                                        config.nll_beta, self_fed)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
@@ -361,10 +360,10 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
     """Inverse of `config_to_dict`; unknown keys are an error."""
     try:
         d = dict(d)
-        model = dict(d.pop("model"))
+        fields = dict(d.pop("model"))
         # checkpoints written before the state-layout fields existed used measured deltas, world-frame phi
-        model.setdefault("delta", "measured")
-        model.setdefault("phi_frame", "world")
-        return TrainConfig(model=M.ModelConfig(**model), unroll=UnrollConfig(**d.pop("unroll")), **d)
+        fields.setdefault("delta", "measured")
+        fields.setdefault("phi_frame", "world")
+        return TrainConfig(model=model.ModelConfig(**fields), unroll=UnrollConfig(**d.pop("unroll")), **d)
     except (TypeError, KeyError) as e:
         raise ValueError(f"checkpoint config: not a TrainConfig ({e})") from None

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from armdn import model as M
+from armdn import model
 from lfd_common.validate import check_array, check_int
 
 
@@ -85,7 +85,7 @@ class Unrolled(NamedTuple):
     ground_truth: jax.Array
 
 
-def train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: UnrollConfig,
+def train_unroll(params: model.Params, states: jax.Array, key: jax.Array, config: UnrollConfig,
                  self_fed: jax.Array | bool = True) -> Unrolled:
     """Unroll over normalised sequences `states` [.., T, S] under the u/v schedule.
 
@@ -112,13 +112,13 @@ def train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: Un
     return _train_unroll(params, states, key, config, self_fed)
 
 
-def _train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: UnrollConfig,
+def _train_unroll(params: model.Params, states: jax.Array, key: jax.Array, config: UnrollConfig,
                   self_fed: jax.Array | bool = True) -> Unrolled:
     mcfg = params.config
     T, D = states.shape[-2], mcfg.out_dim
     batch = states.shape[:-2]
-    pre_all = jnp.moveaxis(M.input_projection(params, states), -2, 0)  # [T, L, .., 4H]
-    carry0 = M.init_carry(mcfg, batch, states.dtype)
+    pre_all = jnp.moveaxis(model.input_projection(params, states), -2, 0)  # [T, L, .., 4H]
+    carry0 = model.init_carry(mcfg, batch, states.dtype)
     mask = schedule_mask(T, config.u, config.v)
     time_major = lambda x: jnp.moveaxis(x, -2, 0)  # noqa: E731
     batch_major = lambda x: jnp.moveaxis(x, 0, -2)  # noqa: E731
@@ -128,8 +128,8 @@ def _train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: U
             feats = wavefront_features(params, pre_all, config.scan_unroll)
         else:
             def body(carry, pre):
-                carry = M.stack_step(params, carry, pre)
-                return carry, M.features(carry)
+                carry = model.stack_step(params, carry, pre)
+                return carry, model.features(carry)
 
             _, feats = jax.lax.scan(body, carry0, pre_all, unroll=config.scan_unroll)
         return Unrolled(batch_major(feats), states, jnp.asarray(mask))
@@ -142,13 +142,13 @@ def _train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: U
         delta = jnp.where(gt, jnp.zeros_like(pred), pred - s_t[..., :D])
         pre = pre + jnp.einsum("...d,ldg->l...g", delta, w_fb)
         x_t = s_t.at[..., :D].add(delta)
-        carry = M.stack_step(params, carry, pre)
-        f = M.features(carry)
+        carry = model.stack_step(params, carry, pre)
+        f = model.features(carry)
         if config.feedback == "mean":
-            nxt = M.point_head(params, f)
+            nxt = model.point_head(params, f)
         else:
-            nxt = M.predict(params, M.head(params, f), jax.random.fold_in(key, t), how=config.feedback,
-                            temperature=config.temperature)
+            nxt = model.predict(params, model.head(params, f), jax.random.fold_in(key, t), how=config.feedback,
+                                temperature=config.temperature)
         if config.stop_gradient:
             nxt = jax.lax.stop_gradient(nxt)
         return (carry, nxt), (f, x_t)
@@ -160,7 +160,7 @@ def _train_unroll(params: M.Params, states: jax.Array, key: jax.Array, config: U
     return Unrolled(batch_major(feats), batch_major(inputs), gt_mask)
 
 
-def wavefront_features(params: M.Params, pre_all: jax.Array, scan_unroll: int = 1) -> jax.Array:
+def wavefront_features(params: model.Params, pre_all: jax.Array, scan_unroll: int = 1) -> jax.Array:
     """Teacher-forced LSTM stack on a skewed schedule: features [T, .., L*H] from the input
     pre-activations pre_all [T, L, .., 4H].
 
@@ -280,8 +280,8 @@ class Generated(NamedTuple):
 
 
 def generate(
-    params: M.Params,
-    norm: M.Normalizer,
+    params: model.Params,
+    norm: model.Normalizer,
     key: jax.Array,
     s0: jax.Array,
     q0: jax.Array,
@@ -334,8 +334,8 @@ def _generate(params, norm, key, s0, q0, horizon, phi, how, temperature, robot_f
     def body(c, xs):
         carry, s_t, q_t, prev_target, rs = c
         t, phi_sched = xs
-        carry, out = M.step(params, carry, M.normalize(norm, s_t))
-        pred = M.denormalize(norm, M.predict(params, out, jax.random.fold_in(key, t), how=how, temperature=temperature))
+        carry, out = model.step(params, carry, model.normalize(norm, s_t))
+        pred = model.denormalize(norm, model.predict(params, out, jax.random.fold_in(key, t), how=how, temperature=temperature))
         dq, grip = pred[:nq], jnp.clip(pred[nq:nq + ng], 0.0, 1.0)
         # commanded layout: the commands integrate (the state's delta is the last command's
         # increment); measured layout: each command is relative to where the arm is
@@ -354,6 +354,6 @@ def _generate(params, norm, key, s0, q0, horizon, phi, how, temperature, robot_f
         s_next = jnp.concatenate([delta_next.astype(s_t.dtype), grip, phi_next, psi])
         return (carry, s_next, q_next, target, rs), (q_next, target, grip, s_next)
 
-    c0 = (M.init_carry(mcfg, (), s0.dtype), s0, q0, q0, robot_state)
+    c0 = (model.init_carry(mcfg, (), s0.dtype), s0, q0, q0, robot_state)
     _, (q, targets, grip, states) = jax.lax.scan(body, c0, (jnp.arange(horizon), schedule))
     return Generated(jnp.concatenate([q0[None], q]), targets, grip, jnp.concatenate([s0[None], states]))

@@ -24,9 +24,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from armdn import model as M
-from armdn import train as T
-from armdn import unroll as U
+from armdn import model, train, unroll
 from experiments import bench
 from experiments import bench_armdn_torch as peer
 
@@ -50,10 +48,10 @@ class Config:
     torch: bool = dataclasses.field(default=False, metadata={"help": "also time the PyTorch peer in the cpu suite (the gpu suite always tries)"})
 
 
-def model_config(sz: dict[str, int]) -> M.ModelConfig:
+def model_config(sz: dict[str, int]) -> model.ModelConfig:
     """S = 8 + n_phi + 3 = 16 (n_phi 5), the whole state predicted (D = S), as the torch peer."""
-    return M.ModelConfig(n_phi=sz["S"] - 11, n_layers=sz["L"], hidden=sz["H"], n_components=sz["M"], predict="state",
-                         phi_frame="world")
+    return model.ModelConfig(n_phi=sz["S"] - 11, n_layers=sz["L"], hidden=sz["H"], n_components=sz["M"], predict="state",
+                             phi_frame="world")
 
 
 def step_flops(sz: dict[str, int], auto_conditioning: bool) -> float:
@@ -75,14 +73,14 @@ def _peak(kind: str) -> dict[str, float] | None:
     return next((v for k, v in PEAKS.items() if k in kind), None)
 
 
-def _jax_case(name: str, sz: dict[str, int], ucfg: U.UnrollConfig, precision: str | None = None) -> dict[str, Any]:
+def _jax_case(name: str, sz: dict[str, int], ucfg: unroll.UnrollConfig, precision: str | None = None) -> dict[str, Any]:
     mcfg = model_config(sz)
-    cfg = T.TrainConfig(model=mcfg, unroll=ucfg, batch_size=sz["B"])
+    cfg = train.TrainConfig(model=mcfg, unroll=ucfg, batch_size=sz["B"])
     states = jax.random.normal(jax.random.key(0), (sz["B"], sz["T"], sz["S"]), jnp.float32)
     lengths = jnp.full((sz["B"],), sz["T"], jnp.int32)
-    data = T.TrainData(states, lengths)
-    state = T.init_state(jax.random.key(1), data, cfg)
-    step = T.make_train_step(cfg)
+    data = train.TrainData(states, lengths)
+    state = train.init_state(jax.random.key(1), data, cfg)
+    step = train.make_train_step(cfg)
     if precision is not None:
         inner = step
         step = lambda *a: _with_precision(precision, inner, *a)  # noqa: E731
@@ -125,16 +123,16 @@ def run(suite: str | Config = "cpu", out_dir: str | None = None, *, with_torch: 
     sz = SUITES[suite]
     ac = dict(u=5, v=5, feedback="mean", stop_gradient=True)
     cases = [
-        ("jax teacher forcing, wavefront scan", U.UnrollConfig(v=0, wavefront=True)),
-        ("jax teacher forcing, layer-by-layer scan", U.UnrollConfig(v=0, wavefront=False)),
-        ("jax auto-conditioning u=5 v=5", U.UnrollConfig(**ac)),
-        ("jax auto-conditioning u=5 v=5, no replay", U.UnrollConfig(**ac, replay=False)),
+        ("jax teacher forcing, wavefront scan", unroll.UnrollConfig(v=0, wavefront=True)),
+        ("jax teacher forcing, layer-by-layer scan", unroll.UnrollConfig(v=0, wavefront=False)),
+        ("jax auto-conditioning u=5 v=5", unroll.UnrollConfig(**ac)),
+        ("jax auto-conditioning u=5 v=5, no replay", unroll.UnrollConfig(**ac, replay=False)),
     ]
     if suite == "gpu":
         cases += [
-            ("jax teacher forcing, wavefront scan, unroll 4", U.UnrollConfig(v=0, wavefront=True, scan_unroll=4)),
-            ("jax auto-conditioning u=5 v=5, unroll 5", U.UnrollConfig(**ac, scan_unroll=5)),
-            ("jax auto-conditioning u=5 v=5, unroll 10", U.UnrollConfig(**ac, scan_unroll=10)),
+            ("jax teacher forcing, wavefront scan, unroll 4", unroll.UnrollConfig(v=0, wavefront=True, scan_unroll=4)),
+            ("jax auto-conditioning u=5 v=5, unroll 5", unroll.UnrollConfig(**ac, scan_unroll=5)),
+            ("jax auto-conditioning u=5 v=5, unroll 10", unroll.UnrollConfig(**ac, scan_unroll=10)),
         ]
     records = []
     for name, ucfg in cases:
@@ -142,8 +140,8 @@ def run(suite: str | Config = "cpu", out_dir: str | None = None, *, with_torch: 
         print(f"{name}: {1e3 * records[-1]['median_s']:.3f} ms", flush=True)
     if suite == "gpu":
         records.append(_jax_case("jax teacher forcing, wavefront scan, fp32 highest", sz,
-                                 U.UnrollConfig(v=0, wavefront=True), precision="highest"))
-        records.append(_jax_case("jax auto-conditioning u=5 v=5, fp32 highest", sz, U.UnrollConfig(**ac),
+                                 unroll.UnrollConfig(v=0, wavefront=True), precision="highest"))
+        records.append(_jax_case("jax auto-conditioning u=5 v=5, fp32 highest", sz, unroll.UnrollConfig(**ac),
                                  precision="highest"))
     if with_torch is None:
         with_torch = suite == "gpu"

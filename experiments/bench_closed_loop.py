@@ -43,7 +43,7 @@ import numpy as np
 
 import envs
 import hsmm.scenes
-from armdn import model as M
+from armdn import model
 from armdn.checkpoint import restore_checkpoint
 from armdn.policy import make_policy, policy_params
 from armdn.scenes import Hyper, train_config
@@ -87,7 +87,7 @@ def armdn_policy(env, checkpoint: str = ""):
         params = policy_params(state.params, state.norm)
     else:
         tcfg = train_config("ac_lstm_mdn", env.name, Hyper())
-        params = policy_params(M.init(jax.random.key(0), tcfg.model), M.identity_normalizer(tcfg.model))
+        params = policy_params(model.init(jax.random.key(0), tcfg.model), model.identity_normalizer(tcfg.model))
     return make_policy(tcfg.model, how="sample"), params, checkpoint or "freshly initialised"
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
-from armdn import evaluation as AE
+from armdn import evaluation
 from armdn.checkpoint import restore_checkpoint
 from experiments.plot import plot_adaptation
 from lfd_common import stats
@@ -76,7 +76,7 @@ def run(config: Config) -> dict[str, Any]:
     t0 = time.perf_counter()
     with Progress(console=console) as progress:
         task = progress.add_task(f"{scene}: {n_seeds} seeds x {config.episodes} episodes", total=n_seeds * config.episodes)
-        ev, kept = AE.evaluate(tcfg, states, scene, config.episodes, seed=config.seed, protocol=protocol,
+        ev, kept = evaluation.evaluate(tcfg, states, scene, config.episodes, seed=config.seed, protocol=protocol,
                               backend=config.backend,
                               batch=config.batch, horizon=config.horizon or None, how=config.how, keep=4,
                               progress=lambda k: progress.advance(task, k))
@@ -84,7 +84,7 @@ def run(config: Config) -> dict[str, Any]:
     summary = {"scene": scene, "protocol": protocol, "variant": train_cfg["variant"], "horizon": ev.horizon,
                "longest_demo": train_metrics.get("longest_demo"), "episodes_per_seed": config.episodes,
                "success": stats.success_summary(ev.success),
-               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": AE.stage_summary(ev.stages),
+               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": evaluation.stage_summary(ev.stages),
                "eval_s": wall, "config": dataclasses.asdict(config)}
     if not main:
         return summary
@@ -99,6 +99,6 @@ def run(config: Config) -> dict[str, Any]:
                   f"{np.round(100 * np.array(s['per_seed']), 1).tolist()}; median final distance "
                   f"{summary['final_dist_cm_median']:.1f} cm; {wall:.0f} s")
     if summary["stages"]:
-        console.print(f"stages: {AE.stage_line(summary['stages'])}")
+        console.print(f"stages: {evaluation.stage_line(summary['stages'])}")
     console.print(f"wrote {run_dir / 'eval.json'} and {png}")
     return summary

@@ -27,8 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import bench
-from hsmm import gaussian as G
-from hsmm import learn, lqt, sequence
+from hsmm import gaussian, learn, lqt, sequence
 from lfd_common import geometry
 from lfd_common.io import write_json_atomic
 
@@ -96,7 +95,7 @@ def _pad(trajs, frames):
         demos[n, :len(t)] = t
     A = np.stack([np.stack([f[0] for f in fs]) for fs in frames])
     b = np.stack([np.stack([f[1] for f in fs]) for fs in frames])
-    return demos.astype(np.float32), L, G.Frames(A.astype(np.float32), b.astype(np.float32))
+    return demos.astype(np.float32), L, gaussian.Frames(A.astype(np.float32), b.astype(np.float32))
 
 
 def grasp_point(block, mode: str) -> np.ndarray:

@@ -23,9 +23,8 @@ from typing import Any
 import numpy as np
 
 import envs
-from armdn import evaluation as AE
-from armdn import scenes as A
-from experiments import sweep as S
+from armdn import evaluation, scenes
+from experiments import sweep
 from experiments.plot import plot_adaptation
 from lfd_common.io import write_json_atomic
 
@@ -96,16 +95,16 @@ def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, 
 
 def markdown(cells: list[dict[str, Any]]) -> str:
     lines = []
-    scenes = [s for s in envs.TASKS if any(c["scene"] == s for c in cells)]
+    shown = [s for s in envs.TASKS if any(c["scene"] == s for c in cells)]
     blocks = sorted({(c.get("protocol", "random"), c["n_demos"], setting(c), c.get("device")) for c in cells},
                     key=lambda b: (b[0] != "paper", b[1], b[2], str(b[3])))
     for proto, n, train, device in blocks:
         lines += [f"**Protocol {proto}, {n} demonstrations per scene, {train}, {device}.** Cells: pooled success "
                   "[95% Wilson] {95% bootstrap over seeds and episodes} (per seed); the paper's rate after the slash.",
-                  "", "| variant | " + " | ".join(scenes) + " |", "|---|" + "---|" * len(scenes)]
-        for v in A.VARIANTS:
+                  "", "| variant | " + " | ".join(shown) + " |", "|---|" + "---|" * len(shown)]
+        for v in scenes.VARIANTS:
             row = []
-            for s in scenes:
+            for s in shown:
                 c = next((c for c in cells if key_of(c) == (proto, s, v, n, train) and c.get("device") == device), None)
                 paper = PAPER[v][envs.TASKS.index(s)]
                 if c is None:
@@ -122,11 +121,11 @@ def markdown(cells: list[dict[str, Any]]) -> str:
     staged = [c for c in cells if c.get("stages")]
     if staged:
         lines += ["Task stages (`armdn.evaluation.task_stages`):", "",
-                  "| protocol | scene | variant | demos | training | device | " + " | ".join(AE.STAGES) + " |",
-                  "|---|---|---|---|---|---|" + "---|" * len(AE.STAGES)]
+                  "| protocol | scene | variant | demos | training | device | " + " | ".join(evaluation.STAGES) + " |",
+                  "|---|---|---|---|---|---|" + "---|" * len(evaluation.STAGES)]
         for c in sorted(staged, key=cell_id):
             lines.append(f"| {' | '.join(str(x) for x in cell_id(c))} | "
-                         + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in AE.STAGES) + " |")
+                         + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in evaluation.STAGES) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -180,7 +179,7 @@ def run(config: Config) -> dict[str, Any]:
         proto, scene, variant, n, train = key_of(c)
         if variant != "ac_lstm_mdn" or scene == "reach":
             continue
-        ex = where[cell_id(c)] / f"examples_{S.examples_name(c)}.npz"
+        ex = where[cell_id(c)] / f"examples_{sweep.examples_name(c)}.npz"
         if ex.exists():
             with np.load(ex) as f:
                 ex = {k: f[k] for k in f.files}

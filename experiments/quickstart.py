@@ -34,7 +34,7 @@ from rich.table import Table
 
 import armdn
 import envs
-from armdn import train as T
+from armdn import train
 from armdn.checkpoint import save_checkpoint
 from armdn.policy import make_policy, policy_params
 from armdn.scenes import Hyper, train_config
@@ -86,8 +86,8 @@ def stage_demos(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """Auto-conditioned LSTM-MDN (u = 5, v = 10) trained on the demonstrations."""
     tcfg = train_config("ac_lstm_mdn", "reach", Hyper(hidden=config.hidden, n_steps=config.train_steps))
-    train_data = T.data_from_demos(ctx["demos"], tcfg.model)
-    result = jax.jit(T.make_train(tcfg))(jax.random.key(config.seed), train_data)
+    train_data = train.data_from_demos(ctx["demos"], tcfg.model)
+    result = jax.jit(train.make_train(tcfg))(jax.random.key(config.seed), train_data)
     loss = np.asarray(result.metrics["loss"])
     ckpt = save_checkpoint(run_dir / "armdn_checkpoint", result.state, tcfg)
     ctx["train"] = (tcfg, result.state)

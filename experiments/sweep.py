@@ -31,9 +31,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 import envs
-from armdn import evaluation as AE
-from armdn import scenes as A
-from armdn import train as T
+from armdn import evaluation, scenes
+from armdn.scenes import VARIANTS, Hyper
+from armdn import train
 from armdn.checkpoint import save_checkpoint
 from experiments.runs import make_run_dir
 from lfd_common import stats
@@ -44,7 +44,7 @@ from lfd_common.sharding import is_main_process, maybe_initialize, sweep_mesh
 @dataclasses.dataclass(frozen=True)
 class Config:
     scenes: tuple[str, ...] = dataclasses.field(default=envs.TASKS, metadata={"help": "scenes"})
-    variants: tuple[str, ...] = dataclasses.field(default=tuple(A.VARIANTS), metadata={"help": "variants"})
+    variants: tuple[str, ...] = dataclasses.field(default=tuple(VARIANTS), metadata={"help": "variants"})
     seeds: int = dataclasses.field(default=3, metadata={"help": "training seeds 0 .. SEEDS-1"})
     lr_scales: tuple[float, ...] = dataclasses.field(default=(1.0,), metadata={
         "help": "learning-rate multipliers swept together with the seeds in one vmap"})
@@ -54,24 +54,24 @@ class Config:
         "help": "folder with <scene>.npz (protocol random) and <scene>_paper.npz datasets (empty: generate them)"})
     n_demos: tuple[int, ...] = dataclasses.field(default=(50,), metadata={
         "help": "demonstrations per scene: the first N of the dataset; several values sweep the count"})
-    hidden: int = dataclasses.field(default=A.Hyper.hidden, metadata={"help": "LSTM hidden units per layer"})
-    n_components: int = dataclasses.field(default=A.Hyper.n_components, metadata={"help": "mixture components"})
-    u: int = dataclasses.field(default=A.Hyper.u, metadata={"help": "auto-conditioning ground-truth steps"})
-    v: int = dataclasses.field(default=A.Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
-    n_steps: int = dataclasses.field(default=A.Hyper.n_steps, metadata={"help": "optimiser steps"})
-    batch_size: int = dataclasses.field(default=A.Hyper.batch_size, metadata={"help": "sequences per minibatch"})
-    learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
-    lr_schedule: str = dataclasses.field(default=A.Hyper.lr_schedule, metadata={
+    hidden: int = dataclasses.field(default=Hyper.hidden, metadata={"help": "LSTM hidden units per layer"})
+    n_components: int = dataclasses.field(default=Hyper.n_components, metadata={"help": "mixture components"})
+    u: int = dataclasses.field(default=Hyper.u, metadata={"help": "auto-conditioning ground-truth steps"})
+    v: int = dataclasses.field(default=Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
+    n_steps: int = dataclasses.field(default=Hyper.n_steps, metadata={"help": "optimiser steps"})
+    batch_size: int = dataclasses.field(default=Hyper.batch_size, metadata={"help": "sequences per minibatch"})
+    learning_rate: float = dataclasses.field(default=Hyper.learning_rate, metadata={"help": "Adam learning rate"})
+    lr_schedule: str = dataclasses.field(default=Hyper.lr_schedule, metadata={
         "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})
-    nll_beta: float = dataclasses.field(default=A.Hyper.nll_beta, metadata={
+    nll_beta: float = dataclasses.field(default=Hyper.nll_beta, metadata={
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
-    min_scale: float = dataclasses.field(default=A.Hyper.min_scale, metadata={
+    min_scale: float = dataclasses.field(default=Hyper.min_scale, metadata={
         "help": "lower bound on the MDN sigmas (normalised units)"})
-    feedback: str = dataclasses.field(default=A.Hyper.feedback, metadata={
+    feedback: str = dataclasses.field(default=Hyper.feedback, metadata={
         "help": "auto-conditioning: prediction fed back", "choices": ("mean", "sample", "mode")})
-    stop_gradient: bool = dataclasses.field(default=A.Hyper.stop_gradient, metadata={
+    stop_gradient: bool = dataclasses.field(default=Hyper.stop_gradient, metadata={
         "help": "auto-conditioning: fed-back predictions are constants for the gradient"})
-    hold_steps: int = dataclasses.field(default=A.Hyper.hold_steps, metadata={
+    hold_steps: int = dataclasses.field(default=Hyper.hold_steps, metadata={
         "help": "training sequences held at their final state for this many steps past the demonstration's end"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
     eval_batch: int = dataclasses.field(default=334, metadata={"help": "episodes simulated together"})
@@ -88,15 +88,15 @@ class Config:
             if s not in envs.TASKS:
                 raise ValueError(f"scenes: expected some of {envs.TASKS}, got {s!r}")
         for v in self.variants:
-            if v not in A.VARIANTS:
-                raise ValueError(f"variants: expected some of {tuple(A.VARIANTS)}, got {v!r}")
+            if v not in scenes.VARIANTS:
+                raise ValueError(f"variants: expected some of {tuple(scenes.VARIANTS)}, got {v!r}")
         for p in self.protocols:
             if p not in ("random", "paper"):
                 raise ValueError(f"protocols: expected some of ('random', 'paper'), got {p!r}")
         if not self.scenes or not self.variants or not self.lr_scales or not self.protocols or not self.n_demos:
             raise ValueError("scenes, variants, lr_scales, protocols, n_demos: expected at least one each")
-        if any(not 1 <= n <= A.MAX_DEMOS for n in self.n_demos):
-            raise ValueError(f"n_demos: expected values in 1 .. {A.MAX_DEMOS}, got {self.n_demos}")
+        if any(not 1 <= n <= scenes.MAX_DEMOS for n in self.n_demos):
+            raise ValueError(f"n_demos: expected values in 1 .. {scenes.MAX_DEMOS}, got {self.n_demos}")
         if self.demos_dir and not Path(self.demos_dir).is_dir():
             raise ValueError(f"demos_dir: no such folder {self.demos_dir!r}")
         for name in ("seeds", "episodes", "eval_batch"):
@@ -107,8 +107,8 @@ class Config:
         if any(not s > 0 for s in self.lr_scales):
             raise ValueError(f"lr_scales: expected > 0, got {self.lr_scales}")
 
-    def hyper(self) -> A.Hyper:
-        return A.hyper_of(self)
+    def hyper(self) -> scenes.Hyper:
+        return scenes.hyper_of(self)
 
 
 def demos_path(demos_dir: str, scene: str, protocol: str) -> str:
@@ -120,8 +120,8 @@ def demos_path(demos_dir: str, scene: str, protocol: str) -> str:
 
 def load_demos(scene: str, protocol: str, n_demos: int, config: Config, console: Console):
     """The first n_demos of the scene's dataset (`demos_path`), or fresh expert demonstrations."""
-    demos, n = A.load_demos(scene, demos_path(config.demos_dir, scene, protocol), n_demos, protocol=protocol,
-                            backend=config.backend)
+    demos, n = scenes.load_demos(scene, demos_path(config.demos_dir, scene, protocol), n_demos, protocol=protocol,
+                                 backend=config.backend)
     if n < n_demos:
         raise ValueError(f"n_demos: {n_demos} asked for, the {scene} ({protocol}) dataset holds {n}")
     console.print(f"{scene} ({protocol}): {n} demonstrations, longest {int(np.asarray(demos.lengths).max())} steps")
@@ -171,12 +171,12 @@ def markdown(results: dict[str, Any]) -> str:
     staged = [r for r in cells if r.get("stages")]
     if staged:
         lines += ["", "Where the episodes got to (`armdn.evaluation.task_stages`; each stage implies the ones before):",
-                  "", "| scene | variant (protocol, demos) | " + " | ".join(AE.STAGES)
-                  + " | final xy error of grasped blocks (median) |", "|---|---|" + "---|" * (len(AE.STAGES) + 1)]
+                  "", "| scene | variant (protocol, demos) | " + " | ".join(evaluation.STAGES)
+                  + " | final xy error of grasped blocks (median) |", "|---|---|" + "---|" * (len(evaluation.STAGES) + 1)]
         for r in staged:
             st = r["stages"]
             err = st["xy_err_cm_median_grasped"]
-            lines.append(f"| {r['scene']} | {row_label(r)} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in AE.STAGES)
+            lines.append(f"| {r['scene']} | {row_label(r)} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in evaluation.STAGES)
                          + f" | {'–' if err is None else f'{err:.1f} cm'} |")
     return "\n".join(lines) + "\n"
 
@@ -235,32 +235,32 @@ def run(config: Config) -> dict[str, Any]:
             for scene in config.scenes:
                 all_demos, _ = load_demos(scene, protocol, max(config.n_demos), config, console)
                 for n_demos in config.n_demos:
-                    demos = all_demos._replace(**{k: np.asarray(getattr(all_demos, k))[:n_demos] for k in A.PER_DEMO})
+                    demos = all_demos._replace(**{k: np.asarray(getattr(all_demos, k))[:n_demos] for k in scenes.PER_DEMO})
                     max_len = int(np.asarray(demos.lengths).max())
-                    for group in A.head_groups(config.variants):
+                    for group in scenes.head_groups(config.variants):
                         gname = cell_name({"scene": scene, "variant": "+".join(group), "protocol": protocol,
                                            "n_demos": n_demos})
-                        gcfg = A.group_config(group, scene, config.hyper())
-                        data = T.data_from_demos(demos, gcfg.model)
+                        gcfg = scenes.group_config(group, scene, config.hyper())
+                        data = train.data_from_demos(demos, gcfg.model)
                         task = progress.add_task(f"{gname}: training {len(group) * len(points)} models", total=None)
                         t0 = time.perf_counter()
-                        gpoints, trained = A.train_group(group, scene, data, seeds, config.lr_scales, config.hyper(),
-                                                         mesh=sweep_mesh())
+                        gpoints, trained = scenes.train_group(group, scene, data, seeds, config.lr_scales, config.hyper(),
+                                                              mesh=sweep_mesh())
                         train_s = time.perf_counter() - t0
                         rows = {v: [i for i, p in enumerate(gpoints) if p.variant == v] for v in group}
                         if main:
                             for v in group:
-                                vcfg = A.train_config(v, scene, config.hyper())
+                                vcfg = scenes.train_config(v, scene, config.hyper())
                                 name = cell_name({"scene": scene, "variant": v, "protocol": protocol, "n_demos": n_demos})
                                 for j, i in enumerate(rows[v]):
                                     save_checkpoint(run_dir / "checkpoints" / f"{name}_{j}",
-                                                      A.seed_state(trained.state, i), vcfg)
+                                                      scenes.seed_state(trained.state, i), vcfg)
                         loss = np.asarray(trained.metrics["loss"])
                         for how in config.how:
                             progress.update(task, description=f"{gname}: evaluating ({how})",
                                             total=len(gpoints) * config.episodes, completed=0)
                             t0 = time.perf_counter()
-                            ev, kept = AE.evaluate(gcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
+                            ev, kept = evaluation.evaluate(gcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
                                                   protocol=protocol, backend=config.backend, batch=config.eval_batch,
                                                   how=how, keep=4, progress=lambda k: progress.advance(task, k))
                             eval_s = time.perf_counter() - t0
@@ -278,13 +278,13 @@ def run(config: Config) -> dict[str, Any]:
                                     cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
                                             "seeds": seeds, "n_demos": n_demos,
                                             "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
-                                                      "hash": A.dataset_hash(demos)},
+                                                      "hash": scenes.dataset_hash(demos)},
                                             "longest_demo": max_len, "horizon": ev.horizon, "eval_how": how,
                                             "held_to": max_len + config.hold_steps if config.hold_steps else None,
                                             "trained_with": list(group),
                                             "success": stats.success_summary(ev.success[sel]),
                                             "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
-                                            "stages": AE.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
+                                            "stages": evaluation.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
                                             "loss_last": [float(loss[i, -50:].mean()) for i in sel],
                                             "train_s": train_s, "eval_s": eval_s}
                                     results["cells"].append(cell)
@@ -297,7 +297,7 @@ def run(config: Config) -> dict[str, Any]:
                                                   f"(train {train_s:.0f} s, eval {eval_s:.0f} s; trained with "
                                                   f"{'+'.join(group)})")
                                     if cell["stages"]:
-                                        console.print(f"  stages: {AE.stage_line(cell['stages'])}")
+                                        console.print(f"  stages: {evaluation.stage_line(cell['stages'])}")
                         progress.remove_task(task)
                         results["wall_s"] = time.perf_counter() - t_start
                         if main:

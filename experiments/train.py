@@ -19,8 +19,7 @@ import numpy as np
 from rich.console import Console
 
 import envs
-from armdn import scenes as A
-from armdn import train as T
+from armdn import scenes, train
 from armdn.checkpoint import save_checkpoint
 from experiments.runs import make_run_dir
 from lfd_common.io import write_json_atomic
@@ -29,30 +28,30 @@ from lfd_common.io import write_json_atomic
 @dataclasses.dataclass(frozen=True)
 class Config:
     scene: str = dataclasses.field(default="reach", metadata={"help": "scene", "choices": envs.TASKS})
-    variant: str = dataclasses.field(default="ac_lstm_mdn", metadata={"help": "model variant", "choices": tuple(A.VARIANTS)})
+    variant: str = dataclasses.field(default="ac_lstm_mdn", metadata={"help": "model variant", "choices": tuple(scenes.VARIANTS)})
     demos: str = dataclasses.field(default="", metadata={
         "help": "dataset (.npz, envs.data format; empty: generate N_DEMOS with the expert)"})
     protocol: str = dataclasses.field(default="random", metadata={
         "help": "scene protocol of the demonstrations and evaluation (envs.make)", "choices": ("random", "paper")})
     n_demos: int = dataclasses.field(default=50, metadata={"help": "demonstrations used (at most 500)"})
     seeds: int = dataclasses.field(default=3, metadata={"help": "training seeds 0 .. SEEDS-1"})
-    hidden: int = dataclasses.field(default=A.Hyper.hidden, metadata={"help": "LSTM hidden units per layer"})
-    n_components: int = dataclasses.field(default=A.Hyper.n_components, metadata={"help": "mixture components"})
-    u: int = dataclasses.field(default=A.Hyper.u, metadata={"help": "auto-conditioning ground-truth steps"})
-    v: int = dataclasses.field(default=A.Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
-    n_steps: int = dataclasses.field(default=A.Hyper.n_steps, metadata={"help": "optimiser steps"})
-    learning_rate: float = dataclasses.field(default=A.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
-    lr_schedule: str = dataclasses.field(default=A.Hyper.lr_schedule, metadata={
+    hidden: int = dataclasses.field(default=scenes.Hyper.hidden, metadata={"help": "LSTM hidden units per layer"})
+    n_components: int = dataclasses.field(default=scenes.Hyper.n_components, metadata={"help": "mixture components"})
+    u: int = dataclasses.field(default=scenes.Hyper.u, metadata={"help": "auto-conditioning ground-truth steps"})
+    v: int = dataclasses.field(default=scenes.Hyper.v, metadata={"help": "auto-conditioning self-fed steps"})
+    n_steps: int = dataclasses.field(default=scenes.Hyper.n_steps, metadata={"help": "optimiser steps"})
+    learning_rate: float = dataclasses.field(default=scenes.Hyper.learning_rate, metadata={"help": "Adam learning rate"})
+    lr_schedule: str = dataclasses.field(default=scenes.Hyper.lr_schedule, metadata={
         "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})
-    nll_beta: float = dataclasses.field(default=A.Hyper.nll_beta, metadata={
+    nll_beta: float = dataclasses.field(default=scenes.Hyper.nll_beta, metadata={
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
-    min_scale: float = dataclasses.field(default=A.Hyper.min_scale, metadata={
+    min_scale: float = dataclasses.field(default=scenes.Hyper.min_scale, metadata={
         "help": "lower bound on the MDN sigmas (normalised units)"})
-    feedback: str = dataclasses.field(default=A.Hyper.feedback, metadata={
+    feedback: str = dataclasses.field(default=scenes.Hyper.feedback, metadata={
         "help": "auto-conditioning: prediction fed back", "choices": ("mean", "sample", "mode")})
-    stop_gradient: bool = dataclasses.field(default=A.Hyper.stop_gradient, metadata={
+    stop_gradient: bool = dataclasses.field(default=scenes.Hyper.stop_gradient, metadata={
         "help": "auto-conditioning: fed-back predictions are constants for the gradient"})
-    hold_steps: int = dataclasses.field(default=A.Hyper.hold_steps, metadata={
+    hold_steps: int = dataclasses.field(default=scenes.Hyper.hold_steps, metadata={
         "help": "training sequences held at their final state for this many steps past the demonstration's end"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend for generated demos", "choices": ("auto", "jax", "warp")})
@@ -61,17 +60,17 @@ class Config:
     def __post_init__(self):
         if self.scene not in envs.TASKS:
             raise ValueError(f"scene: expected one of {envs.TASKS}, got {self.scene!r}")
-        if self.variant not in A.VARIANTS:
-            raise ValueError(f"variant: expected one of {tuple(A.VARIANTS)}, got {self.variant!r}")
-        if not 1 <= self.n_demos <= A.MAX_DEMOS:
-            raise ValueError(f"n_demos: expected 1 .. {A.MAX_DEMOS}, got {self.n_demos}")
+        if self.variant not in scenes.VARIANTS:
+            raise ValueError(f"variant: expected one of {tuple(scenes.VARIANTS)}, got {self.variant!r}")
+        if not 1 <= self.n_demos <= scenes.MAX_DEMOS:
+            raise ValueError(f"n_demos: expected 1 .. {scenes.MAX_DEMOS}, got {self.n_demos}")
         if self.seeds < 1:
             raise ValueError(f"seeds: expected >= 1, got {self.seeds}")
         if self.demos and not Path(self.demos).is_file():
             raise ValueError(f"demos: no such file {self.demos!r}")
 
-    def hyper(self) -> A.Hyper:
-        return A.hyper_of(self)
+    def hyper(self) -> scenes.Hyper:
+        return scenes.hyper_of(self)
 
 
 def plot_loss(loss: np.ndarray, path: Path, title: str) -> Path:
@@ -99,19 +98,19 @@ def run(config: Config) -> dict[str, Any]:
     console = Console()
     run_dir = make_run_dir(config.out, f"train-{config.scene}-{config.variant}")
     write_json_atomic(run_dir / "config.json", config)
-    demos, n = A.load_demos(config.scene, config.demos, config.n_demos, protocol=config.protocol,
-                            backend=config.backend)
-    tcfg = A.train_config(config.variant, config.scene, config.hyper())
-    data = T.data_from_demos(demos, tcfg.model)
+    demos, n = scenes.load_demos(config.scene, config.demos, config.n_demos, protocol=config.protocol,
+                                 backend=config.backend)
+    tcfg = scenes.train_config(config.variant, config.scene, config.hyper())
+    data = train.data_from_demos(demos, tcfg.model)
     with console.status(f"training {config.seeds} seeds of {config.variant} on {n} {config.scene} demonstrations ..."):
         t0 = time.perf_counter()
-        result = A.train_seeds(tcfg, data, list(range(config.seeds)))
+        result = scenes.train_seeds(tcfg, data, list(range(config.seeds)))
         wall = time.perf_counter() - t0
     for i in range(config.seeds):
-        save_checkpoint(run_dir / "checkpoints" / f"seed_{i}", A.seed_state(result.state, i), tcfg)
+        save_checkpoint(run_dir / "checkpoints" / f"seed_{i}", scenes.seed_state(result.state, i), tcfg)
     loss = np.asarray(result.metrics["loss"])
     metrics = {"scene": config.scene, "protocol": config.protocol, "variant": config.variant, "n_demos": n,
-               "dataset_hash": A.dataset_hash(demos), "hyper": dataclasses.asdict(config.hyper()),
+               "dataset_hash": scenes.dataset_hash(demos), "hyper": dataclasses.asdict(config.hyper()),
                "longest_demo": int(np.asarray(demos.lengths).max()), "train_s": wall,
                "loss_first": loss[:, :50].mean(axis=1).tolist(), "loss_last": loss[:, -50:].mean(axis=1).tolist()}
     write_json_atomic(run_dir / "metrics.json", metrics)

@@ -24,8 +24,7 @@ import numpy as np
 import optax
 from jax.scipy.special import logsumexp
 
-from hsmm import gaussian as G
-from hsmm import tpgmm
+from hsmm import gaussian, tpgmm
 from hsmm.inference import duration_logpmf, forward, posterior
 from hsmm.kernels import HSMMParams
 from lfd_common.masks import valid_mask
@@ -226,7 +225,7 @@ def _check_common(demos, lengths, frames, n_states, frame_names, max_duration):
     return demos, lengths, frames, frame_names, D
 
 
-def fit(demos, lengths, frames: G.Frames, n_states: int, frame_names: Sequence[str], *,
+def fit(demos, lengths, frames: gaussian.Frames, n_states: int, frame_names: Sequence[str], *,
         max_duration: int | None = None, n_iter: int = 30, init: str = "kbins", reg: float = 1e-4,
         min_duration_std: float = 1.0, trans_prior: float = 0.0, threshold: float = 0.05,
         key: jax.Array | None = None, kmeans_iter: int = 20, time_weight: float = 1.0, n_init: int = 1) -> SkillFit:
@@ -283,7 +282,7 @@ def fit(demos, lengths, frames: G.Frames, n_states: int, frame_names: Sequence[s
     return SkillFit(_finish(carry, log_start, log_end, log_exit, lengths, frame_names, threshold, D), lls)
 
 
-def log_likelihood(skill: Skill, demos, lengths, frames: G.Frames) -> jax.Array:
+def log_likelihood(skill: Skill, demos, lengths, frames: gaussian.Frames) -> jax.Array:
     """sum over demos of log p(demo | skill) (complete segmentations), through `forward`."""
     demos, lengths, frames = tpgmm.check_demos(demos, lengths, frames)
     return _total_ll(skill, tpgmm.local_data(demos, frames), lengths)
@@ -370,7 +369,7 @@ def _fit_sgd(skill, x_local, lengths, *, n_steps, learning_rate, reg, min_std):
     return new, stats.log_init - jnp.log(N), stats.log_end - jnp.log(N), _log_exit(stats), lls
 
 
-def fit_sgd(skill: Skill, demos, lengths, frames: G.Frames, *, n_steps: int = 200, learning_rate: float = 1e-2,
+def fit_sgd(skill: Skill, demos, lengths, frames: gaussian.Frames, *, n_steps: int = 200, learning_rate: float = 1e-2,
             reg: float = 1e-4, min_duration_std: float = 1.0, threshold: float = 0.05) -> SkillFit:
     """Maximise sum_n log p(demo_n | skill) by Adam through the kernels' `forward` (differentiable).
 

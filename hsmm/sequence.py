@@ -28,8 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hsmm import gaussian as G
-from hsmm import tpgmm
+from hsmm import gaussian, tpgmm
 from hsmm.inference import duration_logpmf, forward, viterbi
 from hsmm.kernels import HSMMParams
 from hsmm.learn import Skill, hsmm_params
@@ -91,7 +90,7 @@ def transition_kl(first: Skill, second: Skill) -> jax.Array:
         p, q = first.frame_names.index(name), second.frame_names.index(name)
         m0, c0 = first.emissions.means[:, p], first.emissions.covs[:, p]
         m1, c1 = second.emissions.means[:, q], second.emissions.covs[:, q]
-        total = total + jax.vmap(lambda a, b: jax.vmap(lambda c, e: G.kl(a, b, c, e))(m1, c1))(m0, c0)
+        total = total + jax.vmap(lambda a, b: jax.vmap(lambda c, e: gaussian.kl(a, b, c, e))(m1, c1))(m0, c0)
     return total
 
 
@@ -193,24 +192,24 @@ def cascade(skills: Sequence[Skill], alpha: float, *, normalize: str = "pairs") 
 # --------------------------------------------------------------------------- emissions at task parameters
 
 
-def _skill_frames(skill: Skill, task_frames: TaskFrames, where: str) -> G.Frames:
+def _skill_frames(skill: Skill, task_frames: TaskFrames, where: str) -> gaussian.Frames:
     missing = [n for n in skill.frame_names if n not in task_frames]
     if missing:
         raise ValueError(f"task_frames: {where} needs frames {list(skill.frame_names)}, missing {missing}; "
                          f"has {sorted(task_frames)}")
     A = jnp.stack([jnp.asarray(task_frames[n][0]) for n in skill.frame_names])
     b = jnp.stack([jnp.asarray(task_frames[n][1]) for n in skill.frame_names])
-    frames = G.Frames(A, b)
-    G.check_frames("task_frames", frames, ("P",))
+    frames = gaussian.Frames(A, b)
+    gaussian.check_frames("task_frames", frames, ("P",))
     return frames
 
 
-def skill_gaussians(skill: Skill, task_frames: TaskFrames) -> G.Gaussian:
+def skill_gaussians(skill: Skill, task_frames: TaskFrames) -> gaussian.Gaussian:
     """The skill's states in the world at the task parameters (product over its frames): mean [K, d], cov [K, d, d]."""
     return tpgmm.world_gaussians(skill.emissions, _skill_frames(skill, task_frames, "skill"))
 
 
-def cascade_gaussians(casc: Cascade, task_frames: TaskFrames) -> G.Gaussian:
+def cascade_gaussians(casc: Cascade, task_frames: TaskFrames) -> gaussian.Gaussian:
     """Every super-state's world Gaussian: mean [K, d], cov [K, d, d] (N(0, I) for the failure state)."""
     parts = [tpgmm.world_gaussians(s.emissions, _skill_frames(s, task_frames, f"skills[{j}]"))
              for j, s in enumerate(casc.skills)]
@@ -221,12 +220,12 @@ def cascade_gaussians(casc: Cascade, task_frames: TaskFrames) -> G.Gaussian:
         d = mean.shape[-1]
         mean = jnp.concatenate([mean, jnp.zeros((extra, d), mean.dtype)])
         cov = jnp.concatenate([cov, jnp.broadcast_to(jnp.eye(d, dtype=cov.dtype), (extra, d, d))])
-    return G.Gaussian(mean, cov)
+    return gaussian.Gaussian(mean, cov)
 
 
-def _obs_log_lik(x, world: G.Gaussian, dims):
+def _obs_log_lik(x, world: gaussian.Gaussian, dims):
     idx = jnp.asarray(dims)
-    return jax.vmap(lambda m, c: G.log_pdf(x[idx], m[idx], c[jnp.ix_(idx, idx)]))(world.mean, world.cov)
+    return jax.vmap(lambda m, c: gaussian.log_pdf(x[idx], m[idx], c[jnp.ix_(idx, idx)]))(world.mean, world.cov)
 
 
 # --------------------------------------------------------------------------- planning

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
-from hsmm import gaussian as G
+from hsmm import gaussian
 from lfd_common.masks import valid_mask
 from lfd_common.validate import check_array, check_int, check_positive
 
@@ -56,7 +56,7 @@ class TPGMMFit(NamedTuple):
 # --------------------------------------------------------------------------- data
 
 
-def check_demos(demos, lengths, frames: G.Frames, *, name: str = "demos"):
+def check_demos(demos, lengths, frames: gaussian.Frames, *, name: str = "demos"):
     """Validate a padded batch of demonstrations and their frames; return cleaned numpy-free arrays.
 
     Args:
@@ -72,7 +72,7 @@ def check_demos(demos, lengths, frames: G.Frames, *, name: str = "demos"):
     dims: dict = {}
     check_array(name, demos, ("N", "T", "d"), finite=False, dims=dims)
     check_array("lengths", lengths, ("N",), dtype="int", dims=dims)
-    G.check_frames("frames", frames, ("N", "P"), dims=dims)
+    gaussian.check_frames("frames", frames, ("N", "P"), dims=dims)
     lengths = np.asarray(lengths)
     T = dims["T"]
     if lengths.size and (lengths.min() < 1 or lengths.max() > T):
@@ -87,12 +87,12 @@ def check_demos(demos, lengths, frames: G.Frames, *, name: str = "demos"):
         raise ValueError(f"{name}: expected finite values within each demo's length, got "
                          f"{x[n, t].tolist()} at demo {n}, step {t}")
     x = np.where(valid[..., None], x, 0.0).astype(np.asarray(demos).dtype)
-    return jnp.asarray(x), jnp.asarray(lengths, jnp.int32), G.Frames(jnp.asarray(frames.A), jnp.asarray(frames.b))
+    return jnp.asarray(x), jnp.asarray(lengths, jnp.int32), gaussian.Frames(jnp.asarray(frames.A), jnp.asarray(frames.b))
 
 
-def local_data(demos: jax.Array, frames: G.Frames) -> jax.Array:
+def local_data(demos: jax.Array, frames: gaussian.Frames) -> jax.Array:
     """Every demo seen from every one of its frames: [N, T, d] -> [N, T, P, d]."""
-    return jax.vmap(lambda x, A, b: G.all_frames_local(x, G.Frames(A, b)))(demos, frames.A, frames.b)
+    return jax.vmap(lambda x, A, b: gaussian.all_frames_local(x, gaussian.Frames(A, b)))(demos, frames.A, frames.b)
 
 
 # --------------------------------------------------------------------------- model pieces
@@ -106,12 +106,12 @@ def component_log_lik(params: TPGMMParams, x_local: jax.Array) -> jax.Array:
     Returns:
       [T, K] (without the weights pi_k).
     """
-    per_frame = jax.vmap(lambda x, m, c: G.log_pdf_many(x, m, c), in_axes=(1, 1, 1))(
+    per_frame = jax.vmap(lambda x, m, c: gaussian.log_pdf_many(x, m, c), in_axes=(1, 1, 1))(
         x_local, params.means, params.covs)  # [P, T, K]
     return jnp.sum(per_frame, axis=0)
 
 
-def world_gaussians(params: TPGMMParams, frames: G.Frames) -> G.Gaussian:
+def world_gaussians(params: TPGMMParams, frames: gaussian.Frames) -> gaussian.Gaussian:
     """Each component at new task parameters: product over p of N(A_p mu_k^(p) + b_p, A_p Sigma_k^(p) A_p^T).
 
     Args:
@@ -120,7 +120,7 @@ def world_gaussians(params: TPGMMParams, frames: G.Frames) -> G.Gaussian:
     Returns:
       Gaussian(mean [K, d], cov [K, d, d]).
     """
-    return jax.vmap(lambda m, c: G.product_in_world(m, c, frames))(params.means, params.covs)
+    return jax.vmap(lambda m, c: gaussian.product_in_world(m, c, frames))(params.means, params.covs)
 
 
 def m_step(x_local: jax.Array, weights: jax.Array, reg: float) -> TPGMMParams:
@@ -139,7 +139,7 @@ def m_step(x_local: jax.Array, weights: jax.Array, reg: float) -> TPGMMParams:
     means = jnp.einsum("mk,mpd->kpd", w, x) / safe[:, None, None]
     diff = x[None] - means[:, None]  # [K, M, P, d]
     covs = jnp.einsum("mk,kmpi,kmpj->kpij", w, diff, diff) / safe[:, None, None, None]
-    covs = G.regularize(covs, reg)
+    covs = gaussian.regularize(covs, reg)
     log_w = jnp.log(safe) - jnp.log(jnp.sum(safe))
     return TPGMMParams(log_w, means, covs)
 
@@ -244,7 +244,7 @@ def _fit(demos, lengths, frames, key, n_components, n_iter, init, reg, kmeans_it
     return em(x_local, mask, m_step(x_local, w0, reg), n_iter, reg)
 
 
-def fit(demos, lengths, frames: G.Frames, n_components: int, *, n_iter: int = 50, init: str = "kbins",
+def fit(demos, lengths, frames: gaussian.Frames, n_components: int, *, n_iter: int = 50, init: str = "kbins",
         reg: float = 1e-4, key: jax.Array | None = None, kmeans_iter: int = 20) -> TPGMMFit:
     """Fit a TP-GMM by EM (validated here, then one jitted call).
 
@@ -270,7 +270,7 @@ def fit(demos, lengths, frames: G.Frames, n_components: int, *, n_iter: int = 50
     return _fit(demos, lengths, frames, key, n_components, n_iter, init, reg, kmeans_iter)
 
 
-def sample(key: jax.Array, params: TPGMMParams, frames: G.Frames, n: int) -> tuple[jax.Array, jax.Array]:
+def sample(key: jax.Array, params: TPGMMParams, frames: gaussian.Frames, n: int) -> tuple[jax.Array, jax.Array]:
     """n world points from the TP-GMM at task parameters `frames` (A [P, d, d], b [P, d]).
 
     Returns:

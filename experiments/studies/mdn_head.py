@@ -15,27 +15,25 @@ import time
 
 import numpy as np
 
-from armdn import evaluation as AE
-from armdn import scenes as A
-from armdn import train as T
+from armdn import evaluation, scenes, train
 
 
-def spec_config(spec: str) -> T.TrainConfig:
+def spec_config(spec: str) -> train.TrainConfig:
     """The ac_lstm_mdn TrainConfig of one spec m:covariance:min_scale:nll_beta[:feedback]."""
     m, cov, min_scale, beta, *rest = spec.split(":")
-    tcfg = A.train_config("ac_lstm_mdn", "reach", A.Hyper(n_components=int(m), min_scale=float(min_scale), nll_beta=float(beta)))
+    tcfg = scenes.train_config("ac_lstm_mdn", "reach", scenes.Hyper(n_components=int(m), min_scale=float(min_scale), nll_beta=float(beta)))
     return dataclasses.replace(tcfg, model=dataclasses.replace(tcfg.model, covariance=cov),
                                unroll=dataclasses.replace(tcfg.unroll, feedback=rest[0] if rest else "mean"))
 
 
 def main(path: str, specs: list[str], n_seeds: int = 1) -> None:
-    demos, _ = A.load_demos("reach", path, 50)
+    demos, _ = scenes.load_demos("reach", path, 50)
     for spec in specs:
         tcfg = spec_config(spec)
         t0 = time.time()
-        res = A.train_seeds(tcfg, T.data_from_demos(demos, tcfg.model), list(range(n_seeds)))
+        res = scenes.train_seeds(tcfg, train.data_from_demos(demos, tcfg.model), list(range(n_seeds)))
         t_train = time.time() - t0
-        ev, _ = AE.evaluate(tcfg, res.state, "reach", 256, batch=256, how="mean")
+        ev, _ = evaluation.evaluate(tcfg, res.state, "reach", 256, batch=256, how="mean")
         per_seed = np.round(100 * ev.success.mean(axis=1), 1).tolist()
         print(f"{spec}: success {ev.success.mean():.3f} (per seed % {per_seed}), median final distance "
               f"{100 * np.median(ev.final_dist):.2f} cm (train {t_train:.0f} s, {n_seeds} seeds)", flush=True)

@@ -23,8 +23,7 @@ import jax
 import numpy as np
 
 import envs
-from armdn import evaluation as AE
-from armdn import scenes as A
+from armdn import evaluation, scenes
 from armdn.checkpoint import restore_checkpoint
 from armdn.policy import make_policy, policy_params
 
@@ -52,7 +51,7 @@ def describe(name: str, fit: dict, err: np.ndarray) -> str:
 def rollout_phi(checkpoint: str, scene: str, n: int, batch: int):
     """[E, T+1, 6] phi (the final one included), final finger opening [E], success [E]."""
     state, tcfg = restore_checkpoint(checkpoint)
-    env = AE.make_env(scene, batch=min(batch, n))
+    env = evaluation.make_env(scene, batch=min(batch, n))
     policy, params = make_policy(tcfg.model, how="mean"), policy_params(state.params, state.norm)
     phis, opening, success = [], [], []
     for c in range(-(-n // env.config.max_batch)):
@@ -72,7 +71,7 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, default=100)
     a = p.parse_args(argv)
 
-    demos, _ = A.load_demos(a.scene, a.demos, 50)
+    demos, _ = scenes.load_demos(a.scene, a.demos, 50)
     last = np.asarray(demos.lengths) - 1
     dphi = np.asarray(demos.phi)[np.arange(len(last)), last]  # [N, 6] at each demonstration's end
     dstart = np.asarray(demos.phi)[:, 0, :2]
@@ -80,14 +79,14 @@ def main(argv=None) -> None:
     demo_err = np.linalg.norm(dphi[:, :2] - dphi[:, 3:5], axis=1)
 
     phi, opening, success = rollout_phi(a.checkpoint, a.scene, a.episodes, a.batch)
-    st = AE.task_stages(a.scene, phi, opening, success)
+    st = evaluation.task_stages(a.scene, phi, opening, success)
     g = st["grasped"]
     final, goal, start = phi[g, -1, :2], phi[g, -1, 3:5], phi[g, 0, :2]
     fit = placement_fit(final, goal, start)
     err = final - goal
     closest = st["closest_xy"][g]  # nearest the lifted block came to the goal
     moved = np.linalg.norm(phi[g, -1, 3:5] - phi[g, 0, 3:5], axis=1)  # how far the target / bottom block moved
-    lines = [f"{a.scene}, {a.checkpoint}, {a.episodes} episodes (mixture mean): " + AE.stage_line(AE.stage_summary(st)),
+    lines = [f"{a.scene}, {a.checkpoint}, {a.episodes} episodes (mixture mean): " + evaluation.stage_line(evaluation.stage_summary(st)),
              describe(f"demonstrations ({len(last)})", demo_fit, demo_err),
              describe(f"armdn, {int(g.sum())} grasped episodes", fit, np.linalg.norm(err, axis=1)),
              f"armdn mean error vector (final - goal, xy): ({100 * err[:, 0].mean():.1f}, {100 * err[:, 1].mean():.1f}) cm, "

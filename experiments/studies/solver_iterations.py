@@ -33,7 +33,7 @@ import numpy as np
 import envs
 from envs import sawyer
 from envs.run import run_episodes
-from experiments import bench_closed_loop as CL
+from experiments import bench_closed_loop
 from hsmm import scenes
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
@@ -42,12 +42,12 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 def row_actions(env, keys, checkpoint: str = "", skills: str = "") -> dict[str, np.ndarray]:
     """{row: actions [n, horizon, 8]} for the benchmark's rows in the episodes of `keys`."""
     n, horizon = int(keys.shape[0]), int(env.config.horizon)
-    _, home = CL.hold_policy(env)
-    pol, params, _ = CL.armdn_policy(env, checkpoint)
+    _, home = bench_closed_loop.hold_policy(env)
+    pol, params, _ = bench_closed_loop.armdn_policy(env, checkpoint)
     rows = {"raw MJX": np.broadcast_to(np.asarray(home), (n, horizon, 8)),
             "armdn": np.asarray(run_episodes(env, pol, params, keys, horizon).action)}
     if skills:  # the benchmark's planning (in chunks on the CPU)
-        rows["hsmm plan"] = np.asarray(CL.hsmm_plans(env, scenes.load_model(skills), keys, n_runs=1)[1])
+        rows["hsmm plan"] = np.asarray(bench_closed_loop.hsmm_plans(env, scenes.load_model(skills), keys, n_runs=1)[1])
     return rows
 
 
@@ -107,7 +107,7 @@ def main(argv=None) -> dict:
     if a.skills and a.scene not in envs.core.MANIPULATION:
         p.error(f"--skills: the hsmm skills exist for {envs.core.MANIPULATION}, not {a.scene}")
     env = envs.make(a.scene, impl="warp", max_batch=a.episodes, horizon=a.horizon)
-    keys = CL.episode_keys(a.episodes)
+    keys = bench_closed_loop.episode_keys(a.episodes)
     qpos, qvel = reset_states(env, keys)
     limit = int(env.mj_model.opt.iterations)
     res = {"scene": a.scene, "episodes": a.episodes, "horizon": a.horizon, "n_substeps": int(env.config.n_substeps),

@@ -13,20 +13,18 @@ import sys
 
 import numpy as np
 
-from armdn import evaluation as AE
-from armdn import scenes as A
-from armdn import train as T
+from armdn import evaluation, scenes, train
 from armdn.unroll import UnrollConfig
 
 
 def main(path: str) -> None:
-    demos, _ = A.load_demos("reach", path, 50)
+    demos, _ = scenes.load_demos("reach", path, 50)
     for delta, frame in (("measured", "world"), ("measured", "ee"), ("commanded", "ee")):
-        tcfg = A.train_config("ac_lstm_mdn", "reach", A.Hyper(v=5))
+        tcfg = scenes.train_config("ac_lstm_mdn", "reach", scenes.Hyper(v=5))
         tcfg = dataclasses.replace(tcfg, unroll=UnrollConfig(u=5, v=5),
                                    model=dataclasses.replace(tcfg.model, delta=delta, phi_frame=frame))
-        res = A.train_seeds(tcfg, T.data_from_demos(demos, tcfg.model), [0])
-        ev, _ = AE.evaluate(tcfg, res.state, "reach", 128, batch=128, how="mean")
+        res = scenes.train_seeds(tcfg, train.data_from_demos(demos, tcfg.model), [0])
+        ev, _ = evaluation.evaluate(tcfg, res.state, "reach", 128, batch=128, how="mean")
         print(f"delta={delta}, phi_frame={frame}: success {ev.success.mean():.3f}, "
               f"median final distance {100 * np.median(ev.final_dist):.1f} cm", flush=True)
 

@@ -11,21 +11,17 @@ import jax
 import numpy as np
 import pytest
 
-from armdn import checkpoint as C
-from armdn import model as M
-from armdn import synthetic
-from armdn import train as T
-from armdn import unroll as U
+from armdn import checkpoint, model, synthetic, train, unroll
 from tests.helpers import assert_trees_close
 
 
 def _config(hidden=4, n_layers=1):
-    return T.TrainConfig(model=M.ModelConfig(hidden=hidden, n_components=2, n_layers=n_layers),
-                         unroll=U.UnrollConfig(u=2, v=0), batch_size=2, n_steps=1)
+    return train.TrainConfig(model=model.ModelConfig(hidden=hidden, n_components=2, n_layers=n_layers),
+                             unroll=unroll.UnrollConfig(u=2, v=0), batch_size=2, n_steps=1)
 
 
 def _state(cfg, seed=0):
-    return T.init_state(jax.random.key(seed), T.data_from_demos(synthetic.make_demos(3, 8)), cfg)
+    return train.init_state(jax.random.key(seed), train.data_from_demos(synthetic.make_demos(3, 8)), cfg)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +29,7 @@ def saved(tmp_path_factory):
     """A good checkpoint (copied by each test that damages it) and what it holds."""
     cfg = _config()
     state = _state(cfg)
-    path = C.save_checkpoint(tmp_path_factory.mktemp("good") / "ckpt", state, cfg)
+    path = checkpoint.save_checkpoint(tmp_path_factory.mktemp("good") / "ckpt", state, cfg)
     return path, state, cfg
 
 
@@ -52,7 +48,7 @@ def _edit_meta(path: Path, edit) -> None:
 
 def test_round_trip(saved):
     path, state, cfg = saved
-    got, got_cfg = C.restore_checkpoint(path)
+    got, got_cfg = checkpoint.restore_checkpoint(path)
     assert got_cfg == cfg
     assert_trees_close(got, state, rtol=0, atol=0)
 
@@ -62,7 +58,7 @@ def test_garbage_meta_is_a_clear_error(saved, tmp_path, text):
     path = _copy(saved, tmp_path)
     (path / "meta" / "metadata").write_text(text)
     with pytest.raises(ValueError, match=rf"checkpoint {path}: .*meta"):
-        C.restore_checkpoint(path)
+        checkpoint.restore_checkpoint(path)
 
 
 @pytest.mark.parametrize("edit,what", [
@@ -75,7 +71,7 @@ def test_bad_meta_fields_are_a_clear_error(saved, tmp_path, edit, what):
     path = _copy(saved, tmp_path)
     _edit_meta(path, edit)
     with pytest.raises(ValueError, match=rf"checkpoint {path}: .*{what}"):
-        C.restore_checkpoint(path)
+        checkpoint.restore_checkpoint(path)
 
 
 def _state_files(path: Path) -> list[Path]:
@@ -94,7 +90,7 @@ def test_truncated_state_is_a_clear_error(saved, tmp_path):
         g = path / f.relative_to(saved[0])
         g.write_bytes(g.read_bytes()[: g.stat().st_size // 2])
         with pytest.raises(ValueError, match=rf"checkpoint {path}: the saved arrays cannot be read"):
-            C.restore_checkpoint(path)
+            checkpoint.restore_checkpoint(path)
 
 
 def test_empty_state_folder_is_a_clear_error(saved, tmp_path):
@@ -102,7 +98,7 @@ def test_empty_state_folder_is_a_clear_error(saved, tmp_path):
     shutil.rmtree(path / "state")
     (path / "state").mkdir()
     with pytest.raises(ValueError, match=rf"checkpoint {path}: .*no saved arrays"):
-        C.restore_checkpoint(path)
+        checkpoint.restore_checkpoint(path)
 
 
 @pytest.mark.parametrize("field,value,leaf", [("hidden", 8, "params.w_in: saved [1, 14, 16], config [1, 14, 32]"),
@@ -113,7 +109,7 @@ def test_meta_of_another_model_size_is_a_clear_error(saved, tmp_path, field, val
     _edit_meta(path, lambda m: m["config"]["model"].update({field: value}))
     with pytest.raises(ValueError, match=rf"checkpoint {path}: the saved arrays do not match the config in meta "
                                          rf"\(.*{leaf.replace('[', '.').replace(']', '.')}"):
-        C.restore_checkpoint(path)
+        checkpoint.restore_checkpoint(path)
 
 
 def test_meta_of_another_dtype_is_a_clear_error(saved, tmp_path):
@@ -121,28 +117,28 @@ def test_meta_of_another_dtype_is_a_clear_error(saved, tmp_path):
     _edit_meta(path, lambda m: m.update(dtype="float16"))
     with pytest.raises(ValueError, match=rf"checkpoint {path}: the saved arrays do not match the config in meta "
                                          r"\(params.w_in: saved float32, meta dtype float16"):
-        C.restore_checkpoint(path)
+        checkpoint.restore_checkpoint(path)
 
 
 def test_not_a_checkpoint(tmp_path):
     (tmp_path / "file").write_text("x")
     for p in (tmp_path / "nothing", tmp_path / "file", tmp_path):
         with pytest.raises(ValueError, match=rf"checkpoint {p}: not an armdn checkpoint"):
-            C.restore_checkpoint(p)
+            checkpoint.restore_checkpoint(p)
 
 
 def test_save_checks_the_state_against_the_config(tmp_path):
     with pytest.raises(ValueError, match="do not match the config"):
-        C.save_checkpoint(tmp_path / "ckpt", _state(_config(hidden=4)), _config(hidden=8))
+        checkpoint.save_checkpoint(tmp_path / "ckpt", _state(_config(hidden=4)), _config(hidden=8))
     assert not (tmp_path / "ckpt").exists()
 
 
 def test_save_replaces_an_earlier_checkpoint_whole(tmp_path):
     cfg = _config()
-    path = C.save_checkpoint(tmp_path / "ckpt", _state(cfg, 0), cfg)
+    path = checkpoint.save_checkpoint(tmp_path / "ckpt", _state(cfg, 0), cfg)
     new = _state(cfg, 1)
-    assert C.save_checkpoint(path, new, cfg) == path
-    assert_trees_close(C.restore_checkpoint(path)[0], new, rtol=0, atol=0)
+    assert checkpoint.save_checkpoint(path, new, cfg) == path
+    assert_trees_close(checkpoint.restore_checkpoint(path)[0], new, rtol=0, atol=0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]  # no temporary siblings left
 
 
@@ -151,7 +147,7 @@ def test_failed_save_leaves_the_earlier_checkpoint_intact(tmp_path, monkeypatch)
 
     cfg = _config()
     old = _state(cfg, 0)
-    path = C.save_checkpoint(tmp_path / "ckpt", old, cfg)
+    path = checkpoint.save_checkpoint(tmp_path / "ckpt", old, cfg)
 
     def fail(*args, **kwargs):
         raise OSError("disk full")
@@ -160,15 +156,15 @@ def test_failed_save_leaves_the_earlier_checkpoint_intact(tmp_path, monkeypatch)
     monkeypatch.setattr(ocp.JsonCheckpointHandler, "async_save", fail)
     monkeypatch.setattr(ocp.JsonCheckpointHandler, "save", fail)
     with pytest.raises(OSError, match="disk full"):
-        C.save_checkpoint(path, _state(cfg, 1), cfg)
+        checkpoint.save_checkpoint(path, _state(cfg, 1), cfg)
     monkeypatch.undo()
-    assert_trees_close(C.restore_checkpoint(path)[0], old, rtol=0, atol=0)
+    assert_trees_close(checkpoint.restore_checkpoint(path)[0], old, rtol=0, atol=0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
     # a first save that fails leaves nothing under the name
     monkeypatch.setattr(ocp.JsonCheckpointHandler, "async_save", fail)
     monkeypatch.setattr(ocp.JsonCheckpointHandler, "save", fail)
     with pytest.raises(OSError, match="disk full"):
-        C.save_checkpoint(tmp_path / "other", old, cfg)
+        checkpoint.save_checkpoint(tmp_path / "other", old, cfg)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
 
 
@@ -177,8 +173,8 @@ def test_save_does_not_replace_what_is_not_a_checkpoint(tmp_path):
     (tmp_path / "data").mkdir()
     (tmp_path / "data" / "results.json").write_text("{}")
     with pytest.raises(ValueError, match="not an armdn checkpoint"):
-        C.save_checkpoint(tmp_path / "data", _state(cfg), cfg)
+        checkpoint.save_checkpoint(tmp_path / "data", _state(cfg), cfg)
     assert (tmp_path / "data" / "results.json").read_text() == "{}"
     (tmp_path / "empty").mkdir()  # an empty folder is taken
-    C.save_checkpoint(tmp_path / "empty", _state(cfg), cfg)
-    np.testing.assert_array_equal(np.asarray(C.restore_checkpoint(tmp_path / "empty")[0].step), 0)
+    checkpoint.save_checkpoint(tmp_path / "empty", _state(cfg), cfg)
+    np.testing.assert_array_equal(np.asarray(checkpoint.restore_checkpoint(tmp_path / "empty")[0].step), 0)

@@ -11,9 +11,7 @@ import numpy as np
 import pytest
 
 import envs
-from armdn import evaluation as AE
-from armdn import model as M
-from armdn import scenes as A
+from armdn import evaluation, model, scenes
 from armdn.policy import make_policy, policy_params
 from envs.run import run_episodes
 from tests.helpers import assert_trees_close
@@ -40,15 +38,15 @@ def test_task_stages_follow_hand_made_episodes():
     phi = np.stack([np.concatenate([p, np.broadcast_to(g, p.shape)], -1) for p in paths])
     opening = np.array([1.0, 1.0, 1.0, 0.2, 1.0, 1.0])
     success = np.array([False, False, False, False, False, True])
-    st = AE.task_stages("pick_place", phi, opening, success)
-    got = np.stack([st[k] for k in AE.STAGES], 1).sum(1)  # how many stages each episode passed
+    st = evaluation.task_stages("pick_place", phi, opening, success)
+    got = np.stack([st[k] for k in evaluation.STAGES], 1).sum(1)  # how many stages each episode passed
     np.testing.assert_array_equal(got, [0, 1, 2, 3, 4, 5])
     np.testing.assert_allclose(st["xy_err"], [np.hypot(0.05, 0.2), np.hypot(0.1, 0.2), 0.05, 0.01, 0.01, 0.0], atol=1e-12)
     assert st["closest_xy"][0] == np.inf and st["closest_xy"][-1] == pytest.approx(0.0, abs=1e-12)
-    summary = AE.stage_summary(st)
+    summary = evaluation.stage_summary(st)
     assert summary["grasped"] == 5 / 6 and summary["success"] == 1 / 6
     assert summary["xy_err_cm_median_grasped"] == pytest.approx(1.0)
-    assert "grasped 83.3% > carried 66.7%" in AE.stage_line(summary)
+    assert "grasped 83.3% > carried 66.7%" in evaluation.stage_line(summary)
 
 
 def test_stack_stages_need_the_block_on_top():
@@ -57,28 +55,28 @@ def test_stack_stages_need_the_block_on_top():
     on_top, beside = base + [0.005, 0, 0.05], base + [0.01, 0, 0]  # beside: pushed into the base's place
     paths = [_block_path([start, up, base + [0.005, 0, 0.1], end]) for end in (on_top, beside)]
     phi = np.stack([np.concatenate([p, np.broadcast_to(base, p.shape)], -1) for p in paths])
-    st = AE.task_stages("stack", phi, np.ones(2), np.array([True, False]))
+    st = evaluation.task_stages("stack", phi, np.ones(2), np.array([True, False]))
     assert st["carried"].all() and st["placed"].tolist() == [True, False] and st["success"].tolist() == [True, False]
     with pytest.raises(ValueError, match="phi"):
-        AE.task_stages("stack", phi[..., :3], np.ones(2), np.ones(2, bool))
+        evaluation.task_stages("stack", phi[..., :3], np.ones(2), np.ones(2, bool))
     with pytest.raises(ValueError, match="scene"):
-        AE.task_stages("reach", phi, np.ones(2), np.ones(2, bool))
-    assert AE.stage_summary({}) == {} and AE.stage_line({}) == ""
+        evaluation.task_stages("reach", phi, np.ones(2), np.ones(2, bool))
+    assert evaluation.stage_summary({}) == {} and evaluation.stage_line({}) == ""
 
 
 def test_stage_tolerances_are_the_scenes():
 
-    assert AE.place_tolerance("pick_place") == envs.default_config("pick_place").success_radius
-    assert AE.place_tolerance("stack") == envs.default_config("stack").xy_tolerance
+    assert evaluation.place_tolerance("pick_place") == envs.default_config("pick_place").success_radius
+    assert evaluation.place_tolerance("stack") == envs.default_config("stack").xy_tolerance
 
 
 def test_all_seeds_in_one_rollout_equal_one_rollout_per_seed():
     """The runner's "seed" axis (S seeds x n episodes in one program) gives each seed's envs.rollout episodes."""
 
-    cfg = A.train_config("ac_lstm_mdn", "pick_place", A.Hyper(hidden=8, n_components=2)).model
-    params = [policy_params(M.init(jax.random.key(s), cfg), M.identity_normalizer(cfg)) for s in range(2)]
+    cfg = scenes.train_config("ac_lstm_mdn", "pick_place", scenes.Hyper(hidden=8, n_components=2)).model
+    params = [policy_params(model.init(jax.random.key(s), cfg), model.identity_normalizer(cfg)) for s in range(2)]
     stacked = jax.tree.map(lambda *x: np.stack(x), *params)
-    env = AE.make_env("pick_place", batch=6, horizon=4)
+    env = evaluation.make_env("pick_place", batch=6, horizon=4)
     pol = make_policy(cfg, how="sample")
     key = jax.random.key(3)
     keys = jax.random.split(key, 3)
@@ -89,21 +87,22 @@ def test_all_seeds_in_one_rollout_equal_one_rollout_per_seed():
         assert_trees_close(jax.tree.map(lambda x: x[s], together), alone, rtol=1e-5, atol=1e-6)
     assert not np.allclose(together.action[0], together.action[1])  # the seeds' policies differ
     with pytest.raises(ValueError, match="naconmax"):
-        run_episodes(AE.make_env("pick_place", batch=2, horizon=4, backend="warp"), pol, stacked, keys,
+        run_episodes(evaluation.make_env("pick_place", batch=2, horizon=4, backend="warp"), pol, stacked, keys,
                      params_axis="seed", max_batch=3)
 
 
 EVAL_SCRIPT = textwrap.dedent(
     """
     import json, jax, numpy as np
-    from armdn import evaluation as AE
-    from armdn import scenes as A
+    import envs
+    from armdn import model, scenes
+    from armdn.policy import make_policy, policy_params
     from envs.run import run_episodes
     from lfd_common.sharding import sweep_mesh
 
     env = envs.make("reach", impl="jax", horizon=3, goal_change_prob=1.0)
-    cfg = A.train_config("ac_lstm_mdn", "reach", A.Hyper(hidden=8, n_components=2)).model
-    params = policy_params(M.init(jax.random.key(0), cfg), M.identity_normalizer(cfg))
+    cfg = scenes.train_config("ac_lstm_mdn", "reach", scenes.Hyper(hidden=8, n_components=2)).model
+    params = policy_params(model.init(jax.random.key(0), cfg), model.identity_normalizer(cfg))
     pol = make_policy(cfg, how="sample")
     key = jax.random.key(5)
     keys = jax.random.split(key, 6)

@@ -6,83 +6,79 @@ import jax
 import numpy as np
 import pytest
 
-from armdn import checkpoint as C
-from armdn import scenes as A
-from armdn import train as T
-from experiments import evaluate as E
-from experiments import plot as PL
-from experiments import sweep as S
-from experiments import train as TR
+from armdn import checkpoint, scenes, train
+from experiments import evaluate, plot, sweep
+import experiments.train
 from tests.helpers import assert_trees_close
 
 
 def test_variants_differ_in_head_and_schedule_only():
-    hyper = A.Hyper(v=7)
-    cfgs = {v: A.train_config(v, "pick_place", hyper) for v in A.VARIANTS}
+    hyper = scenes.Hyper(v=7)
+    cfgs = {v: scenes.train_config(v, "pick_place", hyper) for v in scenes.VARIANTS}
     assert {v: (c.model.head, c.unroll.v) for v, c in cfgs.items()} == {
         "lstm": ("mse", 0), "ac_lstm": ("mse", 7), "lstm_mdn": ("mdn", 0), "ac_lstm_mdn": ("mdn", 7)}
     assert len({(c.model.hidden, c.n_steps, c.learning_rate, c.model.n_phi) for c in cfgs.values()}) == 1
     with pytest.raises(ValueError, match="variant"):
-        A.train_config("gru", "reach")
+        scenes.train_config("gru", "reach")
 
 
 def test_change_step():
     g = np.zeros((10, 3))
-    assert PL.change_step(g) == 10
+    assert plot.change_step(g) == 10
     g[4:] = 1.0
-    assert PL.change_step(g) == 4
+    assert plot.change_step(g) == 4
 
 
 def test_configs_reject_bad_input(tmp_path):
     with pytest.raises(ValueError, match="scenes"):
-        S.Config(scenes=("fly",))
+        sweep.Config(scenes=("fly",))
     with pytest.raises(ValueError, match="n_demos"):
-        S.Config(n_demos=(501,))
+        sweep.Config(n_demos=(501,))
     with pytest.raises(ValueError, match="lr_scales"):
-        S.Config(lr_scales=(0.0,))
+        sweep.Config(lr_scales=(0.0,))
     with pytest.raises(ValueError, match="demos"):
-        TR.Config(demos=str(tmp_path / "missing.npz"))
+        experiments.train.Config(demos=str(tmp_path / "missing.npz"))
     with pytest.raises(ValueError, match="run"):
-        E.Config(run=str(tmp_path))
+        evaluate.Config(run=str(tmp_path))
     with pytest.raises(ValueError, match="run"):
-        PL.Config(run=str(tmp_path / "nope"))
+        plot.Config(run=str(tmp_path / "nope"))
 
 
 def test_head_groups_pair_the_variants_of_one_head():
-    assert A.head_groups(("ac_lstm_mdn", "lstm", "lstm_mdn", "ac_lstm")) == [("ac_lstm_mdn", "lstm_mdn"), ("lstm", "ac_lstm")]
-    assert A.group_config(("lstm", "ac_lstm"), "reach").unroll.v == A.Hyper.v
-    assert A.group_config(("lstm",), "reach").unroll.v == 0
+    assert scenes.head_groups(("ac_lstm_mdn", "lstm", "lstm_mdn", "ac_lstm")) == [("ac_lstm_mdn", "lstm_mdn"), ("lstm", "ac_lstm")]
+    assert scenes.group_config(("lstm", "ac_lstm"), "reach").unroll.v == scenes.Hyper.v
+    assert scenes.group_config(("lstm",), "reach").unroll.v == 0
     with pytest.raises(ValueError, match="variant"):
-        A.head_groups(("gru",))
+        scenes.head_groups(("gru",))
     with pytest.raises(ValueError, match="one head"):
-        A.train_group(("lstm", "ac_lstm_mdn"), "reach", None, [0])
+        scenes.train_group(("lstm", "ac_lstm_mdn"), "reach", None, [0])
 
 
 def test_a_group_trains_each_point_as_its_variant_alone(reach_demos):
-    demos, _ = A.load_demos("reach", str(reach_demos / "reach.npz"), 4)
-    hyper = A.Hyper(hidden=8, n_components=2, n_steps=3)
-    data = T.data_from_demos(demos, A.train_config("lstm_mdn", "reach", hyper).model)
-    points, res = A.train_group(("lstm_mdn", "ac_lstm_mdn"), "reach", data, [0, 1], hyper=hyper)
-    assert points == [A.Point("lstm_mdn", 1.0, 0), A.Point("lstm_mdn", 1.0, 1), A.Point("ac_lstm_mdn", 1.0, 0),
-                      A.Point("ac_lstm_mdn", 1.0, 1)]
+    demos, _ = scenes.load_demos("reach", str(reach_demos / "reach.npz"), 4)
+    hyper = scenes.Hyper(hidden=8, n_components=2, n_steps=3)
+    data = train.data_from_demos(demos, scenes.train_config("lstm_mdn", "reach", hyper).model)
+    points, res = scenes.train_group(("lstm_mdn", "ac_lstm_mdn"), "reach", data, [0, 1], hyper=hyper)
+    assert points == [scenes.Point("lstm_mdn", 1.0, 0), scenes.Point("lstm_mdn", 1.0, 1), scenes.Point("ac_lstm_mdn", 1.0, 0),
+                      scenes.Point("ac_lstm_mdn", 1.0, 1)]
     for i in (1, 2):
         v, _, seed = points[i]
-        alone = jax.jit(T.make_train(A.train_config(v, "reach", hyper)))(jax.random.key(seed), data)
-        assert_trees_close(A.seed_state(res.state, i).params, alone.state.params, rtol=1e-4, atol=1e-6)
+        alone = jax.jit(train.make_train(scenes.train_config(v, "reach", hyper)))(jax.random.key(seed), data)
+        assert_trees_close(scenes.seed_state(res.state, i).params, alone.state.params, rtol=1e-4, atol=1e-6)
 
 
 @pytest.mark.slow
 def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_demos, tmp_path):
-    cfg = S.Config(scenes=("reach",), variants=("ac_lstm_mdn", "lstm_mdn"), seeds=2, lr_scales=(1.0, 0.5),
-                   demos_dir=str(reach_demos), n_demos=(4,), hidden=8, n_components=2, n_steps=4, episodes=3,
-                   eval_batch=3, how=("mean", "sample"), out=str(tmp_path))
-    res = S.run(cfg)
+    cfg = sweep.Config(scenes=("reach",), variants=("ac_lstm_mdn", "lstm_mdn"), seeds=2, lr_scales=(1.0, 0.5),
+                       demos_dir=str(reach_demos), n_demos=(4,), hidden=8, n_components=2, n_steps=4, episodes=3,
+                       eval_batch=3, how=("mean", "sample"), out=str(tmp_path))
+    res = sweep.run(cfg)
     (run_dir,) = tmp_path.glob("sweep-*")
     assert [(c["variant"], c["lr_scale"], c["eval_how"]) for c in res["cells"]] == [
         (v, lr, how) for how in ("mean", "sample") for v in ("ac_lstm_mdn", "lstm_mdn") for lr in (1.0, 0.5)]
     assert all(c["trained_with"] == ["ac_lstm_mdn", "lstm_mdn"] for c in res["cells"])  # one program
     res["cells"] = [c for c in res["cells"] if c["variant"] == "ac_lstm_mdn"]
-    assert len({S.row_label(c) for c in res["cells"]}) == 4
+    assert len({sweep.row_label(c) for c in res["cells"]}) == 4
     assert res["cells"][0]["final_dist_cm_median"] != res["cells"][2]["final_dist_cm_median"]  # sampled, not the mean
     with np.load(run_dir / "examples_reach_ac_lstm_mdn_random_n4_sample.npz") as f:
         assert f["ee_pos"].shape[:2] == (4, 3) and f["lr_scale"].tolist() == [1.0, 1.0, 0.5, 0.5]
@@ -90,26 +86,26 @@ def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_dem
     saved_cells = json.loads((run_dir / "results.json").read_text())["cells"]
     assert [c for c in saved_cells if c["variant"] == "ac_lstm_mdn"] == json.loads(json.dumps(res["cells"]))
     # sweep point 3 of each variant = (seed 1, lr x0.5): equal to training that point on its own
-    demos, _ = A.load_demos("reach", str(reach_demos / "reach.npz"), 4)
+    demos, _ = scenes.load_demos("reach", str(reach_demos / "reach.npz"), 4)
     for v in ("ac_lstm_mdn", "lstm_mdn"):
-        tcfg = A.train_config(v, "reach", cfg.hyper())
-        direct = jax.jit(T.make_train(tcfg))(jax.random.key(1), T.data_from_demos(demos, tcfg.model), 0.5)
-        saved, saved_cfg = C.restore_checkpoint(run_dir / "checkpoints" / f"reach_{v}_random_n4_3")
+        tcfg = scenes.train_config(v, "reach", cfg.hyper())
+        direct = jax.jit(train.make_train(tcfg))(jax.random.key(1), train.data_from_demos(demos, tcfg.model), 0.5)
+        saved, saved_cfg = checkpoint.restore_checkpoint(run_dir / "checkpoints" / f"reach_{v}_random_n4_3")
         assert saved_cfg == tcfg
         assert_trees_close(saved.params, direct.state.params, rtol=1e-4, atol=1e-6)
-    plots = PL.run(PL.Config(run=str(run_dir)))["plots"]
+    plots = plot.run(plot.Config(run=str(run_dir)))["plots"]
     assert any(p.endswith("success.png") for p in plots) and any("adaptation_reach" in p for p in plots)
 
 
 @pytest.mark.slow
 def test_train_then_eval_commands(reach_demos, tmp_path):
-    m = TR.run(TR.Config(scene="reach", variant="lstm", demos=str(reach_demos / "reach.npz"), n_demos=3, seeds=2,
-                         hidden=8, n_steps=3, out=str(tmp_path)))
+    m = experiments.train.run(experiments.train.Config(scene="reach", variant="lstm", demos=str(reach_demos / "reach.npz"), n_demos=3, seeds=2,
+                                                       hidden=8, n_steps=3, out=str(tmp_path)))
     (run_dir,) = tmp_path.glob("train-reach-lstm-*")
     assert m["n_demos"] == 3 and len(m["loss_last"]) == 2
-    tcfg, states = E.restore_seeds(run_dir)
+    tcfg, states = evaluate.restore_seeds(run_dir)
     assert tcfg.model.head == "mse" and np.asarray(states.step).tolist() == [3, 3]
-    summary = E.run(E.Config(run=str(run_dir), episodes=2, batch=2, horizon=12))
+    summary = evaluate.run(evaluate.Config(run=str(run_dir), episodes=2, batch=2, horizon=12))
     assert summary["success"]["n_episodes"] == 4 and summary["horizon"] == 12
     with np.load(run_dir / "examples.npz") as f:
         assert f["ee_pos"].shape == (2, 2, 12, 3) and f["gripper"].shape == (2, 2, 12)  # seeds, episodes

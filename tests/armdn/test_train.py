@@ -9,28 +9,23 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from armdn import checkpoint as C
-from armdn import model as M
-from armdn import policy as P
-from armdn import synthetic
-from armdn import train as T
-from armdn import unroll as U
+from armdn import checkpoint, model, policy, synthetic, train, unroll
 from tests.helpers import assert_trees_close
 
 
 def _data(n=6, t_max=24, seed=0):
-    return T.data_from_demos(synthetic.make_demos(n, t_max, seed=seed))
+    return train.data_from_demos(synthetic.make_demos(n, t_max, seed=seed))
 
 
-def _config(n_steps=40, head="mdn", v=3, n_layers=3, model=None, **kw):
-    model = M.ModelConfig(n_layers=n_layers, hidden=16, n_components=3, head=head) if model is None else model
-    return T.TrainConfig(model=model,
-                         unroll=U.UnrollConfig(u=3, v=v), batch_size=6, n_steps=n_steps, learning_rate=5e-3, **kw)
+def _config(n_steps=40, head="mdn", v=3, n_layers=3, model_config=None, **kw):
+    mc = model.ModelConfig(n_layers=n_layers, hidden=16, n_components=3, head=head) if model_config is None else model_config
+    return train.TrainConfig(model=mc,
+                             unroll=unroll.UnrollConfig(u=3, v=v), batch_size=6, n_steps=n_steps, learning_rate=5e-3, **kw)
 
 
 def test_states_from_arrays_layout():
     d = synthetic.make_demos(3, 10)
-    s = T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"])
+    s = train.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"])
     assert s.shape == (3, 10, 7 + 1 + 3 + 3)
     np.testing.assert_array_equal(s[:, 0, :7], 0.0)
     np.testing.assert_allclose(s[:, 5, :7], d["qpos"][:, 5] - d["qpos"][:, 4], rtol=1e-6)
@@ -43,7 +38,7 @@ def test_normalizer_ignores_padding():
     states[0, :3, 0] = [1.0, 2.0, 3.0]
     states[0, 3:, 0] = 1e6  # padding, must not count
     states[1, :2, 0] = [4.0, 5.0]
-    norm = T.fit_normalizer(T.prepare_data(states, np.array([3, 2], np.int32)))
+    norm = train.fit_normalizer(train.prepare_data(states, np.array([3, 2], np.int32)))
     np.testing.assert_allclose(float(norm.mean[0]), 3.0, rtol=1e-6)
     np.testing.assert_allclose(float(norm.std[0]), np.std([1, 2, 3, 4, 5.0]), rtol=1e-5)
     assert float(norm.std[5]) == 1.0  # constant entry: left unscaled
@@ -52,12 +47,12 @@ def test_normalizer_ignores_padding():
 def test_padding_is_masked_in_loss():
     data = _data()
     cfg = _config()
-    p = M.init(jax.random.key(0), cfg.model)
+    p = model.init(jax.random.key(0), cfg.model)
     x = data.states
     garbage = x.at[:, -1].set(1e3)  # the last row is padding for every demo shorter than T
     short = np.asarray(data.lengths) < x.shape[1]
     assert short.all()
-    loss = jax.jit(T.batch_loss, static_argnums=4)
+    loss = jax.jit(train.batch_loss, static_argnums=4)
     l1 = loss(p, x, data.lengths, jax.random.key(1), cfg.unroll)
     l2 = loss(p, garbage, data.lengths, jax.random.key(1), cfg.unroll)
     np.testing.assert_allclose(float(l1), float(l2), rtol=1e-6)
@@ -67,7 +62,7 @@ def test_padding_is_masked_in_loss():
 def test_overfits_tiny_dataset(head):
     data = _data(n=4, t_max=20)
     cfg = _config(n_steps=300, head=head)
-    res = jax.jit(T.make_train(cfg))(jax.random.key(0), data)
+    res = jax.jit(train.make_train(cfg))(jax.random.key(0), data)
     loss = np.asarray(res.metrics["loss"])
     assert np.all(np.isfinite(loss))
     first, last = loss[:5].mean(), loss[-20:].mean()
@@ -81,10 +76,10 @@ def test_overfits_tiny_dataset(head):
 def test_seed_sweep_under_vmap_equals_separate_runs():
     data = _data()
     cfg = _config(n_steps=6, v=0, n_layers=2)
-    train = T.make_train(cfg)
+    train_fn = train.make_train(cfg)
     keys = jax.random.split(jax.random.key(3), 3)
-    sweep = jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)
-    single = jax.jit(train)
+    sweep = jax.jit(jax.vmap(train_fn, in_axes=(0, None)))(keys, data)
+    single = jax.jit(train_fn)
     for i in range(3):
         one = single(keys[i], data)
         assert_trees_close(jax.tree.map(lambda a: a[i], sweep.metrics), one.metrics, rtol=2e-4, atol=1e-5)
@@ -97,22 +92,22 @@ def test_checkpoint_save_restore_resume(tmp_path):
     data = _data()
     key = jax.random.key(7)
     cfg = _config(n_steps=14, v=0, n_layers=1)
-    full = jax.jit(T.make_train(cfg))(key, data)
+    full = jax.jit(train.make_train(cfg))(key, data)
     half_cfg = _config(n_steps=8, v=0, n_layers=1)
-    half = jax.jit(T.make_train(half_cfg))(key, data)
-    path = C.save_checkpoint(tmp_path / "ckpt", half.state, cfg)
-    state, cfg2 = C.restore_checkpoint(path)
+    half = jax.jit(train.make_train(half_cfg))(key, data)
+    path = checkpoint.save_checkpoint(tmp_path / "ckpt", half.state, cfg)
+    state, cfg2 = checkpoint.restore_checkpoint(path)
     assert cfg2 == cfg
     assert_trees_close(state, half.state, rtol=0, atol=0)
     assert int(state.step) == 8
-    rest = T.resume(cfg2, state, data, key, 6)
+    rest = train.resume(cfg2, state, data, key, 6)
     assert_trees_close(rest.state.params, full.state.params, rtol=1e-5, atol=1e-6)
     assert_trees_close(rest.state.opt_state, full.state.opt_state, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(rest.metrics["loss"]), np.asarray(full.metrics["loss"][8:]), rtol=1e-5)
     # the normaliser travels with the checkpoint
-    assert_trees_close(state.norm, T.fit_normalizer(data, cfg.min_std), rtol=1e-6, atol=1e-7)
+    assert_trees_close(state.norm, train.fit_normalizer(data, cfg.min_std), rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="not an armdn checkpoint"):
-        C.restore_checkpoint(tmp_path / "nothing")
+        checkpoint.restore_checkpoint(tmp_path / "nothing")
 
 
 def test_checkpoint_restores_on_other_devices(tmp_path):
@@ -125,18 +120,17 @@ def test_checkpoint_restores_on_other_devices(tmp_path):
     script = f"""
 import jax, numpy as np
 from tests.armdn import test_train as tt
-from armdn import checkpoint as C
-from armdn import train as T
+from armdn import checkpoint, train
 cfg = tt._config(n_steps=3, v=0, n_layers=1)
-state = jax.jit(T.make_train(cfg))(jax.random.key(3), tt._data()).state
+state = jax.jit(train.make_train(cfg))(jax.random.key(3), tt._data()).state
 state = jax.device_put(state, jax.devices()[1])
-C.save_checkpoint({str(tmp_path / "ckpt")!r}, state, cfg)
+checkpoint.save_checkpoint({str(tmp_path / "ckpt")!r}, state, cfg)
 np.save({str(tmp_path / "w_in.npy")!r}, np.asarray(state.params.w_in))
 """
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     subprocess.run([sys.executable, "-c", script], env=env, cwd=root, check=True, timeout=600)
-    state, _ = C.restore_checkpoint(tmp_path / "ckpt")
+    state, _ = checkpoint.restore_checkpoint(tmp_path / "ckpt")
     assert state.params.w_in.devices() == {jax.devices()[0]}
     np.testing.assert_array_equal(np.asarray(state.params.w_in), np.load(tmp_path / "w_in.npy"))
 
@@ -144,36 +138,36 @@ np.save({str(tmp_path / "w_in.npy")!r}, np.asarray(state.params.w_in))
 def test_bad_data_raises_before_jit():
     d = synthetic.make_demos(3, 10)
     with pytest.raises(ValueError, match="lengths"):
-        T.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([2, 11, 3], np.int32))
+        train.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([2, 11, 3], np.int32))
     with pytest.raises(ValueError, match="lengths"):
-        T.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([1, 5, 3], np.int32))
+        train.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([1, 5, 3], np.int32))
     with pytest.raises(ValueError, match="lengths"):
-        T.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([2, 5], np.int32))
+        train.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([2, 5], np.int32))
     bad = np.zeros((3, 10, 14), np.float32)
     bad[1, 2, 3] = np.nan
     with pytest.raises(ValueError, match="states"):
-        T.prepare_data(bad, np.array([4, 5, 6], np.int32))
+        train.prepare_data(bad, np.array([4, 5, 6], np.int32))
     with pytest.raises(ValueError, match="states"):
-        T.prepare_data(np.zeros((3, 10, 13), np.float32), np.array([4, 5, 6], np.int32), _config())
+        train.prepare_data(np.zeros((3, 10, 13), np.float32), np.array([4, 5, 6], np.int32), _config())
     with pytest.raises(ValueError, match="lengths"):
-        T.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([4.0, 5.0, 6.0]))
+        train.prepare_data(np.zeros((3, 10, 14), np.float32), np.array([4.0, 5.0, 6.0]))
     d2 = dict(d)
     d2["phi"] = d["phi"][:, :5]
     with pytest.raises(ValueError, match="phi"):
-        T.data_from_demos(d2)
+        train.data_from_demos(d2)
     d3 = {k: v for k, v in d.items() if k != "psi"}
     with pytest.raises(ValueError, match="psi"):
-        T.data_from_demos(d3)
+        train.data_from_demos(d3)
     with pytest.raises(ValueError, match="data.states"):
-        T.make_train(_config())(jax.random.key(0), T.prepare_data(np.zeros((3, 10, 13), np.float32), np.array([4, 5, 6], np.int32)))
+        train.make_train(_config())(jax.random.key(0), train.prepare_data(np.zeros((3, 10, 13), np.float32), np.array([4, 5, 6], np.int32)))
     with pytest.raises(ValueError, match="batch_size"):
-        T.TrainConfig(batch_size=0)
+        train.TrainConfig(batch_size=0)
 
 
 def test_states_from_arrays_commanded_and_ee_frame():
     d = synthetic.make_demos(3, 10)
-    s = T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], action=d["action"],
-                             ee_pos=d["ee_pos"], delta="commanded", phi_frame="ee")
+    s = train.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], action=d["action"],
+                                 ee_pos=d["ee_pos"], delta="commanded", phi_frame="ee")
     assert s.shape == (3, 10, 14)
     a, q0 = d["action"], d["qpos"][:, 0]
     for t in range(10):  # delta q_t = c_{t-1} - c_{t-2}, c_{-1} = c_{-2} = q_0; gripper g_{t-1}, g_{-1} = 0
@@ -183,35 +177,35 @@ def test_states_from_arrays_commanded_and_ee_frame():
         np.testing.assert_array_equal(s[:, t, 7], a[:, t - 1, 7] if t >= 1 else 0.0)
     np.testing.assert_allclose(s[:, :, 8:11], d["phi"] - d["ee_pos"], rtol=1e-6)
     # data_from_demos follows the model config's layout
-    np.testing.assert_allclose(np.asarray(T.data_from_demos(d, M.ModelConfig()).states), s, rtol=1e-6)
-    world = T.data_from_demos(d, M.ModelConfig(delta="measured", phi_frame="world")).states
-    np.testing.assert_allclose(np.asarray(world), T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"]))
+    np.testing.assert_allclose(np.asarray(train.data_from_demos(d, model.ModelConfig()).states), s, rtol=1e-6)
+    world = train.data_from_demos(d, model.ModelConfig(delta="measured", phi_frame="world")).states
+    np.testing.assert_allclose(np.asarray(world), train.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"]))
     with pytest.raises(ValueError, match="action"):
-        T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], delta="commanded")
+        train.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], delta="commanded")
     with pytest.raises(ValueError, match="ee_pos"):
-        T.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], phi_frame="ee")
+        train.states_from_arrays(d["qpos"], d["gripper"], d["phi"], d["psi"], d["lengths"], phi_frame="ee")
     with pytest.raises(ValueError, match="delta"):
-        M.ModelConfig(delta="velocity")
+        model.ModelConfig(delta="velocity")
     with pytest.raises(ValueError, match="n_phi"):
-        M.ModelConfig(n_phi=4)
+        model.ModelConfig(n_phi=4)
 
 
 def test_policy_adapter_commanded_layout():
     """Default layout: the state holds the last predicted increment and phi - ee_pos; targets integrate."""
     cfg = _config()
     assert cfg.model.delta == "commanded" and cfg.model.phi_frame == "ee"
-    params = M.init(jax.random.key(0), cfg.model)
-    norm = T.fit_normalizer(T.data_from_demos(synthetic.make_demos(6, 24), cfg.model))
-    pp = P.policy_params(params, norm)
-    pol = P.make_policy(cfg.model, how="mean")
+    params = model.init(jax.random.key(0), cfg.model)
+    norm = train.fit_normalizer(train.data_from_demos(synthetic.make_demos(6, 24), cfg.model))
+    pp = policy.policy_params(params, norm)
+    pol = policy.make_policy(cfg.model, how="mean")
     obs = {"qpos": jnp.arange(7.0) * 0.1, "qvel": jnp.zeros(7), "gripper": jnp.ones(1), "ee_pos": jnp.array([0.1, 0.2, 0.3]),
            "phi": jnp.array([0.2, -0.1, 0.3]), "psi": jnp.array([1.0, 0.0, 0.0])}
-    one = jax.jit(lambda s, c: M.step(params, c, M.normalize(norm, s)))
-    pred_of = lambda out: M.denormalize(norm, M.predict(params, out, how="mean"))
+    one = jax.jit(lambda s, c: model.step(params, c, model.normalize(norm, s)))
+    pred_of = lambda out: model.denormalize(norm, model.predict(params, out, how="mean"))
     carry = pol.init(pp, obs, jax.random.key(0))
     action, carry = pol.apply(pp, obs, carry, jax.random.key(1))
     s0 = jnp.concatenate([jnp.zeros(8), obs["phi"] - obs["ee_pos"], obs["psi"]])
-    lstm, out = one(s0, M.init_carry(cfg.model))
+    lstm, out = one(s0, model.init_carry(cfg.model))
     p0 = pred_of(out)
     np.testing.assert_allclose(np.asarray(action[:7]), np.asarray(obs["qpos"] + p0[:7]), rtol=1e-5, atol=1e-6)
     obs2 = dict(obs, qpos=obs["qpos"] + 0.05, ee_pos=obs["ee_pos"] + 0.01)  # the measured motion is not in the state
@@ -222,12 +216,12 @@ def test_policy_adapter_commanded_layout():
 
 
 def test_policy_adapter_follows_model():
-    cfg = _config(model=M.ModelConfig(hidden=16, n_components=3, delta="measured", phi_frame="world"))
+    cfg = _config(model_config=model.ModelConfig(hidden=16, n_components=3, delta="measured", phi_frame="world"))
     data = _data()
-    params = M.init(jax.random.key(0), cfg.model)
-    norm = T.fit_normalizer(data)
-    pol = P.make_policy(cfg.model, how="mean")
-    pp = P.policy_params(params, norm)
+    params = model.init(jax.random.key(0), cfg.model)
+    norm = train.fit_normalizer(data)
+    pol = policy.make_policy(cfg.model, how="mean")
+    pp = policy.policy_params(params, norm)
     obs = {"qpos": jnp.arange(7.0) * 0.1, "qvel": jnp.zeros(7), "gripper": jnp.ones(1), "ee_pos": jnp.zeros(3),
            "phi": jnp.array([0.2, -0.1, 0.3]), "psi": jnp.array([1.0, 0.0, 0.0])}
     init, apply = jax.jit(pol.init), jax.jit(pol.apply)
@@ -236,7 +230,7 @@ def test_policy_adapter_follows_model():
     assert action.shape == (8,) and action.dtype == jnp.float32
     # by hand: s_0 = (0, 0, phi, psi) through the model, target = qpos + mean delta
     s0 = jnp.concatenate([jnp.zeros(8), obs["phi"], obs["psi"]])
-    pred = jax.jit(lambda s: M.denormalize(norm, M.predict(params, M.step(params, M.init_carry(cfg.model), M.normalize(norm, s))[1], how="mean")))(s0)
+    pred = jax.jit(lambda s: model.denormalize(norm, model.predict(params, model.step(params, model.init_carry(cfg.model), model.normalize(norm, s))[1], how="mean")))(s0)
     np.testing.assert_allclose(np.asarray(action[:7]), np.asarray(obs["qpos"] + pred[:7]), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(float(action[7]), float(jnp.clip(pred[7], 0, 1)), atol=1e-6)
     # the next state uses the measured motion
@@ -246,10 +240,10 @@ def test_policy_adapter_follows_model():
     # by hand, step 2: s_1 = (measured delta, last gripper command, phi, psi); the target
     # integrates the predicted delta onto the previous target (not onto the measured qpos)
     s1 = jnp.concatenate([obs2["qpos"] - obs["qpos"], jnp.clip(pred[7:8], 0, 1), obs["phi"], obs["psi"]])
-    lstm1 = M.step(params, M.init_carry(cfg.model), M.normalize(norm, s0))[0]
-    pred1 = M.denormalize(norm, M.predict(params, M.step(params, lstm1, M.normalize(norm, s1))[1], how="mean"))
+    lstm1 = model.step(params, model.init_carry(cfg.model), model.normalize(norm, s0))[0]
+    pred1 = model.denormalize(norm, model.predict(params, model.step(params, lstm1, model.normalize(norm, s1))[1], how="mean"))
     np.testing.assert_allclose(np.asarray(action2[:7]), np.asarray(action[:7] + pred1[:7]), rtol=1e-5, atol=1e-5)
-    measured = P.make_policy(cfg.model, how="mean", targets="measured")
+    measured = policy.make_policy(cfg.model, how="mean", targets="measured")
     action2m, _ = measured.apply(pp, obs2, carry2, jax.random.key(2))
     np.testing.assert_allclose(np.asarray(action2m[:7]), np.asarray(obs2["qpos"] + pred1[:7]), rtol=1e-5, atol=1e-5)
     # vmap over environments works (what envs.rollout does)
@@ -266,22 +260,22 @@ def test_lr_scale_equals_scaled_learning_rate_and_vmaps():
     base, doubled = _config(n_steps=5), _config(n_steps=5)
     doubled = dataclasses.replace(doubled, learning_rate=2 * base.learning_rate)
     key = jax.random.key(3)
-    a = jax.jit(T.make_train(base))(key, data, 2.0)
-    b = jax.jit(T.make_train(doubled))(key, data)
+    a = jax.jit(train.make_train(base))(key, data, 2.0)
+    b = jax.jit(train.make_train(doubled))(key, data)
     assert_trees_close(a.state.params, b.state.params, rtol=1e-4, atol=1e-6)
     keys = jnp.stack([jax.random.key(3), jax.random.key(4)])
-    swept = jax.jit(jax.vmap(T.make_train(base), in_axes=(0, None, 0)))(keys, data, jnp.array([2.0, 0.5]))
-    c = jax.jit(T.make_train(base))(jax.random.key(4), data, 0.5)
+    swept = jax.jit(jax.vmap(train.make_train(base), in_axes=(0, None, 0)))(keys, data, jnp.array([2.0, 0.5]))
+    c = jax.jit(train.make_train(base))(jax.random.key(4), data, 0.5)
     assert_trees_close(jax.tree.map(lambda x: x[0], swept.state.params), a.state.params, rtol=1e-4, atol=1e-6)
     assert_trees_close(jax.tree.map(lambda x: x[1], swept.state.params), c.state.params, rtol=1e-4, atol=1e-6)
 
 
 def test_old_checkpoint_configs_keep_their_state_layout():
-    d = T.config_to_dict(_config())
+    d = train.config_to_dict(_config())
     del d["model"]["delta"], d["model"]["phi_frame"]
-    cfg = T.config_from_dict(d)
+    cfg = train.config_from_dict(d)
     assert (cfg.model.delta, cfg.model.phi_frame) == ("measured", "world")
-    assert T.config_from_dict(T.config_to_dict(_config())) == _config()
+    assert train.config_from_dict(train.config_to_dict(_config())) == _config()
 
 
 def test_beta_nll_weights_each_pair_by_the_predicted_variance():
@@ -291,54 +285,54 @@ def test_beta_nll_weights_each_pair_by_the_predicted_variance():
 
     cfg = _config(v=0)
     data = _data()
-    params = M.init(jax.random.key(0), cfg.model)
-    x = M.normalize(T.fit_normalizer(data), data.states)
+    params = model.init(jax.random.key(0), cfg.model)
+    x = model.normalize(train.fit_normalizer(data), data.states)
     key = jax.random.key(1)
-    un = U.train_unroll(params, x, key, cfg.unroll)
-    out = M.head(params, un.features[..., :-1, :])
+    un = unroll.train_unroll(params, x, key, cfg.unroll)
+    out = model.head(params, un.features[..., :-1, :])
     nll = -mdn.log_prob(out, x[..., 1:, :8])
     alpha = np.asarray(jax.nn.softmax(out.logits, axis=-1))
     var = np.sum(alpha * np.exp(2 * np.asarray(out.log_scales)), axis=-1)
     np.testing.assert_allclose(np.asarray(mdn.mean_variance(out)), var, rtol=1e-5)
     w = (np.arange(1, x.shape[1]) < np.asarray(data.lengths)[:, None])
     for beta in (0.0, 0.5, 1.0):
-        tot, cnt = T.sequence_loss(params, x, data.lengths, key, cfg.unroll, beta)
+        tot, cnt = train.sequence_loss(params, x, data.lengths, key, cfg.unroll, beta)
         np.testing.assert_allclose(float(tot), float(np.sum(w * np.asarray(nll) * var ** beta)), rtol=1e-4)
     mix = mdn.Mixture(jnp.zeros((1,)), jnp.array([[0.3, -0.2]]), jnp.log(jnp.array([0.05])))
     target = jnp.array([0.1, 0.4])
     g = jax.grad(lambda mu: -mdn.log_prob(mix._replace(means=mu), target) * jax.lax.stop_gradient(mdn.mean_variance(mix)))(mix.means)
     np.testing.assert_allclose(np.asarray(g[0]), np.asarray(mix.means[0] - target), rtol=1e-5)
     with pytest.raises(ValueError, match="nll_beta"):
-        T.TrainConfig(nll_beta=2.0)
+        train.TrainConfig(nll_beta=2.0)
 
 
 def test_unit_features_after_phi_points_keep_a_std_floor():
     # phi = one xyz point + (cos, sin) of a yaw that barely varies: its std must not magnify
     rng = np.random.default_rng(0)
     N, Tn = 4, 12
-    model = M.ModelConfig(n_phi=5, n_phi_points=1, n_psi=2, hidden=4, n_components=2)
-    states = rng.normal(size=(N, Tn, model.state_dim)).astype(np.float32)
+    mc = model.ModelConfig(n_phi=5, n_phi_points=1, n_psi=2, hidden=4, n_components=2)
+    states = rng.normal(size=(N, Tn, mc.state_dim)).astype(np.float32)
     yaw = 1e-3 * rng.normal(size=(N, Tn))
-    start = model.n_dq + model.n_gripper
+    start = mc.n_dq + mc.n_gripper
     states[..., start + 3] = np.cos(yaw)
     states[..., start + 4] = np.sin(yaw)
     states[..., -2:] = [0.0, 1.0]  # a constant one-hot psi
-    data = T.prepare_data(states, np.full((N,), Tn, np.int32))
-    cfg = T.TrainConfig(model=model)
-    norm = T.init_state(jax.random.key(0), data, cfg).norm
+    data = train.prepare_data(states, np.full((N,), Tn, np.int32))
+    cfg = train.TrainConfig(model=mc)
+    norm = train.init_state(jax.random.key(0), data, cfg).norm
     std = np.asarray(norm.std)
-    raw = states.reshape(-1, model.state_dim).std(axis=0)
+    raw = states.reshape(-1, mc.state_dim).std(axis=0)
     assert std[start + 4] == pytest.approx(cfg.min_std_unit) and raw[start + 4] < 1e-2
     np.testing.assert_allclose(std[:start + 3], raw[:start + 3], rtol=1e-4)  # deltas, gripper and the point
     np.testing.assert_allclose(std[-2:], 1.0)
-    np.testing.assert_allclose(T.std_floor(cfg)[start:start + 5], [1e-3, 1e-3, 1e-3, 0.1, 0.1])
+    np.testing.assert_allclose(train.std_floor(cfg)[start:start + 5], [1e-3, 1e-3, 1e-3, 0.1, 0.1])
 
 
 def test_hold_at_end_holds_every_demonstration_at_rest_to_the_longest_plus_n():
     full = _data(n=3, t_max=12)
-    data = T.TrainData(full.states, jnp.asarray([9, 12, 7], full.lengths.dtype))  # of different lengths
+    data = train.TrainData(full.states, jnp.asarray([9, 12, 7], full.lengths.dtype))  # of different lengths
     lengths = np.asarray(data.lengths)
-    held = T.hold_at_end(data, 5, n_dq=7)
+    held = train.hold_at_end(data, 5, n_dq=7)
     x, y = np.asarray(data.states), np.asarray(held.states)
     horizon = lengths.max() + 5
     assert y.shape == (3, 17, x.shape[-1]) and np.asarray(held.lengths).tolist() == [horizon] * 3
@@ -346,14 +340,14 @@ def test_hold_at_end_holds_every_demonstration_at_rest_to_the_longest_plus_n():
         np.testing.assert_array_equal(y[n, :L], x[n, :L])                      # the demonstration as it was
         rest = np.concatenate([np.zeros(7, x.dtype), x[n, L - 1, 7:]])          # no motion, the last gripper / phi / psi
         np.testing.assert_array_equal(y[n, L:horizon], np.broadcast_to(rest, (horizon - L, x.shape[-1])))
-    assert T.hold_at_end(data, 0, 7) is data
+    assert train.hold_at_end(data, 0, 7) is data
     # the config's hold_steps: training on the held sequences, the normaliser fitted on the demonstrations
     data = full
-    held = T.hold_at_end(data, 5, n_dq=7)
-    res = jax.jit(T.make_train(_config(n_steps=3, hold_steps=5)))(jax.random.key(0), data)
+    held = train.hold_at_end(data, 5, n_dq=7)
+    res = jax.jit(train.make_train(_config(n_steps=3, hold_steps=5)))(jax.random.key(0), data)
     plain = _config(n_steps=3)
-    k_init, k_loop = T.split_key(jax.random.key(0))
-    direct = jax.jit(T.make_train_steps(plain, 3))(T.init_state(k_init, data, plain), held, k_loop)
+    k_init, k_loop = train.split_key(jax.random.key(0))
+    direct = jax.jit(train.make_train_steps(plain, 3))(train.init_state(k_init, data, plain), held, k_loop)
     np.testing.assert_allclose(np.asarray(res.metrics["loss"]), np.asarray(direct.metrics["loss"]), rtol=1e-5)
     with pytest.raises(ValueError, match="hold_steps"):
         _config(hold_steps=-1)
@@ -363,7 +357,7 @@ def test_cosine_schedule_scales_adam_steps_by_the_closed_form():
     """With a constant gradient Adam's bias-corrected step is lr_k exactly: lr_k = lr (1 + cos(pi k / n)) / 2."""
     n = 10
     cfg = _config(n_steps=n, lr_schedule="cosine")
-    opt = T.make_optimizer(cfg)
+    opt = train.make_optimizer(cfg)
     params = {"w": jnp.zeros(3)}
     state = opt.init(params)
     grads = {"w": jnp.full(3, 0.1)}
@@ -373,7 +367,7 @@ def test_cosine_schedule_scales_adam_steps_by_the_closed_form():
         steps.append(float(-upd["w"][0]))
     k = np.arange(n)
     np.testing.assert_allclose(steps, cfg.learning_rate * (1 + np.cos(np.pi * k / n)) / 2, rtol=1e-4, atol=1e-9)
-    upd, _ = T.make_optimizer(_config(n_steps=n)).update(grads, T.make_optimizer(_config(n_steps=n)).init(params), params)
+    upd, _ = train.make_optimizer(_config(n_steps=n)).update(grads, train.make_optimizer(_config(n_steps=n)).init(params), params)
     np.testing.assert_allclose(float(-upd["w"][0]), cfg.learning_rate, rtol=1e-4)  # constant: lr at every step
     with pytest.raises(ValueError, match="lr_schedule"):
         _config(lr_schedule="linear")
@@ -385,9 +379,9 @@ def test_auto_conditioning_switched_off_under_vmap_is_teacher_forcing():
     ac = _config(n_steps=4, v=3)
     tf = dataclasses.replace(ac, unroll=dataclasses.replace(ac.unroll, v=0))
     keys = jnp.stack([jax.random.key(0), jax.random.key(0)])
-    both = jax.jit(jax.vmap(T.make_train(ac), in_axes=(0, None, None, 0)))(keys, data, 1.0, jnp.array([True, False]))
-    alone_ac = jax.jit(T.make_train(ac))(jax.random.key(0), data)
-    alone_tf = jax.jit(T.make_train(tf))(jax.random.key(0), data)
+    both = jax.jit(jax.vmap(train.make_train(ac), in_axes=(0, None, None, 0)))(keys, data, 1.0, jnp.array([True, False]))
+    alone_ac = jax.jit(train.make_train(ac))(jax.random.key(0), data)
+    alone_tf = jax.jit(train.make_train(tf))(jax.random.key(0), data)
     assert_trees_close(jax.tree.map(lambda x: x[0], both.state.params), alone_ac.state.params, rtol=1e-4, atol=1e-6)
     assert_trees_close(jax.tree.map(lambda x: x[1], both.state.params), alone_tf.state.params, rtol=1e-4, atol=1e-6)
     assert not np.allclose(np.asarray(both.metrics["loss"][0]), np.asarray(both.metrics["loss"][1]))

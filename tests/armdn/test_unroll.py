@@ -9,16 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from armdn import mdn
-from armdn import model as M
-from armdn import unroll as U
+from armdn import mdn, model, unroll
 from tests.helpers import assert_trees_close
 
-CFG = M.ModelConfig(n_layers=3, hidden=8, n_components=3, n_phi=3)
+CFG = model.ModelConfig(n_layers=3, hidden=8, n_components=3, n_phi=3)
 
 
 def _params(cfg=CFG, seed=0):
-    return M.init(jax.random.key(seed), cfg)
+    return model.init(jax.random.key(seed), cfg)
 
 
 def _states(T=13, cfg=CFG, seed=1):
@@ -27,7 +25,7 @@ def _states(T=13, cfg=CFG, seed=1):
 
 @pytest.mark.parametrize("T,u,v", [(10, 2, 2), (7, 3, 1), (5, 1, 0), (12, 5, 5), (1, 2, 3)])
 def test_schedule_mask(T, u, v):
-    mask = U.schedule_mask(T, u, v)
+    mask = unroll.schedule_mask(T, u, v)
     # independent construction: repeat a (u True, v False) block
     block = [True] * u + [False] * v
     want = (block * (T // len(block) + 1))[:T]
@@ -36,9 +34,9 @@ def test_schedule_mask(T, u, v):
 
 def test_schedule_mask_rejects_bad():
     with pytest.raises(ValueError, match="u"):
-        U.schedule_mask(5, 0, 2)
+        unroll.schedule_mask(5, 0, 2)
     with pytest.raises(ValueError, match="UnrollConfig.v"):
-        U.UnrollConfig(v=-1)
+        unroll.UnrollConfig(v=-1)
 
 
 def _lstm_reference(params, carry, s):
@@ -54,15 +52,15 @@ def _lstm_reference(params, carry, s):
         c = jax.nn.sigmoid(f) * carry.c[l] + jax.nn.sigmoid(i) * jnp.tanh(gg)
         h = jax.nn.sigmoid(o) * jnp.tanh(c)
         hs.append(h); cs.append(c); below = h
-    return M.Carry(jnp.stack(hs), jnp.stack(cs))
+    return model.Carry(jnp.stack(hs), jnp.stack(cs))
 
 
 def test_step_matches_reference_equations():
     p = _params()
     s = _states()
-    carry = M.init_carry(CFG)
-    ref = M.init_carry(CFG)
-    step, reference = jax.jit(M.step), jax.jit(_lstm_reference)
+    carry = model.init_carry(CFG)
+    ref = model.init_carry(CFG)
+    step, reference = jax.jit(model.step), jax.jit(_lstm_reference)
     for t in range(4):
         carry, out = step(p, carry, s[t])
         ref = reference(p, ref, s[t])
@@ -74,17 +72,17 @@ def test_step_matches_reference_equations():
 def test_teacher_forcing_equals_stepping_by_hand(wavefront, scan_unroll):
     p = _params()
     s = _states()
-    un = U.train_unroll(p, s, jax.random.key(0), U.UnrollConfig(v=0, wavefront=wavefront, scan_unroll=scan_unroll))
-    carry = M.init_carry(CFG)
+    un = unroll.train_unroll(p, s, jax.random.key(0), unroll.UnrollConfig(v=0, wavefront=wavefront, scan_unroll=scan_unroll))
+    carry = model.init_carry(CFG)
     feats = []
-    step = jax.jit(M.step)
+    step = jax.jit(model.step)
     for t in range(s.shape[0]):
         carry, _ = step(p, carry, s[t])
-        feats.append(M.features(carry))
+        feats.append(model.features(carry))
     np.testing.assert_allclose(np.asarray(un.features), np.stack(feats), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(un.inputs), np.asarray(s))
     # batched under vmap (as in training) as well
-    ub = jax.vmap(lambda x: U.train_unroll(p, x, jax.random.key(0), U.UnrollConfig(v=0, wavefront=wavefront)))(
+    ub = jax.vmap(lambda x: unroll.train_unroll(p, x, jax.random.key(0), unroll.UnrollConfig(v=0, wavefront=wavefront)))(
         jnp.stack([s, 2 * s]))
     np.testing.assert_allclose(np.asarray(ub.features[0]), np.stack(feats), rtol=1e-5, atol=1e-6)
 
@@ -93,20 +91,20 @@ def test_teacher_forcing_equals_stepping_by_hand(wavefront, scan_unroll):
 def test_auto_conditioning_feeds_back_model_outputs(feedback, replay):
     p = _params()
     s = _states()
-    cfg = U.UnrollConfig(u=2, v=3, feedback=feedback, replay=replay)
+    cfg = unroll.UnrollConfig(u=2, v=3, feedback=feedback, replay=replay)
     key = jax.random.key(5)
-    un = U.train_unroll(p, s, key, cfg)
-    mask = U.schedule_mask(s.shape[0], 2, 3)
+    un = unroll.train_unroll(p, s, key, cfg)
+    mask = unroll.schedule_mask(s.shape[0], 2, 3)
     D = CFG.out_dim
-    carry = M.init_carry(CFG)
+    carry = model.init_carry(CFG)
     pred = None
-    step = jax.jit(M.step)
-    predict = jax.jit(lambda out, k: M.predict(p, out, k, how=feedback))
+    step = jax.jit(model.step)
+    predict = jax.jit(lambda out, k: model.predict(p, out, k, how=feedback))
     for t in range(s.shape[0]):
         x = s[t] if mask[t] else jnp.concatenate([pred, s[t, D:]])
         np.testing.assert_allclose(np.asarray(un.inputs[t]), np.asarray(x), rtol=1e-5, atol=1e-5)
         carry, out = step(p, carry, x)
-        np.testing.assert_allclose(np.asarray(un.features[t]), np.asarray(M.features(carry)), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(un.features[t]), np.asarray(model.features(carry)), rtol=1e-4, atol=1e-5)
         pred = predict(out, jax.random.fold_in(key, t))
     # fed-back steps really differ from the data
     assert not np.allclose(np.asarray(un.inputs[~mask, :D]), np.asarray(s[~mask, :D]))
@@ -117,7 +115,7 @@ def test_stop_gradient_option_changes_gradients_only_through_feedback():
     s = _states()
 
     def loss_fn(params, flow):
-        un = U.train_unroll(params, s, jax.random.key(0), U.UnrollConfig(u=2, v=2, stop_gradient=not flow))
+        un = unroll.train_unroll(params, s, jax.random.key(0), unroll.UnrollConfig(u=2, v=2, stop_gradient=not flow))
         return jnp.sum(un.features[-1] ** 2)
 
     loss = jax.jit(loss_fn, static_argnums=1)
@@ -140,9 +138,9 @@ def test_replay_gives_the_auto_conditioned_loss_and_gradient(feedback):
     s = _states()
 
     def loss(params, replay):
-        cfg = U.UnrollConfig(u=3, v=2, feedback=feedback, replay=replay)
-        un = U.train_unroll(params, s, jax.random.key(4), cfg)
-        return jnp.mean(M.step_loss(params, M.head(params, un.features[:-1]), s[1:, :CFG.out_dim]))
+        cfg = unroll.UnrollConfig(u=3, v=2, feedback=feedback, replay=replay)
+        un = unroll.train_unroll(params, s, jax.random.key(4), cfg)
+        return jnp.mean(model.step_loss(params, model.head(params, un.features[:-1]), s[1:, :CFG.out_dim]))
 
     l1, g1 = jax.value_and_grad(loss)(p, True)
     l0, g0 = jax.value_and_grad(loss)(p, False)
@@ -151,36 +149,36 @@ def test_replay_gives_the_auto_conditioned_loss_and_gradient(feedback):
 
 
 def test_mse_head_and_diagonal_shapes():
-    for cfg in (M.ModelConfig(hidden=4, n_components=2, head="mse"),
-                M.ModelConfig(hidden=4, n_components=2, covariance="diagonal", predict="state")):
-        p = M.init(jax.random.key(0), cfg)
-        carry = M.init_carry(cfg, (5,))
+    for cfg in (model.ModelConfig(hidden=4, n_components=2, head="mse"),
+                model.ModelConfig(hidden=4, n_components=2, covariance="diagonal", predict="state")):
+        p = model.init(jax.random.key(0), cfg)
+        carry = model.init_carry(cfg, (5,))
         s = jax.random.normal(jax.random.key(1), (5, cfg.state_dim))
-        carry, out = jax.jit(M.step)(p, carry, s)
+        carry, out = jax.jit(model.step)(p, carry, s)
         if cfg.head == "mse":
             assert out.shape == (5, cfg.out_dim)
         else:
             assert out.log_scales.shape == (5, 2, cfg.state_dim)
-            f = M.features(carry)
-            point, full = jax.jit(lambda f: (M.point_head(p, f), mdn.mean(M.head(p, f))))(f)
+            f = model.features(carry)
+            point, full = jax.jit(lambda f: (model.point_head(p, f), mdn.mean(model.head(p, f))))(f)
             np.testing.assert_allclose(np.asarray(point), np.asarray(full), rtol=1e-5, atol=1e-6)
 
 
 def test_generate_open_loop_and_goal_schedule():
     p = _params()
-    norm = M.identity_normalizer(CFG)
+    norm = model.identity_normalizer(CFG)
     s0 = jnp.zeros(CFG.state_dim).at[-3].set(1.0)
     q0 = jnp.arange(7.0) * 0.1
     H = 20
     phi = jnp.concatenate([jnp.ones((10, 3)), -jnp.ones((10, 3))])
-    g = U.generate(p, norm, jax.random.key(0), s0, q0, H, phi, how="mean")
+    g = unroll.generate(p, norm, jax.random.key(0), s0, q0, H, phi, how="mean")
     assert g.q.shape == (H + 1, 7) and g.states.shape == (H + 1, CFG.state_dim)
     # open loop: q integrates the predicted deltas, the states carry the schedule's phi
     np.testing.assert_allclose(np.asarray(g.q[1:] - g.q[:-1]), np.asarray(g.states[1:, :7]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(g.states[1:, 8:11]), np.asarray(phi))
     # stepping by hand with the mean prediction gives the same deltas
-    carry, s, q = M.init_carry(CFG), s0, q0
-    step = jax.jit(M.step)
+    carry, s, q = model.init_carry(CFG), s0, q0
+    step = jax.jit(model.step)
     for t in range(H):
         carry, out = step(p, carry, s)
         pred = mdn.mean(out)
@@ -191,26 +189,26 @@ def test_generate_open_loop_and_goal_schedule():
     # a callable phi and a closed loop with a robot that only moves half way; a model of measured
     # deltas is fed the measured motion and commands targets relative to where the arm is
     cfg_m = dataclasses.replace(CFG, delta="measured")
-    g2 = U.generate(_params(cfg_m), norm, jax.random.key(0), s0, q0, H, lambda t, q: jnp.full(3, t * 0.1),
-                    how="mean", robot_fn=lambda rs, target, grip: (rs + 1, 0.5 * target), robot_state=jnp.zeros(()))
+    g2 = unroll.generate(_params(cfg_m), norm, jax.random.key(0), s0, q0, H, lambda t, q: jnp.full(3, t * 0.1),
+                         how="mean", robot_fn=lambda rs, target, grip: (rs + 1, 0.5 * target), robot_state=jnp.zeros(()))
     np.testing.assert_allclose(np.asarray(g2.q[1:]), 0.5 * np.asarray(g2.targets), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(g2.states[1:, :7]), np.asarray(g2.q[1:] - g2.q[:-1]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(g2.states[1:, 8]), 0.1 * np.arange(1, H + 1), rtol=1e-5)
     with pytest.raises(ValueError, match="phi"):
-        U.generate(p, norm, jax.random.key(0), s0, q0, H, jnp.zeros((H - 1, 3)))
+        unroll.generate(p, norm, jax.random.key(0), s0, q0, H, jnp.zeros((H - 1, 3)))
     with pytest.raises(ValueError, match="s0"):
-        U.generate(p, norm, jax.random.key(0), s0[:5], q0, H)
+        unroll.generate(p, norm, jax.random.key(0), s0[:5], q0, H)
 
 
 def test_generate_closed_loop_follows_the_commanded_layout():
     """A model of commanded deltas (CFG's default layout) in closed loop with a lagging robot is fed
     the predicted increments, its targets integrate them, and it steps exactly as `armdn.policy`
     (targets="integrate") does on the same robot."""
-    from armdn import policy as P
+    from armdn import policy
 
     assert CFG.delta == "commanded"
     p = _params()
-    norm = M.Normalizer(jnp.linspace(-0.1, 0.1, CFG.state_dim), jnp.linspace(0.5, 1.5, CFG.state_dim))
+    norm = model.Normalizer(jnp.linspace(-0.1, 0.1, CFG.state_dim), jnp.linspace(0.5, 1.5, CFG.state_dim))
     psi = jnp.array([0.0, 0.0, 1.0])
     phi = lambda t, q: jnp.stack([0.3 + 0.01 * t, -0.2, 0.1 * jnp.sum(q)])  # noqa: E731
     q0 = jnp.arange(7.0) * 0.1
@@ -221,14 +219,14 @@ def test_generate_closed_loop_follows_the_commanded_layout():
         q = q + 0.4 * (target - q)
         return q, q
 
-    g = U.generate(p, norm, jax.random.key(0), s0, q0, H, phi, how="mean", robot_fn=robot, robot_state=q0)
+    g = unroll.generate(p, norm, jax.random.key(0), s0, q0, H, phi, how="mean", robot_fn=robot, robot_state=q0)
     # the states' deltas are the increments of the commanded targets, not the measured motion
     increments = np.diff(np.concatenate([np.asarray(q0)[None], np.asarray(g.targets)]), axis=0)
     np.testing.assert_allclose(np.asarray(g.states[1:, :7]), increments, rtol=1e-5, atol=1e-6)
     assert not np.allclose(np.asarray(g.states[1:, :7]), np.asarray(g.q[1:] - g.q[:-1]), atol=1e-4)
     # the policy on the same robot
-    pol = P.make_policy(CFG, how="mean", targets="integrate")
-    params = P.policy_params(p, norm)
+    pol = policy.make_policy(CFG, how="mean", targets="integrate")
+    params = policy.policy_params(p, norm)
     obs = lambda t, q: {"qpos": q, "phi": phi(t, q), "ee_pos": jnp.zeros(3), "psi": psi}  # noqa: E731
     carry, q = pol.init(params, obs(0, q0), jax.random.key(0)), q0
     apply = jax.jit(pol.apply)
@@ -243,13 +241,13 @@ def test_generate_closed_loop_follows_the_commanded_layout():
 
 @pytest.mark.parametrize("layers", [3])
 def test_wavefront_gradient_equals_autodiff_of_layered_scan(x64, layers):
-    cfg = M.ModelConfig(n_layers=layers, hidden=5, n_components=2)
-    p = M.init(jax.random.key(2), cfg, jnp.float64)
+    cfg = model.ModelConfig(n_layers=layers, hidden=5, n_components=2)
+    p = model.init(jax.random.key(2), cfg, jnp.float64)
     s = jax.random.normal(jax.random.key(3), (3, 9, cfg.state_dim), jnp.float64)  # batched [B, T, S]
     r = jax.random.normal(jax.random.key(4), (3, 9, layers * 5), jnp.float64)
 
     def loss(params, wavefront):
-        un = U.train_unroll(params, s, jax.random.key(0), U.UnrollConfig(v=0, wavefront=wavefront))
+        un = unroll.train_unroll(params, s, jax.random.key(0), unroll.UnrollConfig(v=0, wavefront=wavefront))
         return jnp.sum(jnp.sin(un.features) * r)
 
     l1, g1 = jax.value_and_grad(loss)(p, True)
@@ -257,5 +255,5 @@ def test_wavefront_gradient_equals_autodiff_of_layered_scan(x64, layers):
     np.testing.assert_allclose(float(l1), float(l0), rtol=1e-12)
     assert_trees_close(g1, g0, rtol=1e-9, atol=1e-12)
     # and the batched unroll equals per-sequence unrolls
-    one = U.train_unroll(p, s[1], jax.random.key(0), U.UnrollConfig(v=0))
-    np.testing.assert_allclose(np.asarray(one.features), np.asarray(U.train_unroll(p, s, jax.random.key(0), U.UnrollConfig(v=0)).features[1]), rtol=1e-12)
+    one = unroll.train_unroll(p, s[1], jax.random.key(0), unroll.UnrollConfig(v=0))
+    np.testing.assert_allclose(np.asarray(one.features), np.asarray(unroll.train_unroll(p, s, jax.random.key(0), unroll.UnrollConfig(v=0)).features[1]), rtol=1e-12)

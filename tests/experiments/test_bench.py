@@ -84,12 +84,12 @@ def test_replaying_armdns_actions_reproduces_its_closed_loop():
     """The closed-loop benchmark's 'same physics' baseline: replaying the actions armdn sent,
     from the same resets, reaches the same states as the closed loop itself."""
     import envs
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
 
     n, horizon = 2, 6
     env = envs.make("pick_place", impl="warp", max_batch=n, horizon=horizon)
-    pol, params, weights = CL.armdn_policy(env)
-    keys = CL.episode_keys(n, seed=3)
+    pol, params, weights = bench_closed_loop.armdn_policy(env)
+    keys = bench_closed_loop.episode_keys(n, seed=3)
     traj = run_episodes(env, pol, params, keys, horizon)
     qpos, sent = traj.final_obs["qpos"], traj.action
     assert weights == "freshly initialised"
@@ -100,34 +100,34 @@ def test_replaying_armdns_actions_reproduces_its_closed_loop():
 
 
 def test_closed_loop_episodes_are_the_same_at_every_batch_size():
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
 
-    np.testing.assert_array_equal(jax.random.key_data(CL.episode_keys(3)), jax.random.key_data(CL.episode_keys(8192)[:3]))
-    assert CL.episode_keys(9000).shape == (9000,)
+    np.testing.assert_array_equal(jax.random.key_data(bench_closed_loop.episode_keys(3)), jax.random.key_data(bench_closed_loop.episode_keys(8192)[:3]))
+    assert bench_closed_loop.episode_keys(9000).shape == (9000,)
 
 
 def test_closed_loop_bench_rejects_bad_input_before_running(tmp_path):
     import json
 
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
 
-    assert CL.parse_scene_paths(["reach=/a", "stack=/b"], "checkpoints") == {"reach": "/a", "stack": "/b"}
+    assert bench_closed_loop.parse_scene_paths(["reach=/a", "stack=/b"], "checkpoints") == {"reach": "/a", "stack": "/b"}
     for bad in (["/a"], ["kitchen=/a"], ["reach="]):
         with pytest.raises(ValueError, match="SCENE=PATH"):
-            CL.parse_scene_paths(bad, "checkpoints")
+            bench_closed_loop.parse_scene_paths(bad, "checkpoints")
     with pytest.raises(ValueError, match="suite"):
-        CL.run("tpu", tmp_path)
+        bench_closed_loop.run("tpu", tmp_path)
     with pytest.raises(ValueError, match="missing path"):
-        CL.run("smoke", tmp_path, checkpoints={"reach": str(tmp_path / "nothing")})
+        bench_closed_loop.run("smoke", tmp_path, checkpoints={"reach": str(tmp_path / "nothing")})
     (tmp_path / "reach.npz").write_bytes(b"")
     with pytest.raises(ValueError, match="object-centric|exist for"):
-        CL.run("smoke", tmp_path, hsmm_skills={"reach": str(tmp_path / "reach.npz")})
+        bench_closed_loop.run("smoke", tmp_path, hsmm_skills={"reach": str(tmp_path / "reach.npz")})
     with pytest.raises(ValueError, match="not a readable skills file"):
-        CL.run("smoke", tmp_path, hsmm_skills={"stack": str(tmp_path / "reach.npz")})
+        bench_closed_loop.run("smoke", tmp_path, hsmm_skills={"stack": str(tmp_path / "reach.npz")})
     saved = tmp_path / "closed_loop_smoke.json"
     saved.write_text(json.dumps({"device": {"device_kind": "an accelerator from elsewhere"}, "records": []}))
     with pytest.raises(ValueError, match="an accelerator from elsewhere.*file is left as it is"):
-        CL.run("smoke", tmp_path, resume=True)
+        bench_closed_loop.run("smoke", tmp_path, resume=True)
     assert "elsewhere" in saved.read_text()
 
 
@@ -135,13 +135,13 @@ def test_closed_loop_bench_rejects_bad_input_before_running(tmp_path):
 def test_closed_loop_suite_runs_every_row_and_resumes_without_rerunning(tmp_path):
     """The smoke suite in pick_place with learned skills: every row is measured once, the ratios
     are those of the medians, and --resume keeps the finished cases instead of timing them again."""
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
     from hsmm import scenes
 
     demos = scenes.load_demos("pick_place", str(EXAMPLE), n=4)
     skills = scenes.save_model(tmp_path / "skills_pick_place.npz",
                                scenes.learn_skills("pick_place", demos, (4, 2, 3, 2, 3), n_iter=3, n_init=1))
-    recs = CL.run("smoke", tmp_path, scenes=("pick_place",), hsmm_skills={"pick_place": str(skills)})
+    recs = bench_closed_loop.run("smoke", tmp_path, scenes=("pick_place",), hsmm_skills={"pick_place": str(skills)})
     by = {r["policy"]: r for r in recs}
     assert set(by) == {"C MuJoCo fixed targets", "C MuJoCo + armdn (jitted JAX per step)", "hsmm plan (planning)",
                        "raw MJX", "armdn", "armdn's actions replayed", "hsmm plan replayed"}
@@ -152,7 +152,7 @@ def test_closed_loop_suite_runs_every_row_and_resumes_without_rerunning(tmp_path
     assert by["hsmm plan (planning)"]["plans_per_s"] == pytest.approx(2 / by["hsmm plan (planning)"]["median_s"])
     saved = json.loads((tmp_path / "closed_loop_smoke.json").read_text())["records"]
     assert [r["median_s"] for r in saved] == [r["median_s"] for r in recs]
-    again = CL.run("smoke", tmp_path, scenes=("pick_place",), resume=True)
+    again = bench_closed_loop.run("smoke", tmp_path, scenes=("pick_place",), resume=True)
     assert [r["median_s"] for r in again] == [r["median_s"] for r in recs]
 
 
@@ -169,15 +169,15 @@ def test_bench_command_checks_the_closed_loop_paths_before_running():
 def test_chunked_cpu_plans_are_the_plans_of_the_whole_batch(tmp_path, monkeypatch):
     """On the CPU the benchmark plans in chunks (the last one padded): the same plans as one call."""
     import envs
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
     from hsmm import scene_planner, scenes
 
     model = scenes.learn_skills("pick_place", scenes.load_demos("pick_place", str(EXAMPLE), n=4), (4, 2, 3, 2, 3),
                                 n_iter=3, n_init=1)
     env = envs.make("pick_place", impl="warp", max_batch=3, horizon=5)
-    keys = CL.episode_keys(3)
-    monkeypatch.setattr(CL, "CPU_PLAN_CHUNK", 2)
-    rec, acts = CL.hsmm_plans(env, model, keys, n_runs=1)
+    keys = bench_closed_loop.episode_keys(3)
+    monkeypatch.setattr(bench_closed_loop, "CPU_PLAN_CHUNK", 2)
+    rec, acts = bench_closed_loop.hsmm_plans(env, model, keys, n_runs=1)
     assert rec["sizes"]["batch"] == 2 and acts.shape == (3, 5, 8)
     init = scene_planner.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
     whole = np.asarray(scene_planner.plan_batch(model, env, init).actions)

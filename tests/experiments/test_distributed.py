@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import sweep as S
+from experiments import sweep
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 300
@@ -80,7 +80,7 @@ def table(cells: list[dict]) -> list[tuple]:
 @pytest.mark.slow
 def test_two_process_sweep_equals_one_process_sweep_and_writes_once(reach_demos, tmp_path):
     config = dict(SWEEP, demos_dir=str(reach_demos))
-    one = S.run(S.Config(**config, out=str(tmp_path / "one")))
+    one = sweep.run(sweep.Config(**config, out=str(tmp_path / "one")))
     out, logs = tmp_path / "two", tmp_path / "logs"
     logs.mkdir()
     (out0, _), (out1, _) = launch(["sweep", *sweep_flags(config), "--out", str(out)], n=2, logs=logs)
@@ -101,14 +101,13 @@ def test_two_process_sweep_equals_one_process_sweep_and_writes_once(reach_demos,
 
 @pytest.mark.slow
 def test_two_process_eval_equals_one_process_eval_and_writes_once(reach_demos, tmp_path):
-    from experiments import evaluate as E
-    from experiments import train as TR
+    from experiments import evaluate, train
 
-    TR.run(TR.Config(scene="reach", variant="lstm", demos=str(reach_demos / "reach.npz"), n_demos=3, seeds=2,
-                     hidden=8, n_steps=3, out=str(tmp_path / "train")))
+    train.run(train.Config(scene="reach", variant="lstm", demos=str(reach_demos / "reach.npz"), n_demos=3, seeds=2,
+                           hidden=8, n_steps=3, out=str(tmp_path / "train")))
     (trained,) = (tmp_path / "train").glob("train-reach-lstm-*")
     one_dir, two_dir = shutil.copytree(trained, tmp_path / "one"), shutil.copytree(trained, tmp_path / "two")
-    one = E.run(E.Config(run=str(one_dir), episodes=3, batch=3, horizon=12))
+    one = evaluate.run(evaluate.Config(run=str(one_dir), episodes=3, batch=3, horizon=12))
     logs = tmp_path / "logs"
     logs.mkdir()
     before = {p.name for p in two_dir.iterdir()}

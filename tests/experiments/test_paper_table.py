@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments import paper_table as P
+from experiments import paper_table
 from lfd_common import stats
 
 
@@ -28,10 +28,10 @@ def test_table_gathers_cells_and_refuses_duplicates(tmp_path):
     _write(tmp_path / "b" / "sweep-2", [_cell("paper", "stack", "ac_lstm", 200, [0.5, 0.6, 0.4]),
                                         _cell("random", "stack", "ac_lstm", 50, [0.1, 0.2, 0.1])])
     out = tmp_path / "out"
-    res = P.run(P.Config(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))
+    res = paper_table.run(paper_table.Config(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))
     assert res["cells"] == 3
     table = json.loads((out / "paper_table.json").read_text())
-    keys = [P.key_of(c) for c in table["cells"]]
+    keys = [paper_table.key_of(c) for c in table["cells"]]
     assert ("paper", "pick_place", "ac_lstm_mdn", 200, "3x8 LSTM, ? steps, lr nan") in keys
     assert all(c["device"] == "1 x test" for c in table["cells"])
     md = (out / "paper_table.md").read_text()
@@ -39,6 +39,6 @@ def test_table_gathers_cells_and_refuses_duplicates(tmp_path):
     assert "/ 100%" in md  # the paper's rate beside the measured one
     _write(tmp_path / "c" / "sweep-3", [_cell("paper", "stack", "ac_lstm", 200, [0.5])])
     with pytest.raises(ValueError, match="both"):
-        P.run(P.Config(runs=(str(tmp_path / "b"), str(tmp_path / "c")), out=str(out)))
+        paper_table.run(paper_table.Config(runs=(str(tmp_path / "b"), str(tmp_path / "c")), out=str(out)))
     with pytest.raises(ValueError, match="runs"):
-        P.Config(runs=())
+        paper_table.Config(runs=())

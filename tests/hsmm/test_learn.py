@@ -8,8 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from hsmm import gaussian as G
-from hsmm import learn
+from hsmm import gaussian, learn
 
 # a branching skill: 0 -> 1 (0.7) or 0 -> 2 (0.3), then 1, 2 -> 3, which ends every demonstration
 MEANS = np.array([[0.0, 0.0], [2.0, 1.0], [2.0, -1.0], [4.0, 0.0]])
@@ -38,7 +37,7 @@ def _sample(rng, N):
     pad = np.full((N, L.max(), 2), np.nan)
     for n, x in enumerate(demos):
         pad[n, :len(x)] = x
-    return pad, L, G.Frames(A, b), segs
+    return pad, L, gaussian.Frames(A, b), segs
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +125,7 @@ def test_bad_input(case):
     rng = np.random.default_rng(1)
     demos = rng.normal(size=(3, 12, 2))
     L = np.array([12, 10, 8])
-    frames = G.Frames(np.tile(np.eye(2), (3, 2, 1, 1)), np.zeros((3, 2, 2)))
+    frames = gaussian.Frames(np.tile(np.eye(2), (3, 2, 1, 1)), np.zeros((3, 2, 2)))
     names, kw, K = ("world", "block"), {}, 3
     match = {"names": "frame_names", "dup_names": "frame_names.*distinct", "nan": "demos.*demo 0, step 2",
              "zero": r"lengths\[1\] = 0", "singular": "frames.A.*singular", "restarts_kbins": "n_init",

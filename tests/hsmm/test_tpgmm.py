@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hsmm import gaussian as G
-from hsmm import tpgmm
+from hsmm import gaussian, tpgmm
 
 
 def _random_frames(rng, n, P, d):
     A = rng.normal(size=(n, P, d, d)) * 0.4 + np.eye(d) * rng.uniform(0.6, 1.5, size=(n, P, 1, 1))
     b = rng.normal(size=(n, P, d)) * 2.0
-    return G.Frames(A, b)
+    return gaussian.Frames(A, b)
 
 
 def _best_perm(est, true):
@@ -75,8 +74,8 @@ def test_tp_gmm_generalises_to_new_frames():
         for t in range(L):
             p = 0 if t < L // 2 else 1
             demos[n, t] = A[n, p] @ (local[p] + 0.02 * rng.normal(size=d)) + b[n, p]
-    fit = tpgmm.fit(demos, np.full(N, L), G.Frames(A, b), 2, n_iter=30, init="kbins", reg=1e-5)
-    new = G.Frames(jnp.asarray(np.stack([rot(2.5), rot(-2.0)]), jnp.float32), jnp.array([[-3.0, 1.0], [6.0, -2.0]]))
+    fit = tpgmm.fit(demos, np.full(N, L), gaussian.Frames(A, b), 2, n_iter=30, init="kbins", reg=1e-5)
+    new = gaussian.Frames(jnp.asarray(np.stack([rot(2.5), rot(-2.0)]), jnp.float32), jnp.array([[-3.0, 1.0], [6.0, -2.0]]))
     world = tpgmm.world_gaussians(fit.params, new)
     for p in range(2):
         target = np.asarray(new.A[p]) @ local[p] + np.asarray(new.b[p])
@@ -93,7 +92,7 @@ def test_bad_input(case):
     N, T, d = 3, 10, 2
     demos = rng.normal(size=(N, T, d))
     lengths = np.array([10, 8, 5])
-    frames = G.Frames(np.tile(np.eye(d), (N, 1, 1, 1)), np.zeros((N, 1, d)))
+    frames = gaussian.Frames(np.tile(np.eye(d), (N, 1, 1, 1)), np.zeros((N, 1, d)))
     kw = {}
     if case == "nan":
         demos[1, 3, 0] = np.nan
