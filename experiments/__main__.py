@@ -21,7 +21,7 @@ from experiments.cli import add_config_arguments, config_from_args
 SUBCOMMANDS = {
     "quickstart": ("experiments.quickstart", "the main job: the whole pipeline on a CPU laptop, with a results table"),
     "demos": ("experiments.demos", "scripted-expert demonstrations of a scene -> dataset (.npz), with progress"),
-    "hsmm-skills": ("experiments.hsmm_skills_demo", "learn two 2-D TP-HSMM skills, sequence them at new task parameters, plot"),
+    "hsmm-skills": ("experiments.hsmm_skills", "learn two 2-D TP-HSMM skills, sequence them at new task parameters, plot"),
     "train": ("experiments.train", "train one armdn variant on one scene's demonstrations, several seeds in one vmap"),
     "eval": ("experiments.evaluate", "closed-loop evaluation of a train run folder: success with 95%% intervals, plots"),
     "sweep": ("experiments.sweep", "the armdn paper table: variants x scenes x seeds (x learning rates), trained in one vmap, evaluated closed loop"),
@@ -29,7 +29,7 @@ SUBCOMMANDS = {
     "hsmm-scenes": ("experiments.hsmm_scenes", "TP-HSMM skills sequenced in the MJX pick_place / stack scenes vs independent execution"),
     "side-by-side": ("experiments.side_by_side", "armdn and hsmm on the same pick_place / stack episodes"),
     "plot": ("experiments.plot", "(re)draw the plots of a sweep or eval run folder"),
-    "bench": ("experiments.benchmarks", "run the benchmarks: one JSON each and a Markdown table"),
+    "bench": ("experiments.bench", "run the benchmarks: one JSON each and a Markdown table"),
 }
 
 

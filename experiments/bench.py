@@ -1,141 +1,114 @@
-"""Benchmark harness: time jitted functions, report compile time apart, write JSON.
+"""`python -m experiments bench`: run every benchmark of the project, one JSON each + a table.
 
-    fn = jax.jit(kernel)
-    rec = time_fn("forward", fn, params, log_lik, n_runs=20, sizes=dict(T=200, K=10, D=40))
-    base = time_fn("numpy recursion", numpy_forward, params_np, log_lik_np, jit=False)
-    rec["ratio_vs_baseline"] = base["median_s"] / rec["median_s"]
-    write_json("hsmm_kernels", [rec, base])        # -> experiments/results/bench/hsmm_kernels.json
-
-The first call of a jitted function is its compile (plus one run): it is reported as
-`compile_s` and never enters the statistics. Then `n_warmup` untimed runs, then `n_runs` timed
-runs, each ending in `jax.block_until_ready`, so asynchronous dispatch is not mistaken for speed.
+Each benchmark module exposes `run(suite, out_dir) -> list[record]` (records from
+`experiments.bench_harness.time_fn`, or `bench_harness.skipped(...)` with the reason where it cannot run on this
+device) and writes its own JSON; this command runs them in turn, shows progress, and writes
+`BENCHMARKS.md`, a Markdown table of every record, to the output folder.
 """
 
 from __future__ import annotations
 
-import os
-import platform
-import statistics
-import time
-from collections.abc import Callable, Sequence
+import dataclasses
+import importlib
+import json
+import traceback
 from pathlib import Path
-from typing import Any
 
-import jax
+from experiments import bench_harness
+from experiments.bench_closed_loop import parse_scene_paths
 
-from lfd_common.io import write_json_atomic
-
-RESULTS_DIR = Path(__file__).resolve().parent / "results" / "bench"
-RECORD_FIELDS = ("name", "device", "compile_s", "median_s", "min_s", "max_s", "iqr_s", "n_runs", "sizes")
-
-
-def device_info() -> dict[str, Any]:
-    """What ran the benchmark: JAX backend, device kind and count, host CPU, versions."""
-    dev = jax.devices()[0]
-    return {
-        "backend": jax.default_backend(),
-        "device_kind": dev.device_kind,
-        "device_count": jax.device_count(),
-        "cpu": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "python": platform.python_version(),
-    }
+BENCHMARKS = {
+    "ceilings": "experiments.bench_ceilings",
+    "hsmm_kernels": "experiments.bench_hsmm",
+    "envs": "experiments.bench_envs",
+    "armdn_train_step": "experiments.bench_armdn",
+    "closed_loop": "experiments.bench_closed_loop",
+}
 
 
-def time_fn(
-    name: str,
-    fn: Callable[..., Any],
-    *args: Any,
-    n_runs: int = 10,
-    n_warmup: int = 2,
-    jit: bool = True,
-    sizes: dict[str, Any] | None = None,
-    **extra: Any,
-) -> dict[str, Any]:
-    """Time `fn(*args)`; return a record with compile time and run-time statistics.
+@dataclasses.dataclass(frozen=True)
+class Config:
+    suite: str = dataclasses.field(default="cpu", metadata={"help": "which sizes to run", "choices": ("cpu", "gpu", "all")})
+    out: str = dataclasses.field(default=str(bench_harness.RESULTS_DIR), metadata={"help": "folder for the JSON files and BENCHMARKS.md"})
+    only: tuple[str, ...] = dataclasses.field(default=(), metadata={"help": f"run only these benchmarks, of {sorted(BENCHMARKS)}"})
+    table_only: bool = dataclasses.field(default=False, metadata={
+        "help": "run nothing: write BENCHMARKS-<suite>.md from the <name>_<suite>.json files already in --out "
+                "(e.g. JSON brought back from a GPU machine)"})
+    checkpoints: tuple[str, ...] = dataclasses.field(default=(), metadata={
+        "help": "closed-loop benchmark: SCENE=PATH armdn checkpoints (default: freshly initialised weights)"})
+    hsmm_skills: tuple[str, ...] = dataclasses.field(default=(), metadata={
+        "help": "closed-loop benchmark: SCENE=PATH learned skills (skills_<scene>.npz of hsmm-scenes) for its "
+                "hsmm rows (skipped without)"})
 
-    Args:
-      name: what was timed (goes in the record and the table).
-      fn: the function; for `jit=True` a `jax.jit`-compiled one, whose first call is timed
-        separately as `compile_s` (trace + compile + one run).
-      n_runs: timed repetitions (median, min, max and inter-quartile range over them).
-      n_warmup: untimed runs after the first call.
-      jit: False for plain numpy baselines (then `compile_s` is None and the first call is a
-        warm-up).
-      sizes: problem sizes to record (T, K, batch, ...).
-      **extra: further fields copied into the record.
-    """
-    if n_runs < 1:
-        raise ValueError(f"n_runs: expected >= 1, got {n_runs}")
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    for _ in range(n_warmup):
-        jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(n_runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
-    return {
-        "name": name,
-        "device": device_info(),
-        "compile_s": first if jit else None,
-        "median_s": statistics.median(times),
-        "min_s": min(times),
-        "max_s": max(times),
-        "iqr_s": q[2] - q[0],
-        "n_runs": n_runs,
-        "n_warmup": n_warmup,
-        "sizes": dict(sizes or {}),
-        **extra,
-    }
+    def __post_init__(self):
+        parse_scene_paths(self.checkpoints, "checkpoints")
+        parse_scene_paths(self.hsmm_skills, "hsmm_skills")
 
 
-def add_ratio(record: dict[str, Any], baseline: dict[str, Any], key: str = "speedup_vs_baseline") -> dict[str, Any]:
-    """Set record[key] = baseline median / record median (> 1: faster than the baseline)."""
-    record[key] = baseline["median_s"] / record["median_s"]
-    record["baseline"] = baseline["name"]
-    return record
-
-
-def write_json(bench: str, records: Sequence[dict[str, Any]], out_dir: str | os.PathLike | None = None) -> Path:
-    """Write `{bench, created, device, records}` to `<out_dir>/<bench>.json` atomically."""
-    out = Path(out_dir) if out_dir is not None else RESULTS_DIR
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{bench}.json"
-    doc = {
-        "bench": bench,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "device": device_info(),
-        "records": list(records),
-    }
-    write_json_atomic(path, doc)
+def write_table(out: Path, suite: str, records: list[dict], device: dict) -> Path:
+    """Write `<out>/BENCHMARKS-<suite>.md`: the device line and one table of every record."""
+    path = out / f"BENCHMARKS-{suite}.md"
+    path.write_text(f"# Benchmarks ({suite} suite)\n\nDevice: {device['device_kind']} ({device['backend']}, "
+                    f"{device['device_count']} device(s)), jax {device['jax']}.\n\n{bench_harness.markdown_table(records)}\n")
     return path
 
 
-def skipped(name: str, reason: str, sizes: dict[str, Any] | None = None) -> dict[str, Any]:
-    """A record for a benchmark that cannot run here (no GPU, a missing package), with why."""
-    return {"name": name, "device": device_info(), "skipped": reason, "sizes": dict(sizes or {})}
-
-
-def markdown_table(records: Sequence[dict[str, Any]]) -> str:
-    """A Markdown table of records: name, sizes, device, compile, median (spread), ratio."""
-    rows = ["| benchmark | sizes | device | compile (s) | median (ms) | IQR (ms) | ratio |",
-            "|---|---|---|---|---|---|---|"]
-    for r in records:
-        sizes = ", ".join(f"{k}={v}" for k, v in r.get("sizes", {}).items())
-        if "skipped" in r:
-            rows.append(f"| {r['name']} | {sizes} | {r['device']['device_kind']} | skipped: {r['skipped']} | | | |")
+def table_from_json(out: Path, suite: str, names: list[str]) -> Path:
+    """BENCHMARKS-<suite>.md from the saved `<name>_<suite>.json` files (ceilings: `ceilings_<backend>.json`)."""
+    if suite == "all":
+        raise ValueError("table_only: name one suite (cpu or gpu), not all")
+    records, devices = [], []
+    for name in names:
+        path = out / f"{name}_{suite}.json"
+        if not path.exists():
+            records.append(bench_harness.skipped(f"{name} ({suite})", f"no {path.name} saved"))
             continue
-        comp = "-" if r.get("compile_s") is None else f"{r['compile_s']:.2f}"
-        ratio = next((f"{v:.1f}x" if k.startswith("speedup") else f"{100 * v:.0f}% of {k.removeprefix('fraction_of_')}"
-                      for k, v in r.items() if k.startswith(("speedup", "fraction")) and v is not None), "")
-        name = r["name"]
-        if r.get("layout") and r["layout"] not in name:  # e.g. the HSMM kernels' message layout
-            name = f"{name} ({r['layout']} layout)"
-        rows.append(f"| {name} | {sizes} | {r['device']['device_kind']} | {comp} | "
-                    f"{1e3 * r['median_s']:.3f} | {1e3 * r['iqr_s']:.3f} | {ratio} |")
-    return "\n".join(rows)
+        try:
+            doc = json.loads(path.read_text())
+            for r in doc["records"]:
+                r.setdefault("device", doc["device"])
+                if "error" in r:  # older files recorded a failed case as "error"
+                    r["skipped"] = r.pop("error")
+                records.append(r)
+            devices.append(doc["device"])
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise ValueError(f"{path}: not a benchmark JSON ({type(e).__name__}: {e})") from None
+    if not devices:
+        raise ValueError(f"table_only: no {suite} benchmark JSON in {out}")
+    kinds = {d["device_kind"] for d in devices}
+    if len(kinds) > 1:
+        raise ValueError(f"{out}: the {suite} JSON files come from different devices {sorted(kinds)}")
+    return write_table(out, suite, records, devices[0])
+
+
+def run(config: Config) -> list[dict]:
+    unknown = set(config.only) - set(BENCHMARKS)
+    if unknown:
+        raise ValueError(f"only: unknown benchmark(s) {sorted(unknown)}; choose from {sorted(BENCHMARKS)}")
+    out = Path(config.out)
+    names = [n for n in BENCHMARKS if not config.only or n in config.only]
+    if config.table_only:
+        path = table_from_json(out, config.suite, names)
+        print(f"wrote {path}")
+        return []
+    out.mkdir(parents=True, exist_ok=True)
+    suites = ("cpu", "gpu") if config.suite == "all" else (config.suite,)
+    records: list[dict] = []
+    for i, name in enumerate(names):
+        for suite in suites:
+            print(f"[{i + 1}/{len(names)}] {name} ({suite} suite) ...", flush=True)
+            try:
+                module = importlib.import_module(BENCHMARKS[name])
+                extra = {}
+                if name == "closed_loop":
+                    extra = {"checkpoints": parse_scene_paths(config.checkpoints, "checkpoints"),
+                             "hsmm_skills": parse_scene_paths(config.hsmm_skills, "hsmm_skills")}
+                got = module.run(suite, out, **extra)
+            except Exception as e:  # one failing benchmark must not lose the others' results
+                traceback.print_exc()
+                got = [bench_harness.skipped(f"{name} ({suite})", f"{type(e).__name__}: {e}")]
+            records.extend(got)
+            print(bench_harness.markdown_table(got), flush=True)
+    path = write_table(out, config.suite, records, bench_harness.device_info())
+    print(f"wrote {path}")
+    return records

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from armdn import model, train, unroll
-from experiments import bench
+from experiments import bench_harness
 from experiments import bench_armdn_torch as peer
 
 SUITES = {
@@ -87,7 +87,7 @@ def _jax_case(name: str, sz: dict[str, int], ucfg: unroll.UnrollConfig, precisio
     fn = jax.jit(step)
     key = jax.random.key(2)
     ac = ucfg.v > 0
-    rec = bench.time_fn(name, fn, state, states, lengths, key, n_runs=sz["n_runs"], n_warmup=3,
+    rec = bench_harness.time_fn(name, fn, state, states, lengths, key, n_runs=sz["n_runs"], n_warmup=3,
                         sizes={k: v for k, v in sz.items() if k != "n_runs"},
                         schedule={"u": ucfg.u, "v": ucfg.v, "feedback": ucfg.feedback, "wavefront": ucfg.wavefront,
                                   "scan_unroll": ucfg.scan_unroll},
@@ -155,21 +155,21 @@ def run(suite: str | Config = "cpu", out_dir: str | None = None, *, with_torch: 
                       peer.time_train_step(tsz, auto_conditioning=True, n_runs=n)]
         records += torch_recs
     else:
-        records.append(bench.skipped("torch peer", why, {k: v for k, v in sz.items() if k != "n_runs"}))
+        records.append(bench_harness.skipped("torch peer", why, {k: v for k, v in sz.items() if k != "n_runs"}))
     by_name = {r["name"]: r for r in records}
     if torch_recs:
         tf_base, ac_base = torch_recs
         for r in records:
             if r.get("framework") == "jax":
-                bench.add_ratio(r, ac_base if r["schedule"]["v"] > 0 else tf_base, key="speedup_vs_torch")
+                bench_harness.add_ratio(r, ac_base if r["schedule"]["v"] > 0 else tf_base, key="speedup_vs_torch")
     else:  # no peer: ratios against the plain scans (layer by layer; auto-conditioning without replay)
         tf_base = by_name["jax teacher forcing, layer-by-layer scan"]
         ac_base = by_name["jax auto-conditioning u=5 v=5, no replay"]
         for r in records:
             if r.get("framework") == "jax" and r is not tf_base and r is not ac_base:
-                bench.add_ratio(r, ac_base if r["schedule"]["v"] > 0 else tf_base, key="speedup_vs_plain_scan")
-    path = bench.write_json(f"armdn_train_step_{suite}", records, out_dir)
-    print(bench.markdown_table(records))
+                bench_harness.add_ratio(r, ac_base if r["schedule"]["v"] > 0 else tf_base, key="speedup_vs_plain_scan")
+    path = bench_harness.write_json(f"armdn_train_step_{suite}", records, out_dir)
+    print(bench_harness.markdown_table(records))
     print(f"wrote {path}")
     return records
 

@@ -99,7 +99,7 @@ def _nll(model, feats, target, mask):
 def time_train_step(sizes: dict[str, int], *, auto_conditioning: bool, u: int = 5, v: int = 5, n_runs: int = 10,
                     n_warmup: int = 3, device: str | None = None, allow_tf32: bool = True, seed: int = 0) -> dict[str, Any]:
     """Time one Adam train step (forward, backward, clip, update) of the peer; a record in the
-    format of `experiments.bench.time_fn` (compile_s None; the first call is a warm-up)."""
+    format of `experiments.bench_harness.time_fn` (compile_s None; the first call is a warm-up)."""
     import torch
 
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))

@@ -16,7 +16,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 
-from experiments import bench
+from experiments import bench_harness
 
 
 def run(suite: str = "gpu", out_dir=None) -> list[dict]:
@@ -25,16 +25,16 @@ def run(suite: str = "gpu", out_dir=None) -> list[dict]:
     n_mm = 8192 if gpu else 1024
     records = []
     x = jax.random.normal(jax.random.key(0), (n_copy,), jnp.float32)
-    rec = bench.time_fn("copy (read + write)", jax.jit(lambda a: a * 1.0001), x, n_runs=10, sizes={"floats": n_copy})
+    rec = bench_harness.time_fn("copy (read + write)", jax.jit(lambda a: a * 1.0001), x, n_runs=10, sizes={"floats": n_copy})
     rec["GB_per_s"] = 2 * 4 * n_copy / rec["median_s"] / 1e9
     records.append(rec)
     for dtype in (jnp.float32, jnp.bfloat16):
         a = jax.random.normal(jax.random.key(1), (n_mm, n_mm), dtype)
         b = jax.random.normal(jax.random.key(2), (n_mm, n_mm), dtype)
-        rec = bench.time_fn(f"matmul {jnp.dtype(dtype).name}", jax.jit(jnp.matmul), a, b, n_runs=10, sizes={"N": n_mm})
+        rec = bench_harness.time_fn(f"matmul {jnp.dtype(dtype).name}", jax.jit(jnp.matmul), a, b, n_runs=10, sizes={"N": n_mm})
         rec["TFLOP_per_s"] = 2 * n_mm**3 / rec["median_s"] / 1e12
         records.append(rec)
-    bench.write_json(f"ceilings_{jax.default_backend()}", records, out_dir)
+    bench_harness.write_json(f"ceilings_{jax.default_backend()}", records, out_dir)
     return records
 
 

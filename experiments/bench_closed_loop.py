@@ -23,7 +23,7 @@ compile apart. Episode i is the same episode at every batch size (`episode_keys`
 
 C MuJoCo baseline (CPU, one thread, batch 1): the same armdn policy as a jitted JAX call per
 step, then `n_substeps` `mujoco.mj_step`s, and C MuJoCo with fixed targets. Results:
-`<out>/closed_loop_<suite>.json` (experiments/bench.py format), rewritten after every case;
+`<out>/closed_loop_<suite>.json` (experiments/bench_harness.py format), rewritten after every case;
 `--resume` keeps the cases already there (same device kind) and runs the others, so a long
 suite can be run in pieces.
 """
@@ -49,7 +49,7 @@ from armdn.policy import make_policy, policy_params
 from armdn.scenes import Hyper, train_config
 from envs.core import MANIPULATION, TASKS, replay_policy
 from envs.run import run_episodes
-from experiments.bench import RESULTS_DIR, device_info, markdown_table, skipped, time_fn, write_json
+from experiments.bench_harness import RESULTS_DIR, device_info, markdown_table, skipped, time_fn, write_json
 from hsmm import scene_planner
 
 SUITES = {  # suite -> (MJX backend, batch sizes, horizon)

@@ -13,7 +13,7 @@ same process; `speedup_vs_c_mujoco` is the ratio of env-steps/s.
 Suites: "cpu" = MJX-Warp for batch 1..4096, MJX-JAX at batch 4, C MuJoCo; "gpu" = MJX-JAX for
 batch 1..8192 and MJX-Warp for batch >= 512 (a failure is recorded, not fatal), C MuJoCo;
 "smoke" = a seconds-long check of the script. Results go to
-`<out>/envs_<suite>.json` (experiments/bench.py format).
+`<out>/envs_<suite>.json` (experiments/bench_harness.py format).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 
 import envs
 from envs.core import TASKS
-from experiments.bench import markdown_table, skipped, time_fn, write_json
+from experiments.bench_harness import markdown_table, skipped, time_fn, write_json
 
 
 def _actions(env, n_steps: int) -> np.ndarray:

@@ -35,7 +35,7 @@ import numpy as np
 from jax import lax
 
 import hsmm
-from experiments import bench
+from experiments import bench_harness
 from hsmm import kernels
 from lfd_common.io import write_json_atomic
 
@@ -125,7 +125,7 @@ def numpy_forward_vectorised(params, log_lik):
 
 def _time(*args: Any, **kwargs: Any) -> dict[str, Any]:
     """`bench.time_fn` plus the host's 1-minute load average right after the timing."""
-    rec = bench.time_fn(*args, **kwargs)
+    rec = bench_harness.time_fn(*args, **kwargs)
     rec["load_avg_1min"] = os.getloadavg()[0]
     return rec
 
@@ -158,13 +158,13 @@ def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
             records.append(base[name])
         vec = _time("forward numpy vectorised (float64)", numpy_forward_vectorised, params, log_lik,
                             jit=False, n_runs=5, n_warmup=0, sizes=sizes)
-        records.append(bench.add_ratio(vec, base["forward"], key="speedup_vs_numpy_explicit"))
+        records.append(bench_harness.add_ratio(vec, base["forward"], key="speedup_vs_numpy_explicit"))
         jp = jax.tree_util.tree_map(jnp.asarray, params)
         jl = jnp.asarray(log_lik)
         for name in ("forward", "posterior", "viterbi"):
             rec = _time(f"{name} jit", _jitted(name), jp, jl, n_runs=n_runs if not big else n_runs // 2,
                                 n_warmup=3, sizes=sizes)
-            bench.add_ratio(rec, base[name], key="speedup_vs_numpy_explicit")
+            bench_harness.add_ratio(rec, base[name], key="speedup_vs_numpy_explicit")
             if name == "forward":
                 rec["speedup_vs_numpy_vectorised"] = vec["median_s"] / rec["median_s"]
             records.append(rec)
@@ -172,7 +172,7 @@ def run_cpu(n_runs: int = 20) -> list[dict[str, Any]]:
             fn = _kernel(name, layout, u)
             rec = _time(f"{label} jit", jax.jit(lambda p, x, fn=fn: fn(p, x)), jp, jl,
                         n_runs=n_runs if not big else n_runs // 2, n_warmup=3, sizes=sizes, layout=layout, unroll=u)
-            records.append(bench.add_ratio(rec, base[name], key="speedup_vs_numpy_explicit"))
+            records.append(bench_harness.add_ratio(rec, base[name], key="speedup_vs_numpy_explicit"))
         # the public call as users make it: validation of concrete inputs, then the jitted kernel
         records.append(_time("forward public call (validation + kernel)", _public("forward"), params, log_lik,
                                      jit=False, n_runs=n_runs, n_warmup=3, sizes=sizes))
@@ -201,7 +201,7 @@ def external_reference(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def write_results(suite: str, records: Sequence[dict[str, Any]], out_dir: str | None = None):
     """`bench.write_json`'s document (bench, created, device, records), plus for the CPU suite
     the "external_reference" (`external_reference`), written atomically."""
-    path = bench.write_json(f"hsmm_kernels_{suite}", records, out_dir)
+    path = bench_harness.write_json(f"hsmm_kernels_{suite}", records, out_dir)
     if suite != "cpu":
         return path
     doc = json.loads(path.read_text())
@@ -305,7 +305,7 @@ def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
             rec = _time(label, batched, lls, masks, lengths, n_runs=n_runs, n_warmup=2, sizes=sizes)
         except Exception as e:  # e.g. out of device memory: record it, go on
             records.append({"name": label, "sizes": sizes, "error": f"{type(e).__name__}: {e}"[:300],
-                            "device": bench.device_info(), "median_s": float("nan"), "iqr_s": float("nan"),
+                            "device": bench_harness.device_info(), "median_s": float("nan"), "iqr_s": float("nan"),
                             "compile_s": None})
             continue
         layout_used = layout or (PUBLIC_LAYOUT if name != "posterior" else "shifted")
@@ -336,7 +336,7 @@ def run(suite: str = "cpu", out_dir: str | None = None) -> list[dict[str, Any]]:
     save = lambda recs: write_results(suite, recs, out_dir)
     records = run_cpu() if suite == "cpu" else run_gpu(on_record=save)
     path = save(records)
-    print(bench.markdown_table([r for r in records if "error" not in r]))
+    print(bench_harness.markdown_table([r for r in records if "error" not in r]))
     for r in records:
         extra = {k: round(v, 1) for k, v in r.items() if k.startswith("speedup_vs_") or k == "sequences_per_s"}
         if extra:

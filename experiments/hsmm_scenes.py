@@ -1,7 +1,7 @@
 """`python -m experiments hsmm-scenes`: TP-HSMM skills sequenced for pick-and-place and stacking in the MJX scenes.
 
 The pipeline of "Fast Learning and Sequencing of Object-centric Manipulation Skills" (Rozo, Guo
-et al.) in the Sawyer scenes, with `experiments/hsmm_skills_demo.py`'s structure:
+et al.) in the Sawyer scenes, with `experiments/hsmm_skills.py`'s structure:
 
 1. Demonstrations: an `envs.data` dataset per scene (`--pick-place-demos PATH`, `--stack-demos
    PATH`) or fresh ones from the scripted expert under the command's protocol
@@ -144,7 +144,7 @@ class Config:
 # --------------------------------------------------------------------------- demonstrations
 
 
-def load_demos(scene: str, path: str = "", n: int = 50, seed: int = 0, protocol: str = "random") -> data.Demos:
+def load_or_generate_demos(scene: str, path: str = "", n: int = 50, seed: int = 0, protocol: str = "random") -> data.Demos:
     """The scene's demonstrations: the first n of the dataset at `path` (`hsmm.scenes.load_demos`)
     or, with no path, n fresh expert demonstrations under `protocol` (`experiments.demos.generate`,
     PRNG seed `seed`).
@@ -235,7 +235,7 @@ def plot_paths(out: Path, scene: str, init: dict, evals: dict[str, Evaluation], 
 def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]:
     path = {"pick_place": config.pick_place_demos, "stack": config.stack_demos}[scene]
     t0 = time.perf_counter()
-    demos = load_demos(scene, path, config.n_demos, config.demo_seed, config.protocol)
+    demos = load_or_generate_demos(scene, path, config.n_demos, config.demo_seed, config.protocol)
     t_demos = time.perf_counter() - t0
     t0 = time.perf_counter()
     model = scenes.learn_skills(scene, demos, config.n_states, n_iter=config.n_iter, n_init=config.n_init,

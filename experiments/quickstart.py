@@ -41,7 +41,7 @@ from armdn.scenes import Hyper, train_config
 from envs import data, render
 from envs.core import resolve_impl
 from experiments import demos as demos_cmd
-from experiments import hsmm_scenes, hsmm_skills_demo, logs
+from experiments import hsmm_scenes, hsmm_skills, logs
 from experiments.runs import make_run_dir
 from hsmm import scene_planner, scenes
 from lfd_common.io import write_json_atomic
@@ -126,7 +126,7 @@ def stage_smooth(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 def stage_hsmm(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """TP-HSMM skills learned separately, cascaded, planned start-to-goal, retrieved by LQT."""
-    res = hsmm_skills_demo.run(hsmm_skills_demo.Config(compare_sgd=False, out=str(run_dir / "hsmm_sequencing.png")))
+    res = hsmm_skills.run(hsmm_skills.Config(compare_sgd=False, out=str(run_dir / "hsmm_sequencing.png")))
     out = {}
     for slot in ("left", "right"):
         out[f"{slot}_goal_plan_error"] = res[f"goal_{slot}"]["plan_final_error"]
@@ -136,7 +136,7 @@ def stage_hsmm(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 def stage_hsmm_scene(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
     """TP-HSMM skills of pick_place from expert demos, sequenced and executed at unseen poses."""
-    demos = hsmm_scenes.load_demos("pick_place", "", config.hsmm_demos, seed=config.seed)
+    demos = hsmm_scenes.load_or_generate_demos("pick_place", "", config.hsmm_demos, seed=config.seed)
     model = scenes.learn_skills("pick_place", demos, hsmm_scenes.Config.n_states, n_iter=hsmm_scenes.Config.n_iter, n_init=hsmm_scenes.Config.n_init,
                            key=jax.random.key(config.seed))
     batch = min(32, config.hsmm_eval)

@@ -118,7 +118,7 @@ def demos_path(demos_dir: str, scene: str, protocol: str) -> str:
     return str(Path(demos_dir) / (f"{scene}.npz" if protocol == "random" else f"{scene}_{protocol}.npz"))
 
 
-def load_demos(scene: str, protocol: str, n_demos: int, config: Config, console: Console):
+def load_sweep_demos(scene: str, protocol: str, n_demos: int, config: Config, console: Console):
     """The first n_demos of the scene's dataset (`demos_path`), or fresh expert demonstrations."""
     demos, n = scenes.load_demos(scene, demos_path(config.demos_dir, scene, protocol), n_demos, protocol=protocol,
                                  backend=config.backend)
@@ -233,7 +233,7 @@ def run(config: Config) -> dict[str, Any]:
                   console=console) as progress:
         for protocol in config.protocols:
             for scene in config.scenes:
-                all_demos, _ = load_demos(scene, protocol, max(config.n_demos), config, console)
+                all_demos, _ = load_sweep_demos(scene, protocol, max(config.n_demos), config, console)
                 for n_demos in config.n_demos:
                     demos = all_demos._replace(**{k: np.asarray(getattr(all_demos, k))[:n_demos] for k in scenes.PER_DEMO})
                     max_len = int(np.asarray(demos.lengths).max())

@@ -11,7 +11,7 @@ import pytest
 
 from envs.core import replay_policy
 from envs.run import run_episodes
-from experiments import bench
+from experiments import bench_harness
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "experiments" / "results" / "envs" / "pick_place_example.npz"
 
@@ -24,33 +24,33 @@ def test_time_fn_reports_compile_apart_and_statistics(tmp_path):
         time.sleep(0.01)
         return x
 
-    base = bench.time_fn("sleep 10 ms", slow_numpy, np.ones(3), n_runs=5, n_warmup=1, jit=False)
+    base = bench_harness.time_fn("sleep 10 ms", slow_numpy, np.ones(3), n_runs=5, n_warmup=1, jit=False)
     assert len(calls) == 1 + 1 + 5  # first call, warm-up, timed runs
     assert base["compile_s"] is None
     assert 0.009 < base["min_s"] <= base["median_s"] <= base["max_s"]
     assert base["iqr_s"] >= 0
 
     f = jax.jit(lambda x: jnp.sin(x) @ x.T)
-    rec = bench.time_fn("sin-matmul", f, jnp.ones((64, 64)), n_runs=4, sizes={"n": 64})
+    rec = bench_harness.time_fn("sin-matmul", f, jnp.ones((64, 64)), n_runs=4, sizes={"n": 64})
     assert rec["compile_s"] > 0 and rec["n_runs"] == 4 and rec["sizes"] == {"n": 64}
     assert rec["device"]["backend"] == jax.default_backend()
-    bench.add_ratio(rec, base)
+    bench_harness.add_ratio(rec, base)
     assert rec["speedup_vs_baseline"] == pytest.approx(base["median_s"] / rec["median_s"])
 
-    path = bench.write_json("unit", [rec, base], out_dir=tmp_path)
+    path = bench_harness.write_json("unit", [rec, base], out_dir=tmp_path)
     doc = json.loads(path.read_text())
     assert doc["bench"] == "unit" and len(doc["records"]) == 2
     for r in doc["records"]:
-        assert set(bench.RECORD_FIELDS) <= set(r)
+        assert set(bench_harness.RECORD_FIELDS) <= set(r)
     assert doc["device"]["device_kind"]
     assert not list(tmp_path.glob(".*"))  # no temporary file left behind
-    table = bench.markdown_table(doc["records"])
+    table = bench_harness.markdown_table(doc["records"])
     assert "sin-matmul" in table and "n=64" in table
 
 
 def test_time_fn_rejects_zero_runs():
     with pytest.raises(ValueError, match="n_runs"):
-        bench.time_fn("x", lambda: 0, n_runs=0, jit=False)
+        bench_harness.time_fn("x", lambda: 0, n_runs=0, jit=False)
 
 
 def test_armdn_bench_sizes_build_valid_models():
@@ -64,20 +64,20 @@ def test_armdn_bench_sizes_build_valid_models():
 
 def test_table_from_saved_json(tmp_path):
     """BENCHMARKS-<suite>.md from JSON brought back from another machine: every record, failures as skipped."""
-    from experiments import benchmarks
+    from experiments import bench
 
     rec = {"name": "k", "compile_s": 1.0, "median_s": 2e-3, "iqr_s": 1e-4, "sizes": {"B": 4}, "fraction_of_raw": 0.61}
-    bench.write_json("envs_gpu", [rec, {"name": "w", "sizes": {}, "error": "no warp"}], out_dir=tmp_path)
-    path = benchmarks.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
+    bench_harness.write_json("envs_gpu", [rec, {"name": "w", "sizes": {}, "error": "no warp"}], out_dir=tmp_path)
+    path = bench.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
     text = path.read_text()
     assert path.name == "BENCHMARKS-gpu.md"
     assert "| k | B=4 |" in text and "2.000" in text and "61% of raw" in text
     assert "skipped: no warp" in text and "skipped: no hsmm_kernels_gpu.json" in text
     (tmp_path / "hsmm_kernels_gpu.json").write_text("{not json")
     with pytest.raises(ValueError, match="hsmm_kernels_gpu.json"):
-        benchmarks.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
+        bench.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
     with pytest.raises(ValueError, match="no cpu benchmark JSON"):
-        benchmarks.table_from_json(tmp_path, "cpu", ["envs"])
+        bench.table_from_json(tmp_path, "cpu", ["envs"])
 
 
 def test_replaying_armdns_actions_reproduces_its_closed_loop():
@@ -157,13 +157,13 @@ def test_closed_loop_suite_runs_every_row_and_resumes_without_rerunning(tmp_path
 
 
 def test_bench_command_checks_the_closed_loop_paths_before_running():
-    from experiments import benchmarks
+    from experiments import bench
 
-    assert benchmarks.Config(checkpoints=("pick_place=/ckpt",)).checkpoints == ("pick_place=/ckpt",)
+    assert bench.Config(checkpoints=("pick_place=/ckpt",)).checkpoints == ("pick_place=/ckpt",)
     with pytest.raises(ValueError, match="SCENE=PATH"):
-        benchmarks.Config(checkpoints=("/ckpt",))
+        bench.Config(checkpoints=("/ckpt",))
     with pytest.raises(ValueError, match="SCENE=PATH"):
-        benchmarks.Config(hsmm_skills=("kitchen=skills.npz",))
+        bench.Config(hsmm_skills=("kitchen=skills.npz",))
 
 
 def test_chunked_cpu_plans_are_the_plans_of_the_whole_batch(tmp_path, monkeypatch):

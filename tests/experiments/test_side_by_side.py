@@ -87,11 +87,11 @@ def test_reset_phi_finds_a_demonstration_among_the_evaluation_episodes(tmp_path)
 # (a test of experiments/bench_hsmm.py; it belongs with tests/experiments/test_bench.py)
 
 def test_hsmm_bench_keeps_the_external_reference_apart(tmp_path):
-    from experiments import bench, bench_hsmm
+    from experiments import bench_harness, bench_hsmm
 
     def rec(name, T, K, D, median_s):
         return {"name": name, "median_s": median_s, "iqr_s": 0.0, "compile_s": 0.1, "n_runs": 3,
-                "sizes": {"T": T, "K": K, "D": D}, "device": bench.device_info()}
+                "sizes": {"T": T, "K": K, "D": D}, "device": bench_harness.device_info()}
 
     records = [rec("posterior jit", 200, 10, 40, 1e-3), rec("viterbi jit", 200, 10, 40, 4e-4),
                rec("posterior numpy explicit (float64)", 200, 10, 40, 0.2), rec("posterior jit", 1000, 20, 100, 2e-2)]

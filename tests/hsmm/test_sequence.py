@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import hsmm_skills_demo as demo
+from experiments import hsmm_skills
 from hsmm import learn, lqt, sequence, tpgmm
 from hsmm.inference import duration_logpmf
 from tests.helpers import enable_x64
@@ -223,11 +223,11 @@ def test_plan_bad_input():
 
 @pytest.fixture(scope="module")
 def task_result():
-    config = demo.Config(n_demos=12, n_states=8, n_iter=40, n_init=4, seed=0)
-    fits, data = demo.learn_skills(config)
-    task, start, goals = demo.new_task()
+    config = hsmm_skills.Config(n_demos=12, n_states=8, n_iter=40, n_init=4, seed=0)
+    fits, data = hsmm_skills.learn_grasp_place_skills(config)
+    task, start, goals = hsmm_skills.new_task()
     skills = tuple(f.skill for f in fits)
-    return skills, task, start, goals, {slot: demo.solve(skills, task, start, g, config.alpha) for slot, g in goals.items()}
+    return skills, task, start, goals, {slot: hsmm_skills.solve(skills, task, start, g, config.alpha) for slot, g in goals.items()}
 
 
 @pytest.mark.slow
@@ -235,7 +235,7 @@ def test_multimodal_grasp_keeps_both_modes(task_result):
     grasp = task_result[0][0]
     p = grasp.frame_names.index("block")
     ends = np.asarray(grasp.emissions.means[list(grasp.end_states), p, :2])
-    for point in (demo.TOP_GRASP, demo.SIDE_GRASP):  # an end state at each grasp point (block frame)
+    for point in (hsmm_skills.TOP_GRASP, hsmm_skills.SIDE_GRASP):  # an end state at each grasp point (block frame)
         assert np.min(np.linalg.norm(ends - np.asarray(point), axis=1)) < 0.03, ends
 
 
@@ -252,9 +252,9 @@ def test_sequenced_plan_reaches_undemonstrated_goals(task_result):
         assert res["plan_error"] < 0.1, (slot, res["plan_error"])
         assert float(np.abs(res["path"].y[-1, 2] - goals[slot][2])) < 0.1  # gripper open at the end
         # the plan takes the side grasp, the only one the place skill was demonstrated from
-        assert demo.grasp_mode(res["plan"], task) == ("side", pytest.approx(0.0, abs=0.05))
+        assert hsmm_skills.grasp_mode(res["plan"], task) == ("side", pytest.approx(0.0, abs=0.05))
         # the baseline takes the more frequent top grasp: nothing tells it what comes next
-        assert demo.grasp_mode(res["independent"], task)[0] == "top"
+        assert hsmm_skills.grasp_mode(res["independent"], task)[0] == "top"
         ind_errors.append(res["independent_error"])
     # independent execution ignores the goal: it cannot end at both slots, 0.7 apart
     assert max(ind_errors) > 0.5

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import bench
+from experiments import bench_harness
 from hsmm import gaussian, learn, lqt, sequence
 from lfd_common import geometry
 from lfd_common.io import write_json_atomic
@@ -163,7 +163,9 @@ def grasp_mode(plan: sequence.Plan, task) -> tuple[str, float]:
     return mode, dist[mode]
 
 
-def learn_skills(config: Config):
+def learn_grasp_place_skills(config: Config):
+    """The grasp and place TP-HSMMs (`hsmm.learn.fit`) of fresh 2-D demonstrations:
+    ((grasp, place) fits, (grasp, place) demonstrations)."""
     rng = np.random.default_rng(config.seed)
     g = make_grasp_demos(rng, config.n_demos)
     p = make_place_demos(rng, config.n_demos)
@@ -280,15 +282,15 @@ def em_vs_sgd(config: Config, data) -> list[dict[str, Any]]:
                             ("place skill: Adam through forward (learn.fit_sgd)", sgd, config.sgd_steps)):
         fit = fn()
         ll = float(learn.log_likelihood(fit.skill, demos, lengths, frames))
-        recs.append(bench.time_fn(name, fn, n_runs=3, n_warmup=0, sizes=dict(sizes, steps=steps),
+        recs.append(bench_harness.time_fn(name, fn, n_runs=3, n_warmup=0, sizes=dict(sizes, steps=steps),
                                   log_likelihood=ll, log_likelihood_start=ll0))
-    bench.add_ratio(recs[1], recs[0], key="time_ratio_vs_em")
+    bench_harness.add_ratio(recs[1], recs[0], key="time_ratio_vs_em")
     return recs
 
 
 def run(config: Config) -> dict[str, Any]:
     t0 = time.perf_counter()
-    fits, data = learn_skills(config)
+    fits, data = learn_grasp_place_skills(config)
     t_learn = time.perf_counter() - t0
     task, start, goals = new_task()
     skills = tuple(f.skill for f in fits)
@@ -316,11 +318,11 @@ def run(config: Config) -> dict[str, Any]:
     metrics["end_states"] = {n: f.skill.end_states for n, f in zip(("grasp", "place"), fits)}
     if config.compare_sgd:
         recs = em_vs_sgd(config, data[1])
-        path = bench.write_json("hsmm_em_vs_sgd", recs)
+        path = bench_harness.write_json("hsmm_em_vs_sgd", recs)
         metrics["em_vs_sgd"] = {r["name"]: {"log_likelihood": r["log_likelihood"], "median_s": r["median_s"],
                                             "compile_s": r["compile_s"]} for r in recs}
         metrics["em_vs_sgd_start_log_likelihood"] = recs[0]["log_likelihood_start"]
-        print(bench.markdown_table(recs))
+        print(bench_harness.markdown_table(recs))
         print(f"wrote {path}")
     write_json_atomic(out.with_suffix(".json"), metrics)
     for slot in goals:

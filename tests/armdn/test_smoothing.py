@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import optimize, sparse
 
-from armdn.smooth import objective, smooth
+from armdn.smoothing import objective, smooth
 
 
 def _objective_np(q, qt, gamma, literal):
