@@ -69,8 +69,8 @@ class ModelConfig:
     phi_frame: str = dataclasses.field(default="ee", metadata={
         "help": "task points in phi: relative to the end effector (ee) or as given (world)", "choices": ("ee", "world")})
     min_scale: float = dataclasses.field(default=1e-3, metadata={
-        "help": "lower bound on sigma (normalised units); it caps the NLL's precision weight 1/sigma^2: "
-                "the reach experiments use 0.1, with which auto-conditioning learns the hard steps"})
+        "help": "lower bound on sigma (normalised units); it caps the NLL's precision weight 1/sigma^2 "
+                "(the scene variants use armdn.scenes.Hyper.min_scale)"})
     forget_bias: float = dataclasses.field(default=1.0, metadata={"help": "initial forget-gate bias"})
 
     def __post_init__(self):

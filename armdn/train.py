@@ -361,7 +361,7 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
     try:
         d = dict(d)
         fields = dict(d.pop("model"))
-        # checkpoints written before the state-layout fields existed used measured deltas, world-frame phi
+        # a config without the state-layout fields has measured deltas and world-frame phi
         fields.setdefault("delta", "measured")
         fields.setdefault("phi_frame", "world")
         return TrainConfig(model=model.ModelConfig(**fields), unroll=UnrollConfig(**d.pop("unroll")), **d)

@@ -67,7 +67,7 @@ def table_from_json(out: Path, suite: str, names: list[str]) -> Path:
             doc = json.loads(path.read_text())
             for r in doc["records"]:
                 r.setdefault("device", doc["device"])
-                if "error" in r:  # older files recorded a failed case as "error"
+                if "error" in r:  # a failed case recorded as "error" is read as skipped
                     r["skipped"] = r.pop("error")
                 records.append(r)
             devices.append(doc["device"])

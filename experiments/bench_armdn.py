@@ -29,7 +29,7 @@ from experiments import bench_harness
 from experiments import bench_armdn_torch as peer
 
 SUITES = {
-    # the full size: B=256, T=100, 3 x 256 LSTM, m=20 isotropic, state dim 16 (predicted whole)
+    # full size: B=256, T=100, 3 x 256 LSTM, m=20 isotropic, state dim 16 (predicted whole)
     "gpu": dict(B=256, T=100, L=3, H=256, M=20, S=16, n_runs=20),
     "cpu": dict(B=16, T=50, L=3, H=64, M=5, S=16, n_runs=10),
 }

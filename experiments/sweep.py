@@ -140,7 +140,7 @@ def examples_name(cell: dict[str, Any]) -> str:
 
 
 def row_label(cell: dict[str, Any]) -> str:
-    """'variant (protocol, N demos)' of a result cell (older cells: random protocol), then the
+    """'variant (protocol, N demos)' of a result cell (a cell without a protocol: random), then the
     learning-rate scale unless 1 and the evaluation's `how` unless "mean"."""
     extra = "" if cell.get("lr_scale", 1.0) == 1.0 else f", lr x{cell['lr_scale']:g}"
     extra += "" if cell.get("eval_how", "mean") == "mean" else f", {cell['eval_how']}"
