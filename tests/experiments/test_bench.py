@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from envs.core import replay_policy
-from experiments import bench
+from envs.run import run_episodes
+from experiments import bench_harness
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "experiments" / "results" / "envs" / "pick_place_example.npz"
 
@@ -23,33 +24,33 @@ def test_time_fn_reports_compile_apart_and_statistics(tmp_path):
         time.sleep(0.01)
         return x
 
-    base = bench.time_fn("sleep 10 ms", slow_numpy, np.ones(3), n_runs=5, n_warmup=1, jit=False)
+    base = bench_harness.time_fn("sleep 10 ms", slow_numpy, np.ones(3), n_runs=5, n_warmup=1, jit=False)
     assert len(calls) == 1 + 1 + 5  # first call, warm-up, timed runs
     assert base["compile_s"] is None
     assert 0.009 < base["min_s"] <= base["median_s"] <= base["max_s"]
     assert base["iqr_s"] >= 0
 
     f = jax.jit(lambda x: jnp.sin(x) @ x.T)
-    rec = bench.time_fn("sin-matmul", f, jnp.ones((64, 64)), n_runs=4, sizes={"n": 64})
+    rec = bench_harness.time_fn("sin-matmul", f, jnp.ones((64, 64)), n_runs=4, sizes={"n": 64})
     assert rec["compile_s"] > 0 and rec["n_runs"] == 4 and rec["sizes"] == {"n": 64}
     assert rec["device"]["backend"] == jax.default_backend()
-    bench.add_ratio(rec, base)
+    bench_harness.add_ratio(rec, base)
     assert rec["speedup_vs_baseline"] == pytest.approx(base["median_s"] / rec["median_s"])
 
-    path = bench.write_json("unit", [rec, base], out_dir=tmp_path)
+    path = bench_harness.write_json("unit", [rec, base], out_dir=tmp_path)
     doc = json.loads(path.read_text())
     assert doc["bench"] == "unit" and len(doc["records"]) == 2
     for r in doc["records"]:
-        assert set(bench.RECORD_FIELDS) <= set(r)
+        assert set(bench_harness.RECORD_FIELDS) <= set(r)
     assert doc["device"]["device_kind"]
     assert not list(tmp_path.glob(".*"))  # no temporary file left behind
-    table = bench.markdown_table(doc["records"])
+    table = bench_harness.markdown_table(doc["records"])
     assert "sin-matmul" in table and "n=64" in table
 
 
 def test_time_fn_rejects_zero_runs():
     with pytest.raises(ValueError, match="n_runs"):
-        bench.time_fn("x", lambda: 0, n_runs=0, jit=False)
+        bench_harness.time_fn("x", lambda: 0, n_runs=0, jit=False)
 
 
 def test_armdn_bench_sizes_build_valid_models():
@@ -63,68 +64,70 @@ def test_armdn_bench_sizes_build_valid_models():
 
 def test_table_from_saved_json(tmp_path):
     """BENCHMARKS-<suite>.md from JSON brought back from another machine: every record, failures as skipped."""
-    from experiments import benchmarks
+    from experiments import bench
 
     rec = {"name": "k", "compile_s": 1.0, "median_s": 2e-3, "iqr_s": 1e-4, "sizes": {"B": 4}, "fraction_of_raw": 0.61}
-    bench.write_json("envs_gpu", [rec, {"name": "w", "sizes": {}, "error": "no warp"}], out_dir=tmp_path)
-    path = benchmarks.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
+    bench_harness.write_json("envs_gpu", [rec, {"name": "w", "sizes": {}, "error": "no warp"}], out_dir=tmp_path)
+    path = bench.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
     text = path.read_text()
     assert path.name == "BENCHMARKS-gpu.md"
     assert "| k | B=4 |" in text and "2.000" in text and "61% of raw" in text
     assert "skipped: no warp" in text and "skipped: no hsmm_kernels_gpu.json" in text
     (tmp_path / "hsmm_kernels_gpu.json").write_text("{not json")
     with pytest.raises(ValueError, match="hsmm_kernels_gpu.json"):
-        benchmarks.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
+        bench.table_from_json(tmp_path, "gpu", ["envs", "hsmm_kernels"])
     with pytest.raises(ValueError, match="no cpu benchmark JSON"):
-        benchmarks.table_from_json(tmp_path, "cpu", ["envs"])
+        bench.table_from_json(tmp_path, "cpu", ["envs"])
 
 
 def test_replaying_armdns_actions_reproduces_its_closed_loop():
     """The closed-loop benchmark's 'same physics' baseline: replaying the actions armdn sent,
     from the same resets, reaches the same states as the closed loop itself."""
     import envs
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
 
     n, horizon = 2, 6
     env = envs.make("pick_place", impl="warp", max_batch=n, horizon=horizon)
-    pol, params, weights = CL.armdn_policy(env)
-    keys = CL.episode_keys(n, seed=3)
-    success, qpos, sent = CL.make_run(env, pol, horizon, actions=True)(params, keys)
+    pol, params, weights = bench_closed_loop.armdn_policy(env)
+    keys = bench_closed_loop.episode_keys(n, seed=3)
+    traj = run_episodes(env, pol, params, keys, horizon)
+    qpos, sent = traj.final_obs["qpos"], traj.action
     assert weights == "freshly initialised"
     assert sent.shape == (n, horizon, 8) and float(np.abs(np.diff(np.asarray(sent[..., :7]), axis=1)).max()) > 0
-    _, qpos_replayed = CL.make_run(env, replay_policy(), horizon, per_env=True)({"actions": sent}, keys)
+    qpos_replayed = run_episodes(env, replay_policy(), {"actions": sent}, keys, horizon,
+                                 params_axis="episode").final_obs["qpos"]
     np.testing.assert_allclose(np.asarray(qpos_replayed), np.asarray(qpos), atol=1e-6)
 
 
 def test_closed_loop_episodes_are_the_same_at_every_batch_size():
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
 
-    np.testing.assert_array_equal(jax.random.key_data(CL.episode_keys(3)), jax.random.key_data(CL.episode_keys(8192)[:3]))
-    assert CL.episode_keys(9000).shape == (9000,)
+    np.testing.assert_array_equal(jax.random.key_data(bench_closed_loop.episode_keys(3)), jax.random.key_data(bench_closed_loop.episode_keys(8192)[:3]))
+    assert bench_closed_loop.episode_keys(9000).shape == (9000,)
 
 
 def test_closed_loop_bench_rejects_bad_input_before_running(tmp_path):
     import json
 
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
 
-    assert CL.parse_scene_paths(["reach=/a", "stack=/b"], "checkpoints") == {"reach": "/a", "stack": "/b"}
+    assert bench_closed_loop.parse_scene_paths(["reach=/a", "stack=/b"], "checkpoints") == {"reach": "/a", "stack": "/b"}
     for bad in (["/a"], ["kitchen=/a"], ["reach="]):
         with pytest.raises(ValueError, match="SCENE=PATH"):
-            CL.parse_scene_paths(bad, "checkpoints")
+            bench_closed_loop.parse_scene_paths(bad, "checkpoints")
     with pytest.raises(ValueError, match="suite"):
-        CL.run("tpu", tmp_path)
+        bench_closed_loop.run("tpu", tmp_path)
     with pytest.raises(ValueError, match="missing path"):
-        CL.run("smoke", tmp_path, checkpoints={"reach": str(tmp_path / "nothing")})
+        bench_closed_loop.run("smoke", tmp_path, checkpoints={"reach": str(tmp_path / "nothing")})
     (tmp_path / "reach.npz").write_bytes(b"")
     with pytest.raises(ValueError, match="object-centric|exist for"):
-        CL.run("smoke", tmp_path, hsmm_skills={"reach": str(tmp_path / "reach.npz")})
+        bench_closed_loop.run("smoke", tmp_path, hsmm_skills={"reach": str(tmp_path / "reach.npz")})
     with pytest.raises(ValueError, match="not a readable skills file"):
-        CL.run("smoke", tmp_path, hsmm_skills={"stack": str(tmp_path / "reach.npz")})
+        bench_closed_loop.run("smoke", tmp_path, hsmm_skills={"stack": str(tmp_path / "reach.npz")})
     saved = tmp_path / "closed_loop_smoke.json"
     saved.write_text(json.dumps({"device": {"device_kind": "an accelerator from elsewhere"}, "records": []}))
     with pytest.raises(ValueError, match="an accelerator from elsewhere.*file is left as it is"):
-        CL.run("smoke", tmp_path, resume=True)
+        bench_closed_loop.run("smoke", tmp_path, resume=True)
     assert "elsewhere" in saved.read_text()
 
 
@@ -132,13 +135,13 @@ def test_closed_loop_bench_rejects_bad_input_before_running(tmp_path):
 def test_closed_loop_suite_runs_every_row_and_resumes_without_rerunning(tmp_path):
     """The smoke suite in pick_place with learned skills: every row is measured once, the ratios
     are those of the medians, and --resume keeps the finished cases instead of timing them again."""
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
     from hsmm import scenes
 
     demos = scenes.load_demos("pick_place", str(EXAMPLE), n=4)
     skills = scenes.save_model(tmp_path / "skills_pick_place.npz",
                                scenes.learn_skills("pick_place", demos, (4, 2, 3, 2, 3), n_iter=3, n_init=1))
-    recs = CL.run("smoke", tmp_path, scenes=("pick_place",), hsmm_skills={"pick_place": str(skills)})
+    recs = bench_closed_loop.run("smoke", tmp_path, scenes=("pick_place",), hsmm_skills={"pick_place": str(skills)})
     by = {r["policy"]: r for r in recs}
     assert set(by) == {"C MuJoCo fixed targets", "C MuJoCo + armdn (jitted JAX per step)", "hsmm plan (planning)",
                        "raw MJX", "armdn", "armdn's actions replayed", "hsmm plan replayed"}
@@ -149,32 +152,32 @@ def test_closed_loop_suite_runs_every_row_and_resumes_without_rerunning(tmp_path
     assert by["hsmm plan (planning)"]["plans_per_s"] == pytest.approx(2 / by["hsmm plan (planning)"]["median_s"])
     saved = json.loads((tmp_path / "closed_loop_smoke.json").read_text())["records"]
     assert [r["median_s"] for r in saved] == [r["median_s"] for r in recs]
-    again = CL.run("smoke", tmp_path, scenes=("pick_place",), resume=True)
+    again = bench_closed_loop.run("smoke", tmp_path, scenes=("pick_place",), resume=True)
     assert [r["median_s"] for r in again] == [r["median_s"] for r in recs]
 
 
 def test_bench_command_checks_the_closed_loop_paths_before_running():
-    from experiments import benchmarks
+    from experiments import bench
 
-    assert benchmarks.Config(checkpoints=("pick_place=/ckpt",)).checkpoints == ("pick_place=/ckpt",)
+    assert bench.Config(checkpoints=("pick_place=/ckpt",)).checkpoints == ("pick_place=/ckpt",)
     with pytest.raises(ValueError, match="SCENE=PATH"):
-        benchmarks.Config(checkpoints=("/ckpt",))
+        bench.Config(checkpoints=("/ckpt",))
     with pytest.raises(ValueError, match="SCENE=PATH"):
-        benchmarks.Config(hsmm_skills=("kitchen=skills.npz",))
+        bench.Config(hsmm_skills=("kitchen=skills.npz",))
 
 
 def test_chunked_cpu_plans_are_the_plans_of_the_whole_batch(tmp_path, monkeypatch):
     """On the CPU the benchmark plans in chunks (the last one padded): the same plans as one call."""
     import envs
-    from experiments import bench_closed_loop as CL
+    from experiments import bench_closed_loop
     from hsmm import scene_planner, scenes
 
     model = scenes.learn_skills("pick_place", scenes.load_demos("pick_place", str(EXAMPLE), n=4), (4, 2, 3, 2, 3),
                                 n_iter=3, n_init=1)
     env = envs.make("pick_place", impl="warp", max_batch=3, horizon=5)
-    keys = CL.episode_keys(3)
-    monkeypatch.setattr(CL, "CPU_PLAN_CHUNK", 2)
-    rec, acts = CL.hsmm_plans(env, model, keys, n_runs=1)
+    keys = bench_closed_loop.episode_keys(3)
+    monkeypatch.setattr(bench_closed_loop, "CPU_PLAN_CHUNK", 2)
+    rec, acts = bench_closed_loop.hsmm_plans(env, model, keys, n_runs=1)
     assert rec["sizes"]["batch"] == 2 and acts.shape == (3, 5, 8)
     init = scene_planner.initial_conditions(env, jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys))
     whole = np.asarray(scene_planner.plan_batch(model, env, init).actions)
