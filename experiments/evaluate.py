@@ -25,6 +25,7 @@ from rich.progress import Progress
 
 from armdn import evaluation
 from armdn.checkpoint import restore_checkpoint
+from envs import stages
 from experiments.plot import plot_adaptation
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
@@ -84,7 +85,7 @@ def run(config: Config) -> dict[str, Any]:
     summary = {"scene": scene, "protocol": protocol, "variant": train_cfg["variant"], "horizon": ev.horizon,
                "longest_demo": train_metrics.get("longest_demo"), "episodes_per_seed": config.episodes,
                "success": stats.success_summary(ev.success),
-               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": evaluation.stage_summary(ev.stages),
+               "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": stages.stage_summary(ev.stages),
                "eval_s": wall, "config": dataclasses.asdict(config)}
     if not main:
         return summary
@@ -99,6 +100,6 @@ def run(config: Config) -> dict[str, Any]:
                   f"{np.round(100 * np.array(s['per_seed']), 1).tolist()}; median final distance "
                   f"{summary['final_dist_cm_median']:.1f} cm; {wall:.0f} s")
     if summary["stages"]:
-        console.print(f"stages: {evaluation.stage_line(summary['stages'])}")
+        console.print(f"stages: {stages.stage_line(summary['stages'])}")
     console.print(f"wrote {run_dir / 'eval.json'} and {png}")
     return summary

@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 import envs
-from armdn import evaluation, scenes
+from armdn import scenes
+from envs import stages
 from experiments import sweep
 from experiments.plot import plot_adaptation
 from lfd_common.io import write_json_atomic
@@ -120,12 +121,12 @@ def markdown(cells: list[dict[str, Any]]) -> str:
         lines.append("")
     staged = [c for c in cells if c.get("stages")]
     if staged:
-        lines += ["Task stages (`armdn.evaluation.task_stages`):", "",
-                  "| protocol | scene | variant | demos | training | device | " + " | ".join(evaluation.STAGES) + " |",
-                  "|---|---|---|---|---|---|" + "---|" * len(evaluation.STAGES)]
+        lines += ["Task stages (`envs.stages.task_stages`):", "",
+                  "| protocol | scene | variant | demos | training | device | " + " | ".join(stages.STAGES) + " |",
+                  "|---|---|---|---|---|---|" + "---|" * len(stages.STAGES)]
         for c in sorted(staged, key=cell_id):
             lines.append(f"| {' | '.join(str(x) for x in cell_id(c))} | "
-                         + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in evaluation.STAGES) + " |")
+                         + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in stages.STAGES) + " |")
     return "\n".join(lines) + "\n"
 
 

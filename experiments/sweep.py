@@ -11,7 +11,7 @@ Mesh over the sweep axis), then evaluates each trained model closed loop on the 
 `--episodes` randomised episodes (goal / target changes, horizons longer than every
 demonstration). Writes to a new run folder: config.json, results.json (after every cell, so an
 interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
-for the manipulation scenes how far the episodes got: `armdn.evaluation.task_stages`),
+for the manipulation scenes how far the episodes got: `envs.stages.task_stages`),
 success.png (bars with intervals), examples_<cell>[_<how>].npz (a few trajectories of every
 sweep point for `python -m experiments plot`), and checkpoints/<cell>_<i> (orbax) per sweep
 point, where <cell> is `cell_name`: scene, variant, protocol and demonstration count. With
@@ -35,6 +35,7 @@ from armdn import evaluation, scenes
 from armdn.scenes import VARIANTS, Hyper
 from armdn import train
 from armdn.checkpoint import save_checkpoint
+from envs import stages
 from experiments.runs import make_run_dir
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
@@ -170,13 +171,13 @@ def markdown(results: dict[str, Any]) -> str:
         lines.append(f"| {label} | " + " | ".join(row) + " |")
     staged = [r for r in cells if r.get("stages")]
     if staged:
-        lines += ["", "Where the episodes got to (`armdn.evaluation.task_stages`; each stage implies the ones before):",
-                  "", "| scene | variant (protocol, demos) | " + " | ".join(evaluation.STAGES)
-                  + " | final xy error of grasped blocks (median) |", "|---|---|" + "---|" * (len(evaluation.STAGES) + 1)]
+        lines += ["", "Where the episodes got to (`envs.stages.task_stages`; each stage implies the ones before):",
+                  "", "| scene | variant (protocol, demos) | " + " | ".join(stages.STAGES)
+                  + " | final xy error of grasped blocks (median) |", "|---|---|" + "---|" * (len(stages.STAGES) + 1)]
         for r in staged:
             st = r["stages"]
             err = st["xy_err_cm_median_grasped"]
-            lines.append(f"| {r['scene']} | {row_label(r)} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in evaluation.STAGES)
+            lines.append(f"| {r['scene']} | {row_label(r)} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in stages.STAGES)
                          + f" | {'–' if err is None else f'{err:.1f} cm'} |")
     return "\n".join(lines) + "\n"
 
@@ -284,7 +285,7 @@ def run(config: Config) -> dict[str, Any]:
                                             "trained_with": list(group),
                                             "success": stats.success_summary(ev.success[sel]),
                                             "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
-                                            "stages": evaluation.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
+                                            "stages": stages.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
                                             "loss_last": [float(loss[i, -50:].mean()) for i in sel],
                                             "train_s": train_s, "eval_s": eval_s}
                                     results["cells"].append(cell)
@@ -297,7 +298,7 @@ def run(config: Config) -> dict[str, Any]:
                                                   f"(train {train_s:.0f} s, eval {eval_s:.0f} s; trained with "
                                                   f"{'+'.join(group)})")
                                     if cell["stages"]:
-                                        console.print(f"  stages: {evaluation.stage_line(cell['stages'])}")
+                                        console.print(f"  stages: {stages.stage_line(cell['stages'])}")
                         progress.remove_task(task)
                         results["wall_s"] = time.perf_counter() - t_start
                         if main:

@@ -3,7 +3,7 @@
     python -m experiments.studies.placement CHECKPOINT --scene stack --demos stack.npz [--episodes 200]
 
 Rolls the checkpoint's policy out (mixture mean, the sweep's evaluation env and horizon), takes
-the task stages (`armdn.evaluation.task_stages`) and, over the episodes whose block was
+the task stages (`envs.stages.task_stages`) and, over the episodes whose block was
 grasped, fits the final block position by least squares to the goal and the block's start,
 
     x_final ~= G x_goal + S x_start + c        (xy, a 2x5 fit),
@@ -26,6 +26,7 @@ import envs
 from armdn import evaluation, scenes
 from armdn.checkpoint import restore_checkpoint
 from armdn.policy import make_policy, policy_params
+from envs import stages
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
@@ -79,14 +80,14 @@ def main(argv=None) -> None:
     demo_err = np.linalg.norm(dphi[:, :2] - dphi[:, 3:5], axis=1)
 
     phi, opening, success = rollout_phi(a.checkpoint, a.scene, a.episodes, a.batch)
-    st = evaluation.task_stages(a.scene, phi, opening, success)
+    st = stages.task_stages(a.scene, phi, opening, success)
     g = st["grasped"]
     final, goal, start = phi[g, -1, :2], phi[g, -1, 3:5], phi[g, 0, :2]
     fit = placement_fit(final, goal, start)
     err = final - goal
     closest = st["closest_xy"][g]  # nearest the lifted block came to the goal
     moved = np.linalg.norm(phi[g, -1, 3:5] - phi[g, 0, 3:5], axis=1)  # how far the target / bottom block moved
-    lines = [f"{a.scene}, {a.checkpoint}, {a.episodes} episodes (mixture mean): " + evaluation.stage_line(evaluation.stage_summary(st)),
+    lines = [f"{a.scene}, {a.checkpoint}, {a.episodes} episodes (mixture mean): " + stages.stage_line(stages.stage_summary(st)),
              describe(f"demonstrations ({len(last)})", demo_fit, demo_err),
              describe(f"armdn, {int(g.sum())} grasped episodes", fit, np.linalg.norm(err, axis=1)),
              f"armdn mean error vector (final - goal, xy): ({100 * err[:, 0].mean():.1f}, {100 * err[:, 1].mean():.1f}) cm, "

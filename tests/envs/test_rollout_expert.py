@@ -10,6 +10,7 @@ import pytest
 import envs
 from envs import expert, sawyer
 from envs.core import ABOVE, SIDE
+from envs.stages import task_stages
 
 
 def _hold_policy():
@@ -138,7 +139,6 @@ def test_expert_success_small_batch(task):
         assert set(np.unique(np.asarray(demo.phase))) == {0, 4}
     else:
         assert set(modes) == {0, 1}  # both grasp modes occur
-        from armdn.evaluation import task_stages
 
         stages = task_stages(task, np.asarray(demo.phi), np.asarray(demo.gripper_obs[:, -1]), success)
         np.testing.assert_array_equal(stages["success"], success)  # a success passes every stage

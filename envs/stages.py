@@ -1,0 +1,88 @@
+"""How far a manipulation episode got: the task stages of pick_place and stack, from the scenes' configs.
+
+    stages = task_stages("pick_place", phi, opening, success)   # {stage: [E] bool, "xy_err": [E] m}
+    stage_line(stage_summary(stages))                          # 'grasped 90.0% > carried 62.0% > ...'
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from envs import pick_place, stack
+from envs.core import MANIPULATION, block_goal
+
+STAGES = ("grasped", "carried", "placed", "released", "success")
+
+
+def _config(scene: str):
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: task stages are defined for {MANIPULATION}, got {scene!r}")
+    return pick_place.default_config() if scene == "pick_place" else stack.default_config()
+
+
+def place_tolerance(scene: str) -> float:
+    """The scene's success tolerance (m): pick_place's `success_radius` (3D), stack's
+    `xy_tolerance`, from the scene's default config."""
+    config = _config(scene)
+    return float(config.success_radius if scene == "pick_place" else config.xy_tolerance)
+
+
+def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.ndarray) -> dict[str, np.ndarray]:
+    """Where each manipulation episode got to: {stage: [E] bool}, each stage implying the ones before.
+
+    phi [E, T, F] (block xyz, target xyz (pick_place) / bottom block xyz (stack), then the
+    block's yaw; the last step included), opening [E] the final finger opening, success [E] the scene's test. With b the
+    block, g the goal (the target, or the bottom block raised one block height) and tol the
+    scene's tolerance (3 cm, 3D / 1.5 cm, xy):
+      grasped:  max_t b_z(t) - b_z(0) > the lift trigger's `lift_height` (2 cm);
+      carried:  grasped and some step has the lifted block (> 1 cm up) within tol of g in xy;
+      placed:   carried and the final block within tol of g (pick_place: 3D; stack: xy, and
+                |b_z - g_z| < 1 cm);
+      released: placed and the final opening > the scene's `release_opening` (0.7);
+      success:  released and the scene's success test (which also asks for rest).
+    Also "xy_err" [E] (m): the final xy distance of block to goal, and "closest_xy" [E] (m): the
+    least xy distance of the lifted block to the goal (inf when it was never lifted 1 cm).
+    """
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: task stages are defined for {MANIPULATION}, got {scene!r}")
+    phi = np.asarray(phi, np.float64)
+    if phi.ndim != 3 or phi.shape[-1] < 6 or phi.shape[1] < 1:
+        raise ValueError(f"phi: expected [E, T, >= 6] with T >= 1, got shape {phi.shape}")
+    tol = place_tolerance(scene)
+    block = phi[..., :3]
+    goal = block_goal(scene, phi)
+    rise = block[..., 2] - block[:, :1, 2]
+    xy = np.linalg.norm(block[..., :2] - goal[..., :2], axis=-1)
+    grasped = rise.max(axis=1) > _config(scene).lift_height
+    closest = np.where(rise > 0.01, xy, np.inf).min(axis=1)
+    carried = grasped & (closest < tol)
+    if scene == "stack":
+        at_goal = (xy[:, -1] < tol) & (np.abs(block[:, -1, 2] - goal[:, -1, 2]) < 0.01)
+    else:
+        at_goal = np.linalg.norm(block[:, -1] - goal[:, -1], axis=-1) < tol
+    placed = carried & at_goal
+    released = placed & (np.asarray(opening) > _config(scene).release_opening)
+    return {"grasped": grasped, "carried": carried, "placed": placed, "released": released,
+            "success": released & np.asarray(success, bool), "xy_err": xy[:, -1], "closest_xy": closest}
+
+
+def stage_summary(stages: dict[str, np.ndarray]) -> dict[str, Any]:
+    """{stage: fraction of episodes that got that far} plus the median final xy error (cm) of
+    the grasped episodes (None without stages, or when none was grasped)."""
+    if not stages:
+        return {}
+    out: dict[str, Any] = {k: float(np.mean(stages[k])) for k in STAGES}
+    g = np.asarray(stages["grasped"], bool)
+    out["xy_err_cm_median_grasped"] = float(100 * np.median(stages["xy_err"][g])) if g.any() else None
+    return out
+
+
+def stage_line(summary: dict[str, Any]) -> str:
+    """'grasped 80% > carried 40% > ...; grasped blocks end 2.1 cm (median) from the goal'."""
+    if not summary:
+        return ""
+    line = " > ".join(f"{k} {100 * summary[k]:.1f}%" for k in STAGES)
+    err = summary["xy_err_cm_median_grasped"]
+    return line + ("" if err is None else f"; grasped blocks end {err:.1f} cm (median, xy) from the goal")

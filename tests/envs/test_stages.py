@@ -1,0 +1,60 @@
+"""Task stages of the manipulation scenes against hand-made block paths, tolerances from the scene configs."""
+
+import numpy as np
+import pytest
+
+import envs
+from envs import stages
+
+
+def _block_path(points, steps=10, length=31):
+    """[length, 3] piecewise-linear block path through `points`, resting at the last one."""
+    pts = np.asarray(points, float)
+    path = np.concatenate([np.linspace(a, b, steps, endpoint=False) for a, b in zip(pts[:-1], pts[1:])] + [pts[-1:]])
+    return np.concatenate([path, np.repeat(pts[-1:], length - len(path), 0)])
+
+
+def test_task_stages_follow_hand_made_episodes():
+    z, g = 0.025, np.array([0.6, 0.1, 0.025])  # resting height, the pick_place target
+    start, up, over = np.array([0.5, -0.1, z]), np.array([0.5, -0.1, z + 0.1]), g + [0, 0, 0.1]
+    paths = [
+        _block_path([start, start + [0.05, 0, 0]]),            # pushed along the table: nothing
+        _block_path([start, up, up + [0.1, 0, 0], start]),     # lifted, never near the target
+        _block_path([start, up, over, g + [0.05, 0, 0]]),      # carried over it, set down 5 cm off
+        _block_path([start, up, over, g + [0.01, 0, 0]]),      # placed 1 cm off, fingers still closed
+        _block_path([start, up, over, g + [0.01, 0, 0]]),      # placed and released, but the env says no
+        _block_path([start, up, over, g]),                     # all the way
+    ]
+    phi = np.stack([np.concatenate([p, np.broadcast_to(g, p.shape)], -1) for p in paths])
+    opening = np.array([1.0, 1.0, 1.0, 0.2, 1.0, 1.0])
+    success = np.array([False, False, False, False, False, True])
+    st = stages.task_stages("pick_place", phi, opening, success)
+    got = np.stack([st[k] for k in stages.STAGES], 1).sum(1)  # how many stages each episode passed
+    np.testing.assert_array_equal(got, [0, 1, 2, 3, 4, 5])
+    np.testing.assert_allclose(st["xy_err"], [np.hypot(0.05, 0.2), np.hypot(0.1, 0.2), 0.05, 0.01, 0.01, 0.0], atol=1e-12)
+    assert st["closest_xy"][0] == np.inf and st["closest_xy"][-1] == pytest.approx(0.0, abs=1e-12)
+    summary = stages.stage_summary(st)
+    assert summary["grasped"] == 5 / 6 and summary["success"] == 1 / 6
+    assert summary["xy_err_cm_median_grasped"] == pytest.approx(1.0)
+    assert "grasped 83.3% > carried 66.7%" in stages.stage_line(summary)
+
+
+def test_stack_stages_need_the_block_on_top():
+    base = np.array([0.6, 0.1, 0.025])
+    start, up = np.array([0.5, -0.1, 0.025]), np.array([0.5, -0.1, 0.15])
+    on_top, beside = base + [0.005, 0, 0.05], base + [0.01, 0, 0]  # beside: pushed into the base's place
+    paths = [_block_path([start, up, base + [0.005, 0, 0.1], end]) for end in (on_top, beside)]
+    phi = np.stack([np.concatenate([p, np.broadcast_to(base, p.shape)], -1) for p in paths])
+    st = stages.task_stages("stack", phi, np.ones(2), np.array([True, False]))
+    assert st["carried"].all() and st["placed"].tolist() == [True, False] and st["success"].tolist() == [True, False]
+    with pytest.raises(ValueError, match="phi"):
+        stages.task_stages("stack", phi[..., :3], np.ones(2), np.ones(2, bool))
+    with pytest.raises(ValueError, match="scene"):
+        stages.task_stages("reach", phi, np.ones(2), np.ones(2, bool))
+    assert stages.stage_summary({}) == {} and stages.stage_line({}) == ""
+
+
+def test_stage_tolerances_are_the_scenes():
+
+    assert stages.place_tolerance("pick_place") == envs.default_config("pick_place").success_radius
+    assert stages.place_tolerance("stack") == envs.default_config("stack").xy_tolerance
