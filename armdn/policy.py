@@ -21,7 +21,7 @@ moves less than delta q, so the arm creeps).
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -11,8 +11,9 @@ training schedule:
 
 `train_seeds` trains one variant on one scene's demonstrations for several seeds as one
 `jax.jit(jax.vmap(train))`, sharded over the local devices (`lfd_common.sharding.run_sweep`);
-`train_group` trains the variants of one head together. Closed-loop evaluation in the scenes:
-`armdn.evaluation`.
+`train_group` trains the variants of one head together; `train_data` builds a scene's training
+data for a config (with the Jacobian of phi, `phi_jacobian`, where the config feeds phi back).
+Closed-loop evaluation in the scenes: `armdn.evaluation`.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import numpy as np
 import envs
 from armdn import model, train
 from armdn.unroll import UnrollConfig
-from envs import data
+from envs import data, sawyer
 from envs.data import PER_STEP
 from lfd_common.sharding import run_sweep
 
@@ -42,6 +43,7 @@ VARIANTS: dict[str, tuple[str, bool]] = {  # name -> (head, auto-conditioned)
 MAX_DEMOS = 500  # the largest demonstration budget of the experiments (the paper used a few)
 # the dataset fields with one entry per demonstration (the first n of a dataset are its first n demos)
 PER_DEMO = PER_STEP + ("lengths", "psi", "grasp_mode", "frames_A", "frames_b", "success")
+GRASP_RADIUS = 0.05  # m: a phi point this close to the end effector while the gripper is closed is in the hand
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +67,9 @@ class Hyper:
         "choices": ("mean", "sample", "mode")})
     stop_gradient: bool = dataclasses.field(default=True, metadata={
         "help": "auto-conditioning: fed-back predictions are constants for the gradient (False: backpropagate through them)"})
+    phi_input: str = dataclasses.field(default="data", metadata={
+        "help": "auto-conditioning: phi on self-fed steps from the demonstration (data) or moved by the fed-back "
+                "commands (fed: armdn.unroll)", "choices": ("data", "fed")})
     hold_steps: int = dataclasses.field(default=0, metadata={
         "help": "training sequences held at their final state for this many steps past the demonstration's end "
                 "(armdn.train.hold_at_end)"})
@@ -84,7 +89,8 @@ def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> train.Trai
     head, ac = VARIANTS[variant]
     model_config = model.ModelConfig(**envs.state_dims(scene), hidden=hyper.hidden, n_components=hyper.n_components,
                                      head=head, min_scale=hyper.min_scale)
-    unroll = UnrollConfig(u=hyper.u, v=hyper.v if ac else 0, feedback=hyper.feedback, stop_gradient=hyper.stop_gradient)
+    unroll = UnrollConfig(u=hyper.u, v=hyper.v if ac else 0, feedback=hyper.feedback, stop_gradient=hyper.stop_gradient,
+                          phi_input=hyper.phi_input)
     return train.TrainConfig(model=model_config, unroll=unroll,
                              batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
                              nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps,
@@ -110,6 +116,39 @@ def load_demos(scene: str, path: str = "", n_demos: int = 50, *, protocol: str =
                                  goal_change_prob=1.0 if scene != "stack" else -1.0)
     n = min(n_demos, len(np.asarray(demos.lengths)))
     return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in PER_DEMO}), n
+
+
+def phi_jacobian(demos, model_config: model.ModelConfig) -> np.ndarray:
+    """d phi_t / d c [N, T, n_phi, n_dq] at every demonstration state, for the state layout of
+    `model_config`: with `phi_frame="ee"`, each of phi's points p - x_ee moves by -J_ee(q_t) dc
+    while p stays put in the world, and not at all while the hand carries it (the gripper
+    command closed, > 0.5, and p within GRASP_RADIUS of the end effector); J_ee is the Jacobian
+    of the Sawyer's end-effector site (`envs.sawyer.fk`) at the measured joints. The entries
+    after the points (a block's yaw) and world-frame phi get 0. Padded steps repeat the last
+    valid one, as the states do."""
+    m = model_config
+    qpos, phi = np.asarray(demos.qpos, np.float32), np.asarray(demos.phi, np.float32)
+    N, T, J = qpos.shape
+    jac = np.zeros((N, T, m.n_phi, J), np.float32)
+    if m.phi_frame != "ee":
+        return jac
+    kin = sawyer.default_kinematics()
+    j_ee = jax.jit(jax.vmap(jax.jacfwd(lambda q: sawyer.fk(kin, q)[0])))(jnp.asarray(qpos.reshape(-1, J)))
+    j_ee = np.asarray(j_ee).reshape(N, T, 3, J)
+    gripper = np.asarray(demos.gripper, np.float32).reshape(N, T, -1)[..., 0]
+    ee = np.asarray(demos.ee_pos, np.float32)
+    for k in range(m.phi_points):
+        near = np.linalg.norm(phi[..., 3 * k:3 * k + 3] - ee, axis=-1) < GRASP_RADIUS
+        fixed = ~((gripper > 0.5) & near)
+        jac[..., 3 * k:3 * k + 3, :] = -j_ee * fixed[..., None, None]
+    return jac
+
+
+def train_data(demos, config: train.TrainConfig) -> train.TrainData:
+    """The TrainData of a scene's demonstrations for `config`'s state layout, with
+    `phi_jacobian` where the config feeds phi back (`UnrollConfig.phi_input="fed"`)."""
+    jac = phi_jacobian(demos, config.model) if config.unroll.phi_input == "fed" and config.unroll.v > 0 else None
+    return train.data_from_demos(demos, config.model, phi_jacobian=jac)
 
 
 def dataset_hash(demos) -> str:

@@ -56,6 +56,9 @@ class TrainConfig:
                 "state held still (`hold_at_end`), so the model learns to stay at rest once the task is done"})
 
     def __post_init__(self):
+        if self.unroll.phi_input == "fed" and self.model.predict != "control":
+            raise ValueError("TrainConfig: unroll.phi_input='fed' needs model.predict='control' (phi is then measured, "
+                             "not predicted)")
         check_int("TrainConfig.batch_size", self.batch_size, low=1)
         check_int("TrainConfig.hold_steps", self.hold_steps, low=0)
         check_int("TrainConfig.n_steps", self.n_steps, low=0)
@@ -74,10 +77,14 @@ class TrainData(NamedTuple):
     Fields:
       states: [N, T, S] unnormalised states s_t = (delta q_t, gripper, phi_t, psi).
       lengths: [N] int32 number of valid steps of each demo (>= 2).
+      phi_jacobian: [N, T, n_phi, n_dq] d phi_t / d c, phi's response to a change of the
+        commanded joint targets at the demonstration's state (unnormalised), or None; needed by
+        auto-conditioning with `UnrollConfig.phi_input="fed"`.
     """
 
     states: jax.Array
     lengths: jax.Array
+    phi_jacobian: jax.Array | None = None
 
 
 class TrainState(NamedTuple):
@@ -159,10 +166,12 @@ def states_from_arrays(qpos, gripper, phi, psi, lengths, *, action=None, ee_pos=
     return np.concatenate([dq, grip, phi, psi.astype(qpos.dtype)], axis=-1)
 
 
-def data_from_demos(demos, model_config: model.ModelConfig | None = None, dtype=np.float32) -> TrainData:
+def data_from_demos(demos, model_config: model.ModelConfig | None = None, dtype=np.float32,
+                    phi_jacobian=None) -> TrainData:
     """TrainData from an object with the contract's demo fields (`envs.data.Demos`, a dict or
     an npz): qpos, gripper, phi, psi, lengths, and action / ee_pos where the state layout of
-    `model_config` (default `ModelConfig()`: commanded deltas, phi relative to the end effector) needs them."""
+    `model_config` (default `ModelConfig()`: commanded deltas, phi relative to the end effector) needs them;
+    `phi_jacobian` [N, T, n_phi, n_dq] (optional) as `TrainData` holds it."""
     mc = model.ModelConfig() if model_config is None else model_config
     get = (lambda k: demos[k]) if hasattr(demos, "keys") else (lambda k: getattr(demos, k))
     needed = ("qpos", "gripper", "phi", "psi", "lengths") + (("action",) if mc.delta == "commanded" else ()) \
@@ -173,23 +182,32 @@ def data_from_demos(demos, model_config: model.ModelConfig | None = None, dtype=
              "ee_pos": np.asarray(get("ee_pos")) if "ee_pos" in needed else None}
     states = states_from_arrays(*(np.asarray(get(k)) for k in needed[:5]), **extra,
                                 delta=mc.delta, phi_frame=mc.phi_frame, phi_points=mc.phi_points)
-    return prepare_data(states.astype(dtype), np.asarray(get("lengths")).astype(np.int32))
+    jac = None if phi_jacobian is None else np.asarray(phi_jacobian, dtype)
+    return prepare_data(states.astype(dtype), np.asarray(get("lengths")).astype(np.int32), phi_jacobian=jac)
 
 
-def prepare_data(states, lengths, config: TrainConfig | None = None) -> TrainData:
-    """Validate (before jit) and wrap training data; with `config`, check S against the model.
+def prepare_data(states, lengths, config: TrainConfig | None = None, phi_jacobian=None) -> TrainData:
+    """Validate (before jit) and wrap training data; with `config`, check S against the model
+    (and that a config feeding phi back, `UnrollConfig.phi_input="fed"`, has `phi_jacobian`).
 
     Raises:
-      ValueError: wrong shapes or dtypes, non-finite states, lengths outside [2, T].
+      ValueError: wrong shapes or dtypes, non-finite states or Jacobians, lengths outside [2, T].
     """
     dims: dict[str, int] = {}
     if config is not None:
         dims["S"] = config.model.state_dim
+        dims["P"], dims["J"] = config.model.n_phi, config.model.n_dq
+        if config.unroll.phi_input == "fed" and config.unroll.v > 0 and phi_jacobian is None:
+            raise ValueError("phi_jacobian: the config feeds phi back (unroll.phi_input='fed') and needs the "
+                             "Jacobian of phi [N, T, n_phi, n_dq]")
     check_array("states", states, ("N", "T", "S"), dims=dims)
     check_array("lengths", lengths, ("N",), dtype="int", dims=dims, min_value=2, max_value=dims["T"])
     if dims["N"] < 1:
         raise ValueError("states: expected at least one demonstration, got N = 0")
-    return TrainData(jnp.asarray(states), jnp.asarray(lengths, jnp.int32))
+    if phi_jacobian is not None:
+        check_array("phi_jacobian", phi_jacobian, ("N", "T", "P", "J"), dims=dims)
+        phi_jacobian = jnp.asarray(phi_jacobian)
+    return TrainData(jnp.asarray(states), jnp.asarray(lengths, jnp.int32), phi_jacobian)
 
 
 def hold_at_end(data: TrainData, n_steps: int, n_dq: int) -> TrainData:
@@ -204,7 +222,12 @@ def hold_at_end(data: TrainData, n_steps: int, n_dq: int) -> TrainData:
     states = jnp.concatenate([data.states, jnp.zeros((N, n_steps, S), data.states.dtype)], axis=1)
     held = ~valid_mask(data.lengths, T + n_steps)[..., None]
     horizon = jnp.max(data.lengths) + n_steps
-    return TrainData(jnp.where(held, last[:, None, :], states), jnp.full_like(data.lengths, horizon))
+    jac = data.phi_jacobian
+    if jac is not None:  # held at the last state's Jacobian
+        last_jac = jac[jnp.arange(N), data.lengths - 1]
+        jac = jnp.concatenate([jac, jnp.zeros((N, n_steps) + jac.shape[2:], jac.dtype)], axis=1)
+        jac = jnp.where(held[..., None], last_jac[:, None], jac)
+    return TrainData(jnp.where(held, last[:, None, :], states), jnp.full_like(data.lengths, horizon), jac)
 
 
 def fit_normalizer(data: TrainData, min_std: float | jax.Array = 1e-3) -> model.Normalizer:
@@ -232,16 +255,17 @@ def std_floor(config: TrainConfig) -> np.ndarray:
 
 
 def sequence_loss(params: model.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
-                  nll_beta: float = 0.0, self_fed: jax.Array | bool = True):
+                  nll_beta: float = 0.0, self_fed: jax.Array | bool = True, phi_jacobian: jax.Array | None = None):
     """(sum of per-pair losses, number of valid pairs) over normalised sequences [.., T, S]
     with lengths [..]: pairs (x_t -> s*_{t+1}) for t + 1 < length.
 
     `nll_beta` > 0 (MDN head) weights each pair's NLL by sg(sum_i alpha_i sigma_i^2)^beta
     (beta-NLL, Seitzer et al. 2022): plain NLL lets the model down-weight hard transitions (those
     right after a goal change) by predicting a large sigma there; beta = 1 gives each mean the
-    squared-error gradient, weighted by its responsibility. `self_fed`: `train_unroll`'s switch."""
+    squared-error gradient, weighted by its responsibility. `self_fed` and `phi_jacobian`
+    (normalised units): as `train_unroll` takes them."""
     D = params.config.out_dim
-    un = train_unroll(params, states, key, config, self_fed)
+    un = train_unroll(params, states, key, config, self_fed, phi_jacobian)
     out = model.head(params, un.features[..., :-1, :])
     per = model.step_loss(params, out, states[..., 1:, :D])  # [.., T-1]
     if nll_beta and params.config.head == "mdn":
@@ -251,9 +275,10 @@ def sequence_loss(params: model.Params, states: jax.Array, lengths: jax.Array, k
 
 
 def batch_loss(params: model.Params, states: jax.Array, lengths: jax.Array, key: jax.Array, config: UnrollConfig,
-               nll_beta: float = 0.0, self_fed: jax.Array | bool = True) -> jax.Array:
+               nll_beta: float = 0.0, self_fed: jax.Array | bool = True,
+               phi_jacobian: jax.Array | None = None) -> jax.Array:
     """Mean loss over the valid pairs of a normalised batch [B, T, S] (one batched unroll)."""
-    tot, cnt = sequence_loss(params, states, lengths, key, config, nll_beta, self_fed)
+    tot, cnt = sequence_loss(params, states, lengths, key, config, nll_beta, self_fed, phi_jacobian)
     return tot / jnp.maximum(cnt, 1.0)
 
 
@@ -277,19 +302,30 @@ def _global_norm(tree) -> jax.Array:
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
 
 
+def normalized_jacobian(norm: model.Normalizer, phi_jacobian: jax.Array, m: model.ModelConfig) -> jax.Array:
+    """d phi_n / d delta-q_n = diag(1 / std_phi) (d phi / d c) diag(std_dq): the Jacobian in the
+    units of the normalised states, so a drift of the normalised deltas maps to normalised phi."""
+    start = m.n_dq + m.n_gripper
+    std_phi, std_dq = norm.std[start:start + m.n_phi], norm.std[:m.n_dq]
+    return phi_jacobian * std_dq / std_phi[:, None]
+
+
 def make_train_step(config: TrainConfig):
     """train_step(state, batch_states [B, T, S] unnormalised, lengths [B], key, lr_scale=1,
-    self_fed=True) -> (state, metrics). The update is multiplied by `lr_scale` (Adam's step is
-    linear in the learning rate, so the step size is config.learning_rate * lr_scale) and
-    `self_fed` switches auto-conditioning (`armdn.unroll.train_unroll`): traced arguments, so a
-    sweep can vmap over learning rates and over auto-conditioning on and off."""
+    self_fed=True, phi_jacobian=None) -> (state, metrics). The update is multiplied by
+    `lr_scale` (Adam's step is linear in the learning rate, so the step size is
+    config.learning_rate * lr_scale) and `self_fed` switches auto-conditioning
+    (`armdn.unroll.train_unroll`): traced arguments, so a sweep can vmap over learning rates and
+    over auto-conditioning on and off. `phi_jacobian` [B, T, n_phi, n_dq] (unnormalised, as
+    `TrainData` holds it) serves `UnrollConfig.phi_input="fed"`."""
     opt = make_optimizer(config)
 
     def train_step(state: TrainState, states: jax.Array, lengths: jax.Array, key: jax.Array, lr_scale=1.0,
-                   self_fed=True):
+                   self_fed=True, phi_jacobian=None):
         x = model.normalize(state.norm, states)
+        jac = None if phi_jacobian is None else normalized_jacobian(state.norm, phi_jacobian, config.model)
         loss, grads = jax.value_and_grad(batch_loss)(state.params, x, lengths, key, config.unroll,
-                                                       config.nll_beta, self_fed)
+                                                       config.nll_beta, self_fed, jac)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
         updates = jax.tree.map(lambda u: (u * lr_scale).astype(u.dtype), updates)
         params = optax.apply_updates(state.params, updates)
@@ -310,7 +346,8 @@ def make_train_steps(config: TrainConfig, n_steps: int):
         k = jax.random.fold_in(loop_key, state.step)
         k_idx, k_step = jax.random.split(k)
         idx = jax.random.randint(k_idx, (config.batch_size,), 0, data.states.shape[0])
-        return train_step(state, data.states[idx], data.lengths[idx], k_step, lr_scale, self_fed)
+        jac = None if data.phi_jacobian is None else data.phi_jacobian[idx]
+        return train_step(state, data.states[idx], data.lengths[idx], k_step, lr_scale, self_fed, jac)
 
     def run(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale=1.0, self_fed=True) -> TrainResult:
         data = hold_at_end(data, config.hold_steps, config.model.n_dq)
@@ -337,6 +374,8 @@ def make_train(config: TrainConfig):
 
     def train(key: jax.Array, data: TrainData, lr_scale=1.0, self_fed=True) -> TrainResult:
         check_array("data.states", data.states, (None, None, config.model.state_dim))
+        if config.unroll.phi_input == "fed" and config.unroll.v > 0 and data.phi_jacobian is None:
+            raise ValueError("data.phi_jacobian: the config feeds phi back (unroll.phi_input='fed') and needs it")
         k_init, k_loop = split_key(key)
         return run(init_state(k_init, data, config), data, k_loop, lr_scale, self_fed)
 

@@ -5,7 +5,12 @@ sequence, u steps whose input is the demonstration's state alternate with v step
 is the model's own previous prediction. `schedule_mask(T, u, v)[t]` is True where the input of
 step t is the ground truth; v = 0 is teacher forcing. Fed back is the predicted part of the
 state (`ModelConfig.out_dim` leading entries: delta q and the gripper command by default); the
-task input phi and description psi always come from the data, as they would from the scene.
+task description psi always comes from the data. The task input phi comes from the data
+(`phi_input="data"`), or (`phi_input="fed"`) is moved to where the fed-back commands would have
+put it: over a run of self-fed steps the commanded joint targets drift from the demonstration's
+by e_t = sum_k (delta q_k - delta q*_k), and phi_t = phi*_t + (d phi / d c)_t e_t, linearised at
+the demonstration with the Jacobian the data supplies (for a point relative to the end effector,
+-J_ee(q*_t) while the point stays put in the world, 0 while the hand carries it).
 
 Speed: the input projections W_in s_t + b of all layers and all time steps are one matmul
 outside the scan. On a fed-back step only the correction (pred - s*_t) W_in[:D] is added
@@ -41,6 +46,9 @@ class UnrollConfig:
         metadata={"help": "treat fed-back predictions as constants (True, Zhou et al.'s auto-conditioning) "
                           "or backpropagate through them (False, a differentiable multi-step rollout)"})
     temperature: float = dataclasses.field(default=1.0, metadata={"help": "sampling temperature for feedback='sample'"})
+    phi_input: str = dataclasses.field(default="data", metadata={
+        "help": "phi on self-fed steps: the demonstration's (data), or moved by the fed-back commands' drift from "
+                "it (fed; needs the data's phi Jacobian)", "choices": ("data", "fed")})
     wavefront: bool = dataclasses.field(
         default=True, metadata={"help": "teacher forcing: advance all layers at once on a skewed (wavefront) schedule"})
     scan_unroll: int = dataclasses.field(default=1, metadata={"help": "time steps per scan iteration (lax.scan unroll)"})
@@ -56,6 +64,8 @@ class UnrollConfig:
             raise ValueError(f"UnrollConfig.v: expected an integer >= 0, got {self.v!r}")
         if self.feedback not in ("mean", "sample", "mode"):
             raise ValueError(f"UnrollConfig.feedback: expected 'mean', 'sample' or 'mode', got {self.feedback!r}")
+        if self.phi_input not in ("data", "fed"):
+            raise ValueError(f"UnrollConfig.phi_input: expected 'data' or 'fed', got {self.phi_input!r}")
         if not self.temperature > 0:
             raise ValueError(f"UnrollConfig.temperature: expected > 0, got {self.temperature!r}")
         if not isinstance(self.scan_unroll, int) or self.scan_unroll < 1:
@@ -86,7 +96,7 @@ class Unrolled(NamedTuple):
 
 
 def train_unroll(params: model.Params, states: jax.Array, key: jax.Array, config: UnrollConfig,
-                 self_fed: jax.Array | bool = True) -> Unrolled:
+                 self_fed: jax.Array | bool = True, phi_jacobian: jax.Array | None = None) -> Unrolled:
     """Unroll over normalised sequences `states` [.., T, S] under the u/v schedule.
 
     Teacher forcing (v = 0): x_t = s*_t. Auto-conditioning: x_t = s*_t on ground-truth steps,
@@ -103,17 +113,29 @@ def train_unroll(params: model.Params, states: jax.Array, key: jax.Array, config
     `self_fed` (a traced bool, v > 0 only): False feeds the data at every step, teacher forcing
     computed by the auto-conditioned kernel, so that a sweep can vmap over auto-conditioning on
     and off (the loss and gradient are those of v = 0).
+
+    `phi_jacobian` [.., T, n_phi, n_dq] (normalised units: d phi_n / d delta-q_n summed over the
+    run) is needed with `phi_input="fed"`: on a self-fed step x_t[phi] = s*_t[phi] + J_t e_t, with
+    e_t the sum of the fed-back minus the demonstrated delta q since the last ground-truth step.
     """
+    if config.v > 0 and config.phi_input == "fed":
+        if params.config.predict != "control":
+            raise ValueError("UnrollConfig.phi_input='fed' needs a model that predicts the control only (predict='control')")
+        if phi_jacobian is None:
+            raise ValueError("phi_jacobian: phi_input='fed' needs the Jacobian of phi [.., T, n_phi, n_dq]")
+        check_array("phi_jacobian", phi_jacobian, states.shape[:-1] + (params.config.n_phi, params.config.n_dq))
+    else:
+        phi_jacobian = None
     if config.v > 0 and config.stop_gradient and config.replay:
-        fed = _train_unroll(jax.lax.stop_gradient(params), states, key, config, self_fed)
+        fed = _train_unroll(jax.lax.stop_gradient(params), states, key, config, self_fed, phi_jacobian)
         inputs = jax.lax.stop_gradient(fed.inputs)
         tf = dataclasses.replace(config, v=0)
         return Unrolled(_train_unroll(params, inputs, key, tf).features, inputs, fed.ground_truth)
-    return _train_unroll(params, states, key, config, self_fed)
+    return _train_unroll(params, states, key, config, self_fed, phi_jacobian)
 
 
 def _train_unroll(params: model.Params, states: jax.Array, key: jax.Array, config: UnrollConfig,
-                  self_fed: jax.Array | bool = True) -> Unrolled:
+                  self_fed: jax.Array | bool = True, phi_jacobian: jax.Array | None = None) -> Unrolled:
     mcfg = params.config
     T, D = states.shape[-2], mcfg.out_dim
     batch = states.shape[:-2]
@@ -134,14 +156,19 @@ def _train_unroll(params: model.Params, states: jax.Array, key: jax.Array, confi
             _, feats = jax.lax.scan(body, carry0, pre_all, unroll=config.scan_unroll)
         return Unrolled(batch_major(feats), states, jnp.asarray(mask))
 
-    w_fb = params.w_in[:, :D, :]  # [L, D, 4H]
+    n_dq, n_phi = mcfg.n_dq, mcfg.n_phi
+    n_fb = D if phi_jacobian is None else D + n_phi  # the input entries feedback changes
+    w_fb = params.w_in[:, :n_fb, :]  # [L, n_fb, 4H]
 
     def body(c, xs):
-        carry, pred = c
-        pre, s_t, gt, t = xs
+        carry, pred, drift = c
+        pre, s_t, gt, t, jac = xs
         delta = jnp.where(gt, jnp.zeros_like(pred), pred - s_t[..., :D])
+        if jac is not None:  # commanded-target drift e_t since the last ground-truth step, and phi's response
+            drift = jnp.where(gt, jnp.zeros_like(drift), drift + delta[..., :n_dq])
+            delta = jnp.concatenate([delta, jnp.einsum("...pj,...j->...p", jac, drift)], axis=-1)
         pre = pre + jnp.einsum("...d,ldg->l...g", delta, w_fb)
-        x_t = s_t.at[..., :D].add(delta)
+        x_t = s_t.at[..., :n_fb].add(delta)
         carry = model.stack_step(params, carry, pre)
         f = model.features(carry)
         if config.feedback == "mean":
@@ -151,12 +178,14 @@ def _train_unroll(params: model.Params, states: jax.Array, key: jax.Array, confi
                                 temperature=config.temperature)
         if config.stop_gradient:
             nxt = jax.lax.stop_gradient(nxt)
-        return (carry, nxt), (f, x_t)
+        return (carry, nxt, drift), (f, x_t)
 
     pred0 = jnp.zeros(batch + (D,), states.dtype)
+    drift0 = jnp.zeros(batch + (n_dq,), states.dtype)
     gt_mask = jnp.asarray(mask) | ~jnp.asarray(self_fed, bool)
-    xs = (pre_all, time_major(states), gt_mask, jnp.arange(T))
-    _, (feats, inputs) = jax.lax.scan(body, (carry0, pred0), xs, unroll=config.scan_unroll)
+    jac_t = None if phi_jacobian is None else jnp.moveaxis(phi_jacobian, -3, 0)  # [T, .., n_phi, n_dq]
+    xs = (pre_all, time_major(states), gt_mask, jnp.arange(T), jac_t)
+    _, (feats, inputs) = jax.lax.scan(body, (carry0, pred0, drift0), xs, unroll=config.scan_unroll)
     return Unrolled(batch_major(feats), batch_major(inputs), gt_mask)
 
 

@@ -62,7 +62,9 @@ def setting(cell: dict[str, Any]) -> str:
     and learning rate a cell was trained with, how its training sequences were held at rest
     (', held to 360 steps': every one to the longest demonstration + `hold_steps`; cells made
     before that rule held each one `hold_steps` past its own end: ', held +124 steps'), and how
-    its policy read the model when it was not the mixture mean (', sampled')."""
+    its policy read the model when it was not the mixture mean (', sampled'), and the
+    auto-conditioning options that differ from the defaults (', feedback sample', ', gradient
+    through feedback', ', phi from feedback')."""
     h = cell.get("hyper") or {}
     lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
     how = cell.get("eval_how", "mean")
@@ -70,7 +72,10 @@ def setting(cell: dict[str, Any]) -> str:
     held = "" if not hold else f", held to {cell['held_to']} steps" if cell.get("held_to") else f", held +{hold} steps"
     cos = ", cosine" if h.get("lr_schedule", "constant") == "cosine" else ""
     batch = "" if h.get("batch_size", 16) == 16 else f", batch {h['batch_size']}"
-    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{held}"
+    ac = ("" if h.get("feedback", "mean") == "mean" else f", feedback {h['feedback']}") \
+        + ("" if h.get("stop_gradient", True) else ", gradient through feedback") \
+        + ("" if h.get("phi_input", "data") == "data" else ", phi from feedback")
+    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{held}{ac}"
             + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how]))
 
 

@@ -33,7 +33,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 import envs
 from armdn import evaluation, scenes
 from armdn.scenes import VARIANTS, Hyper
-from armdn import train
 from armdn.checkpoint import save_checkpoint
 from envs import stages
 from experiments.runs import make_run_dir
@@ -72,6 +71,9 @@ class Config:
         "help": "auto-conditioning: prediction fed back", "choices": ("mean", "sample", "mode")})
     stop_gradient: bool = dataclasses.field(default=Hyper.stop_gradient, metadata={
         "help": "auto-conditioning: fed-back predictions are constants for the gradient"})
+    phi_input: str = dataclasses.field(default=Hyper.phi_input, metadata={
+        "help": "auto-conditioning: phi on self-fed steps from the demonstration or moved by the fed-back commands",
+        "choices": ("data", "fed")})
     hold_steps: int = dataclasses.field(default=Hyper.hold_steps, metadata={
         "help": "training sequences held at their final state for this many steps past the demonstration's end"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
@@ -242,7 +244,7 @@ def run(config: Config) -> dict[str, Any]:
                         gname = cell_name({"scene": scene, "variant": "+".join(group), "protocol": protocol,
                                            "n_demos": n_demos})
                         gcfg = scenes.group_config(group, scene, config.hyper())
-                        data = train.data_from_demos(demos, gcfg.model)
+                        data = scenes.train_data(demos, gcfg)
                         task = progress.add_task(f"{gname}: training {len(group) * len(points)} models", total=None)
                         t0 = time.perf_counter()
                         gpoints, trained = scenes.train_group(group, scene, data, seeds, config.lr_scales, config.hyper(),

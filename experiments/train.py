@@ -19,7 +19,7 @@ import numpy as np
 from rich.console import Console
 
 import envs
-from armdn import scenes, train
+from armdn import scenes
 from armdn.checkpoint import save_checkpoint
 from experiments.runs import make_run_dir
 from lfd_common.io import write_json_atomic
@@ -51,6 +51,9 @@ class Config:
         "help": "auto-conditioning: prediction fed back", "choices": ("mean", "sample", "mode")})
     stop_gradient: bool = dataclasses.field(default=scenes.Hyper.stop_gradient, metadata={
         "help": "auto-conditioning: fed-back predictions are constants for the gradient"})
+    phi_input: str = dataclasses.field(default=scenes.Hyper.phi_input, metadata={
+        "help": "auto-conditioning: phi on self-fed steps from the demonstration or moved by the fed-back commands",
+        "choices": ("data", "fed")})
     hold_steps: int = dataclasses.field(default=scenes.Hyper.hold_steps, metadata={
         "help": "training sequences held at their final state for this many steps past the demonstration's end"})
     backend: str = dataclasses.field(default="auto", metadata={
@@ -101,7 +104,7 @@ def run(config: Config) -> dict[str, Any]:
     demos, n = scenes.load_demos(config.scene, config.demos, config.n_demos, protocol=config.protocol,
                                  backend=config.backend)
     tcfg = scenes.train_config(config.variant, config.scene, config.hyper())
-    data = train.data_from_demos(demos, tcfg.model)
+    data = scenes.train_data(demos, tcfg)
     with console.status(f"training {config.seeds} seeds of {config.variant} on {n} {config.scene} demonstrations ..."):
         t0 = time.perf_counter()
         result = scenes.train_seeds(tcfg, data, list(range(config.seeds)))

@@ -110,3 +110,46 @@ def test_train_then_eval_commands(reach_demos, tmp_path):
     with np.load(run_dir / "examples.npz") as f:
         assert f["ee_pos"].shape == (2, 2, 12, 3) and f["gripper"].shape == (2, 2, 12)  # seeds, episodes
     assert (run_dir / "adaptation.png").stat().st_size > 0
+
+
+def test_phi_jacobian_is_minus_the_end_effector_jacobian_of_c_mujoco(reach_demos):
+    """Every phi point relative to the end effector moves by -d x_ee / d q: central differences
+    of C MuJoCo's site position; a point in the closed hand does not move, nor do the entries
+    after the points."""
+    import mujoco
+
+    from envs import data, sawyer
+
+    demos = data.load(reach_demos / "reach.npz")
+    tcfg = scenes.train_config("ac_lstm_mdn", "reach")
+    jac = scenes.phi_jacobian(demos, tcfg.model)
+    N, T = np.asarray(demos.qpos).shape[:2]
+    assert jac.shape == (N, T, 3, 7)
+    m = sawyer.load_model("sawyer")
+    d = mujoco.MjData(m)
+    adr = [m.jnt_qposadr[m.joint(n).id] for n in sawyer.ARM_JOINTS]
+    site = m.site(sawyer.EE_SITE).id
+
+    def ee(q):
+        d.qpos[:] = 0
+        d.qpos[adr] = q
+        mujoco.mj_kinematics(m, d)
+        return d.site_xpos[site].copy()
+
+    eps = 1e-5
+    for n, t in [(0, 0), (1, 20), (3, T - 1)]:
+        q = np.asarray(demos.qpos[n, t], np.float64)
+        fd = np.stack([(ee(q + eps * e) - ee(q - eps * e)) / (2 * eps) for e in np.eye(7)], axis=1)
+        np.testing.assert_allclose(jac[n, t], -fd, atol=2e-4)
+    # pick_place layout: the block in the closed hand is carried (0), the target is not, yaw entries are 0
+    mc = scenes.train_config("ac_lstm_mdn", "pick_place").model
+    qpos = np.asarray(demos.qpos[:1, :2])
+    ee_pos = np.asarray(demos.ee_pos[:1, :2])
+    far = ee_pos + np.array([0.0, 0.0, 0.2])
+    phi = np.concatenate([ee_pos + 0.01, far, np.ones((1, 2, 2))], axis=-1)  # block 1.7 cm from the hand
+    fake = demos._replace(qpos=qpos, ee_pos=ee_pos, phi=phi, gripper=np.array([[0.0, 1.0]]))
+    pj = scenes.phi_jacobian(fake, mc)
+    np.testing.assert_allclose(pj[0, 0, 0:3], jac[0, 0], atol=1e-5)   # gripper open: the block stays put
+    np.testing.assert_array_equal(pj[0, 1, 0:3], 0.0)                 # closed around it: carried
+    np.testing.assert_allclose(pj[0, :, 3:6], jac[0, :2], atol=1e-5)  # the target stays put
+    np.testing.assert_array_equal(pj[..., 6:, :], 0.0)

@@ -385,3 +385,46 @@ def test_auto_conditioning_switched_off_under_vmap_is_teacher_forcing():
     assert_trees_close(jax.tree.map(lambda x: x[0], both.state.params), alone_ac.state.params, rtol=1e-4, atol=1e-6)
     assert_trees_close(jax.tree.map(lambda x: x[1], both.state.params), alone_tf.state.params, rtol=1e-4, atol=1e-6)
     assert not np.allclose(np.asarray(both.metrics["loss"][0]), np.asarray(both.metrics["loss"][1]))
+
+
+def test_phi_from_feedback_trains_on_the_data_jacobian():
+    """phi_input='fed': the Jacobian is validated before jit, held at rest with the states, put in
+    normalised units, and a zero Jacobian trains exactly as phi taken from the data."""
+    base = _data(n=4, t_max=12)
+    mc = model.ModelConfig(n_layers=2, hidden=8, n_components=3)
+    fed = train.TrainConfig(model=mc, unroll=unroll.UnrollConfig(u=2, v=3, phi_input="fed"), batch_size=4,
+                            n_steps=3, learning_rate=5e-3, hold_steps=2)
+    N, T, _ = base.states.shape
+    jac = np.asarray(jax.random.normal(jax.random.key(1), (N, T, mc.n_phi, mc.n_dq)), np.float32)
+    with pytest.raises(ValueError, match="phi_jacobian"):
+        train.prepare_data(base.states, base.lengths, fed)
+    with pytest.raises(ValueError, match="phi_jacobian"):
+        train.prepare_data(base.states, base.lengths, fed, phi_jacobian=jac[:, :, :2])
+    with pytest.raises(ValueError, match="phi_jacobian"):
+        train.prepare_data(base.states, base.lengths, fed, phi_jacobian=np.where(jac > 1, np.nan, jac))
+    with pytest.raises(ValueError, match="phi_jacobian"):
+        jax.jit(train.make_train(fed))(jax.random.key(0), base)
+    with pytest.raises(ValueError, match="predict"):
+        dataclasses.replace(fed, model=dataclasses.replace(mc, predict="state"))
+    # held at rest: the last valid step's Jacobian
+    short = train.prepare_data(base.states, np.array([12, 7, 9, 12], np.int32), fed, phi_jacobian=jac)
+    held = train.hold_at_end(short, 2, mc.n_dq)
+    y = np.asarray(held.phi_jacobian)
+    for n, L in enumerate([12, 7, 9, 12]):
+        np.testing.assert_array_equal(y[n, :L], jac[n, :L])
+        np.testing.assert_array_equal(y[n, L:], np.broadcast_to(jac[n, L - 1], (14 - L,) + jac.shape[2:]))
+    # normalised units: a change dc of the commands moves normalised phi by Jn (dc / std_dq)
+    norm = train.init_state(jax.random.key(0), short, fed).norm
+    dc = np.linspace(-1, 1, mc.n_dq).astype(np.float32)
+    start = mc.n_dq + mc.n_gripper
+    std = np.asarray(norm.std)
+    want = (jac[0, 0] @ dc) / std[start:start + mc.n_phi]
+    got = np.asarray(train.normalized_jacobian(norm, jnp.asarray(jac[0, 0]), mc)) @ (dc / std[:mc.n_dq])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # a zero Jacobian trains as phi from the data; a nonzero one changes the fed inputs and the loss
+    data_cfg = dataclasses.replace(fed, unroll=unroll.UnrollConfig(u=2, v=3))
+    zero = train.prepare_data(base.states, base.lengths, fed, phi_jacobian=np.zeros_like(jac))
+    run = lambda cfg, d: np.asarray(jax.jit(train.make_train(cfg))(jax.random.key(0), d).metrics["loss"])
+    np.testing.assert_allclose(run(fed, zero), run(data_cfg, base), rtol=1e-6)
+    moved = run(fed, train.prepare_data(base.states, base.lengths, fed, phi_jacobian=jac))
+    assert np.all(np.isfinite(moved)) and not np.allclose(moved, run(data_cfg, base))

@@ -257,3 +257,49 @@ def test_wavefront_gradient_equals_autodiff_of_layered_scan(x64, layers):
     # and the batched unroll equals per-sequence unrolls
     one = unroll.train_unroll(p, s[1], jax.random.key(0), unroll.UnrollConfig(v=0))
     np.testing.assert_allclose(np.asarray(one.features), np.asarray(unroll.train_unroll(p, s, jax.random.key(0), unroll.UnrollConfig(v=0)).features[1]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("replay", [True, False])
+def test_phi_from_feedback_moves_phi_by_the_jacobian_times_the_commanded_drift(replay):
+    p = _params()
+    s = _states()
+    T, D, nq = s.shape[0], CFG.out_dim, CFG.n_dq
+    jac = jax.random.normal(jax.random.key(7), (T, CFG.n_phi, nq))
+    cfg = unroll.UnrollConfig(u=2, v=3, phi_input="fed", replay=replay)
+    un = unroll.train_unroll(p, s, jax.random.key(5), cfg, phi_jacobian=jac)
+    mask = unroll.schedule_mask(T, 2, 3)
+    carry, pred, drift = model.init_carry(CFG), None, np.zeros(nq)
+    step = jax.jit(model.step)
+    for t in range(T):
+        if mask[t]:
+            x, drift = s[t], np.zeros(nq)
+        else:  # the commanded targets' drift since the last ground-truth step, and phi moved by it
+            drift = drift + np.asarray(pred[:nq] - s[t, :nq])
+            phi = s[t, D:D + CFG.n_phi] + jac[t] @ drift
+            x = jnp.concatenate([pred, phi, s[t, D + CFG.n_phi:]])
+        np.testing.assert_allclose(np.asarray(un.inputs[t]), np.asarray(x), rtol=1e-5, atol=1e-5)
+        carry, out = step(p, carry, x)
+        np.testing.assert_allclose(np.asarray(un.features[t]), np.asarray(model.features(carry)), rtol=1e-4, atol=1e-5)
+        pred = model.point_head(p, model.features(carry))
+    # a zero Jacobian is the phi-from-data unroll; batched inputs take a batched Jacobian
+    zero = unroll.train_unroll(p, s, jax.random.key(5), cfg, phi_jacobian=jnp.zeros_like(jac))
+    data = unroll.train_unroll(p, s, jax.random.key(5), dataclasses.replace(cfg, phi_input="data"))
+    np.testing.assert_allclose(np.asarray(zero.inputs), np.asarray(data.inputs), rtol=1e-6, atol=1e-6)
+    ub = jax.vmap(lambda x, j: unroll.train_unroll(p, x, jax.random.key(5), cfg, phi_jacobian=j))(
+        jnp.stack([s, s]), jnp.stack([jac, 0 * jac]))
+    np.testing.assert_allclose(np.asarray(ub.inputs[0]), np.asarray(un.inputs), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ub.inputs[1]), np.asarray(data.inputs), rtol=1e-5, atol=1e-5)
+
+
+def test_phi_from_feedback_needs_a_jacobian_and_a_control_model():
+    s = _states()
+    cfg = unroll.UnrollConfig(u=2, v=3, phi_input="fed")
+    with pytest.raises(ValueError, match="phi_jacobian"):
+        unroll.train_unroll(_params(), s, jax.random.key(0), cfg)
+    with pytest.raises(ValueError, match="phi_jacobian"):
+        unroll.train_unroll(_params(), s, jax.random.key(0), cfg, phi_jacobian=jnp.zeros((s.shape[0], 2, 7)))
+    state_model = _params(dataclasses.replace(CFG, predict="state"))
+    with pytest.raises(ValueError, match="predict"):
+        unroll.train_unroll(state_model, s, jax.random.key(0), cfg, phi_jacobian=jnp.zeros((s.shape[0], 3, 7)))
+    with pytest.raises(ValueError, match="phi_input"):
+        unroll.UnrollConfig(phi_input="model")

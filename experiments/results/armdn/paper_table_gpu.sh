@@ -7,9 +7,10 @@
 #   CELLS="paper:pick_place:ac_lstm_mdn:200 paper:stack:ac_lstm_mdn:200:124" \
 #     bash experiments/results/armdn/paper_table_gpu.sh
 #
-# Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch[:lr]]] (variants
-# comma-separated: those of one head train as one program; `--hold-steps`, default 0; the
-# last four default to HIDDEN, STEPS, BATCH, LR); LR, SCHEDULE (constant / cosine), SEEDS,
+# Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch[:lr[:options]]]]
+# (variants comma-separated: those of one head train as one program; `--hold-steps`, default 0;
+# the next four default to HIDDEN, STEPS, BATCH, LR; options: more sweep flags as
+# name=value,name=value, e.g. phi-input=fed,feedback=sample); LR, SCHEDULE (constant / cosine), SEEDS,
 # EPISODES and LRS set the rest; DEMOS names a
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
@@ -52,13 +53,14 @@ cp "$D"/*.summary.json "$L"/ 2>/dev/null
 
 left=$(( LIMIT - ($(date +%s) - start) - 20 ))
 for c in $CELLS; do
-  IFS=: read -r p s v n h w k b r <<< "$c"
+  IFS=: read -r p s v n h w k b r o <<< "$c"
   h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}; r=${r:-$LR}
-  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r"
+  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r${o:+-${o//[=,]/-}}"
+  extra=""; for kv in ${o//,/ }; do extra="$extra --${kv%%=*} ${kv#*=}"; done
   timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
     --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$r" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
     --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
-    --demos-dir "$D" --out "$R/$tag" > "$L/sweep_$tag.log" 2>&1 &
+    --demos-dir "$D" --out "$R/$tag" $extra > "$L/sweep_$tag.log" 2>&1 &
 done
 wait
 for d in "$R"/*/sweep-*; do
