@@ -42,3 +42,17 @@ def test_table_gathers_cells_and_refuses_duplicates(tmp_path):
         paper_table.run(paper_table.Config(runs=(str(tmp_path / "b"), str(tmp_path / "c")), out=str(out)))
     with pytest.raises(ValueError, match="runs"):
         paper_table.Config(runs=())
+
+
+def test_setting_names_what_a_cell_was_trained_with():
+    base = {"hidden": 64, "n_steps": 2000, "learning_rate": 3e-3, "lr_schedule": "cosine", "hold_steps": 52}
+    cell = {"hyper": base, "held_to": 160}
+    assert paper_table.setting(cell) == "3x64 LSTM, 2000 steps, lr 0.003, cosine, held to 160 steps"
+    assert paper_table.setting({"hyper": dict(base, feedback="mean", stop_gradient=True, phi_input="data"),
+                                "held_to": 160}) == paper_table.setting(cell)  # the defaults are not named
+    named = paper_table.setting({"hyper": dict(base, feedback="sample", stop_gradient=False, phi_input="fed",
+                                               batch_size=64), "held_to": 160, "eval_how": "sample"})
+    assert named == ("3x64 LSTM, 2000 steps, batch 64, lr 0.003, cosine, held to 160 steps, feedback sample, "
+                     "gradient through feedback, phi from feedback, sampled")
+    # a cell from before the one-horizon hold
+    assert paper_table.setting({"hyper": base}).endswith("held +52 steps")
