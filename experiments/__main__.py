@@ -16,6 +16,7 @@ import textwrap
 
 from experiments import logs
 from experiments.cli import add_config_arguments, config_from_args
+from lfd_common.sharding import is_main_process
 
 # subcommand -> (module, one-line description)
 SUBCOMMANDS = {
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     with logs.filtering(show_all=verbose) as stdout_filter:
         module.run(config)
         hits = stdout_filter.take()  # what the command did not report itself
-    if hits:
+    if hits and is_main_process():  # under several processes, process 0 alone prints
         print(textwrap.fill(logs.describe(hits, args.command), width=100))
         print(textwrap.fill("Note on solver limits: " + logs.NOTE, width=100))
     return 0
