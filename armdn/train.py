@@ -374,8 +374,6 @@ def make_train(config: TrainConfig):
 
     def train(key: jax.Array, data: TrainData, lr_scale=1.0, self_fed=True) -> TrainResult:
         check_array("data.states", data.states, (None, None, config.model.state_dim))
-        if config.unroll.phi_input == "fed" and config.unroll.v > 0 and data.phi_jacobian is None:
-            raise ValueError("data.phi_jacobian: the config feeds phi back (unroll.phi_input='fed') and needs it")
         k_init, k_loop = split_key(key)
         return run(init_state(k_init, data, config), data, k_loop, lr_scale, self_fed)
 
