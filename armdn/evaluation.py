@@ -3,8 +3,9 @@
 `evaluate` rolls each seed's policy out closed loop in fresh episodes of the scene's protocol
 (`envs.make(..., protocol=...)`: "paper" presets or "random" scenes; goal or target changes
 mid-episode, horizons longer than every demonstration) and returns per-episode success, final
-distance (the scene's "dist" metric) and, for the manipulation scenes, the task stages reached (`envs.stages.task_stages`); rates and
-intervals: `lfd_common.stats.success_summary`.
+distance (the scene's "dist" metric) and, for the manipulation scenes, the task stages reached
+(`envs.stages.task_stages`) and what each episode asked for (`envs.stages.episode_conditions`);
+rates and intervals: `lfd_common.stats.success_summary`.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from armdn import train
 from armdn.policy import make_policy, policy_params
 from envs.core import MANIPULATION
 from envs.run import episode_chunks
-from envs.stages import task_stages
+from envs.stages import episode_conditions, task_stages
 from lfd_common.sharding import sweep_mesh
 
 # evaluation horizons (control steps), each longer than every demonstration of the scene
@@ -38,12 +39,16 @@ class EvalResult(NamedTuple):
         top of the bottom block (pick_place, stack) at the last step.
       horizon: control steps per episode.
       stages: {stage: [S, E] bool} and "xy_err" [S, E] m (`envs.stages.task_stages`); empty for reach.
+      conditions: {condition: [S, E] int} what each episode asked for and when its target moved
+        (`envs.stages.episode_conditions`; break success down with `envs.stages.success_by`);
+        empty for reach.
     """
 
     success: np.ndarray
     final_dist: np.ndarray
     horizon: int
     stages: dict[str, np.ndarray] = {}
+    conditions: dict[str, np.ndarray] = {}
 
 
 def make_env(scene: str, *, protocol: str = "random", backend: str = "auto", batch: int = 256,
@@ -100,6 +105,7 @@ def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_
     dist = np.zeros((n_seeds, n_chunks * batch))
     kept: dict[str, Any] = {}
     stages: dict[str, np.ndarray] = {}
+    conditions: dict[str, np.ndarray] = {}
     for lo, hi, trajs in chunks:
         sl = slice(lo, hi)
         for s in range(n_seeds):
@@ -110,6 +116,8 @@ def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_
                 phi = np.concatenate([traj.obs["phi"], traj.final_obs["phi"][:, None]], 1)
                 for k, v in task_stages(scene, phi, traj.final_obs["gripper"][:, 0], succ[s, sl]).items():
                     stages.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
+                for k, v in episode_conditions(scene, phi, traj.obs["psi"]).items():
+                    conditions.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
         if lo == 0 and keep:
             kept = {"ee_pos": trajs.obs["ee_pos"][:, :keep], "goal": trajs.goal[:, :keep],
                     "phi": trajs.obs["phi"][:, :keep], "qpos": trajs.obs["qpos"][:, :keep],
@@ -117,5 +125,5 @@ def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_
             kept = {k: np.asarray(v) for k, v in kept.items()}
         if progress is not None:
             progress(batch * n_seeds)
-    return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon,
-                      {k: v[:, :n_episodes] for k, v in stages.items()}), kept
+    cut = lambda d: {k: v[:, :n_episodes] for k, v in d.items()}
+    return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon, cut(stages), cut(conditions)), kept

@@ -2,6 +2,7 @@
 
     stages = task_stages("pick_place", phi, opening, success)   # {stage: [E] bool, "xy_err": [E] m}
     stage_line(stage_summary(stages))                          # 'grasped 90.0% > carried 62.0% > ...'
+    by = success_by(success, episode_conditions("pick_place", phi, psi))  # {"grasp_mode": {"top": ...}, ...}
 """
 
 from __future__ import annotations
@@ -11,9 +12,11 @@ from typing import Any
 import numpy as np
 
 from envs import pick_place, stack
-from envs.core import MANIPULATION, block_goal
+from envs.core import GRASP_MODES, MANIPULATION, block_goal
 
 STAGES = ("grasped", "carried", "placed", "released", "success")
+# names of the labels `episode_conditions` gives, per condition
+CONDITIONS = {"grasp_mode": GRASP_MODES, "target_move": ("none", "before the lift", "while lifted")}
 
 
 def _config(scene: str):
@@ -86,3 +89,54 @@ def stage_line(summary: dict[str, Any]) -> str:
     line = " > ".join(f"{k} {100 * summary[k]:.1f}%" for k in STAGES)
     err = summary["xy_err_cm_median_grasped"]
     return line + ("" if err is None else f"; grasped blocks end {err:.1f} cm (median, xy) from the goal")
+
+
+def episode_conditions(scene: str, phi: np.ndarray, psi: np.ndarray) -> dict[str, np.ndarray]:
+    """What each manipulation episode asked for, to break success down by: {condition: [E] int},
+    label i meaning `CONDITIONS[condition][i]`.
+
+    phi [E, T, >= 6] as in `task_stages`; psi [E, >= 1, 5] the task description (one-hot task,
+    then one-hot grasp mode; `envs.core.EnvState`). "grasp_mode": the mode psi asks for at the
+    first step (-1 when none is asked, which `success_by` leaves out). pick_place also gets
+    "target_move": 0 when the target never moved more than 1 mm, else 1 when the block was less
+    than 1 cm up at the first step the target had moved, 2 when it was lifted then (the paper
+    protocol moves it on the lift; the random one at a time, before or during the transport).
+    """
+    if scene not in MANIPULATION:
+        raise ValueError(f"scene: episode conditions are defined for {MANIPULATION}, got {scene!r}")
+    phi, psi = np.asarray(phi, np.float64), np.asarray(psi)
+    if phi.ndim != 3 or phi.shape[-1] < 6 or phi.shape[1] < 1:
+        raise ValueError(f"phi: expected [E, T, >= 6] with T >= 1, got shape {phi.shape}")
+    if psi.ndim != 3 or psi.shape[0] != phi.shape[0] or psi.shape[1] < 1 or psi.shape[-1] < len(GRASP_MODES):
+        raise ValueError(f"psi: expected [E, >= 1, >= {len(GRASP_MODES)}] with E = {phi.shape[0]}, got shape {psi.shape}")
+    one_hot = psi[:, 0, -len(GRASP_MODES):]
+    out = {"grasp_mode": np.where(one_hot.max(-1) > 0.5, one_hot.argmax(-1), -1)}
+    if scene == "pick_place":
+        target = phi[..., 3:6]
+        moved = np.linalg.norm(target - target[:, :1], axis=-1) > 1e-3
+        first = moved.argmax(axis=1)
+        rise = phi[np.arange(len(phi)), first, 2] - phi[:, 0, 2]
+        out["target_move"] = np.where(moved.any(axis=1), np.where(rise > 0.01, 2, 1), 0)
+    return out
+
+
+def success_by(success: np.ndarray, conditions: dict[str, np.ndarray]) -> dict[str, dict[str, dict[str, float]]]:
+    """{condition: {label name: {"rate": success rate, "n": episodes}}} over the labels that occur.
+
+    success [..., E] bool and every label array [..., E] int (the same shape: e.g. [seeds,
+    episodes], pooled); negative labels are left out."""
+    success = np.asarray(success, bool)
+    out = {}
+    for cond, labels in conditions.items():
+        labels = np.broadcast_to(np.asarray(labels), success.shape)
+        names = CONDITIONS[cond]
+        out[cond] = {names[i]: {"rate": float(success[labels == i].mean()), "n": int((labels == i).sum())}
+                     for i in range(len(names)) if (labels == i).any()}
+    return out
+
+
+def success_by_line(by: dict[str, dict[str, dict[str, float]]]) -> str:
+    """'grasp_mode: top 61.0% (n 190), side 40.2% (n 194); target_move: ...'; conditions with one label are left out."""
+    parts = [f"{cond}: " + ", ".join(f"{name} {100 * v['rate']:.1f}% (n {v['n']})" for name, v in labels.items())
+             for cond, labels in by.items() if len(labels) > 1]
+    return "; ".join(parts)

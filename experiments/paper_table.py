@@ -132,6 +132,14 @@ def markdown(cells: list[dict[str, Any]]) -> str:
         for c in sorted(staged, key=cell_id):
             lines.append(f"| {' | '.join(str(x) for x in cell_id(c))} | "
                          + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in stages.STAGES) + " |")
+    split = [c for c in cells if stages.success_by_line(c.get("success_by", {}))]
+    if split:
+        lines += ["", "Success by what the episode asked for (`envs.stages.episode_conditions`; the "
+                  "cells whose results hold it):", "",
+                  "| protocol | scene | variant | demos | training | device | success by condition |",
+                  "|---|---|---|---|---|---|---|"]
+        lines += [f"| {' | '.join(str(x) for x in cell_id(c))} | {stages.success_by_line(c['success_by'])} |"
+                  for c in sorted(split, key=cell_id)]
     return "\n".join(lines) + "\n"
 
 

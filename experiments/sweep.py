@@ -11,7 +11,8 @@ Mesh over the sweep axis), then evaluates each trained model closed loop on the 
 `--episodes` randomised episodes (goal / target changes, horizons longer than every
 demonstration). Writes to a new run folder: config.json, results.json (after every cell, so an
 interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
-for the manipulation scenes how far the episodes got: `envs.stages.task_stages`),
+for the manipulation scenes how far the episodes got, `envs.stages.task_stages`, and success by
+grasp mode and target move, `envs.stages.success_by`),
 success.png (bars with intervals), examples_<cell>[_<how>].npz (a few trajectories of every
 sweep point for `python -m experiments plot`), and checkpoints/<cell>_<i> (orbax) per sweep
 point, where <cell> is `cell_name`: scene, variant, protocol and demonstration count. With
@@ -181,6 +182,11 @@ def markdown(results: dict[str, Any]) -> str:
             err = st["xy_err_cm_median_grasped"]
             lines.append(f"| {r['scene']} | {row_label(r)} | " + " | ".join(f"{100 * st[k]:.1f}%" for k in stages.STAGES)
                          + f" | {'–' if err is None else f'{err:.1f} cm'} |")
+    split = [r for r in cells if stages.success_by_line(r.get("success_by", {}))]
+    if split:
+        lines += ["", "Success by what the episode asked for (`envs.stages.episode_conditions`):", "",
+                  "| scene | variant (protocol, demos) | success by condition |", "|---|---|---|"]
+        lines += [f"| {r['scene']} | {row_label(r)} | {stages.success_by_line(r['success_by'])} |" for r in split]
     return "\n".join(lines) + "\n"
 
 
@@ -288,6 +294,7 @@ def run(config: Config) -> dict[str, Any]:
                                             "success": stats.success_summary(ev.success[sel]),
                                             "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
                                             "stages": stages.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
+                                            "success_by": stages.success_by(ev.success[sel], {k: v[sel] for k, v in ev.conditions.items()}),
                                             "loss_last": [float(loss[i, -50:].mean()) for i in sel],
                                             "train_s": train_s, "eval_s": eval_s}
                                     results["cells"].append(cell)
@@ -301,6 +308,8 @@ def run(config: Config) -> dict[str, Any]:
                                                   f"{'+'.join(group)})")
                                     if cell["stages"]:
                                         console.print(f"  stages: {stages.stage_line(cell['stages'])}")
+                                    if stages.success_by_line(cell["success_by"]):
+                                        console.print(f"  success by {stages.success_by_line(cell['success_by'])}")
                         progress.remove_task(task)
                         results["wall_s"] = time.perf_counter() - t_start
                         if main:

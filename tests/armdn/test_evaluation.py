@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import envs
-from armdn import evaluation, model, scenes
+from armdn import evaluation, model, scenes, train
 from armdn.policy import make_policy, policy_params
 from envs.run import run_episodes
 from tests.helpers import assert_trees_close
@@ -71,3 +71,20 @@ def test_sharded_evaluation_rollouts_equal_one_device_rollouts():
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["n_devices"] == 8 and res["shape"] == [6, 3, 8]
     assert res["max_diff"] < 1e-4
+
+
+def test_evaluation_conditions_are_the_episodes_grasp_modes():
+    """`evaluate` labels each episode with the grasp mode its reset drew (the env's own record)."""
+    hyper = scenes.Hyper(hidden=8, n_components=2)
+    cfg = scenes.train_config("ac_lstm_mdn", "pick_place", hyper)
+    one = [train.TrainState(model.init(jax.random.key(s), cfg.model), (), np.int32(0), model.identity_normalizer(cfg.model))
+           for s in range(2)]
+    states = jax.tree.map(lambda *x: np.stack(x), *one)
+    ev, _ = evaluation.evaluate(cfg, states, "pick_place", 6, seed=7, batch=3, horizon=3)
+    env = evaluation.make_env("pick_place", batch=3, horizon=3)
+    keys = [jax.random.split(jax.random.fold_in(jax.random.key(7), c), 3) for c in range(2)]
+    reset = jax.vmap(lambda k: env.reset(jax.random.split(k, 3)[0]))  # `envs.run.episode`'s reset key
+    drawn = np.concatenate([np.asarray(reset(k).info["grasp_mode"]) for k in keys])
+    assert set(ev.conditions) == {"grasp_mode", "target_move"} and ev.conditions["grasp_mode"].shape == (2, 6)
+    np.testing.assert_array_equal(ev.conditions["grasp_mode"], np.broadcast_to(drawn, (2, 6)))
+    np.testing.assert_array_equal(ev.conditions["target_move"], 0)  # 3 steps: no move yet

@@ -58,3 +58,35 @@ def test_stage_tolerances_are_the_scenes():
 
     assert stages.place_tolerance("pick_place") == envs.default_config("pick_place").success_radius
     assert stages.place_tolerance("stack") == envs.default_config("stack").xy_tolerance
+
+
+def test_episode_conditions_and_success_by_count_hand_made_episodes():
+    start, g, moved = np.array([0.5, -0.1, 0.025]), np.array([0.6, 0.1, 0.025]), np.array([0.6, -0.05, 0.025])
+    up = start + [0, 0, 0.1]
+    block = np.stack([_block_path([start, start, up, g + [0, 0, 0.1], g], length=41)] * 4)  # lifted from step 10 on
+    target = np.broadcast_to(g, block.shape).copy()
+    target[1, 5:] = moved    # moved at step 5: the block is on the table
+    target[2, 15:] = moved   # moved at step 15: the block is 5 cm up
+    target[3, 20:] = g + [0.0005, 0, 0]  # 0.5 mm: not a move
+    phi = np.concatenate([block, target], -1)
+    psi = np.zeros((4, phi.shape[1], 5))
+    psi[[0, 2], :, 3] = 1.0  # top
+    psi[1, :, 4] = 1.0       # side; episode 3 asks for no mode
+    cond = stages.episode_conditions("pick_place", phi, psi)
+    np.testing.assert_array_equal(cond["grasp_mode"], [0, 1, 0, -1])
+    np.testing.assert_array_equal(cond["target_move"], [0, 1, 2, 0])
+    assert set(stages.episode_conditions("stack", phi, psi)) == {"grasp_mode"}
+
+    success = np.array([[True, False, True, True], [False, False, True, False]])  # two seeds
+    by = stages.success_by(success, {k: np.broadcast_to(v, success.shape) for k, v in cond.items()})
+    # brute force: the pooled rate over the episodes with each label
+    assert by["grasp_mode"] == {"top": {"rate": 3 / 4, "n": 4}, "side": {"rate": 0.0, "n": 2}}
+    assert by["target_move"] == {"none": {"rate": 2 / 4, "n": 4}, "before the lift": {"rate": 0.0, "n": 2},
+                                 "while lifted": {"rate": 1.0, "n": 2}}
+    line = stages.success_by_line(by)
+    assert "top 75.0% (n 4), side 0.0% (n 2)" in line and "while lifted 100.0% (n 2)" in line
+    assert stages.success_by_line({"grasp_mode": {"top": {"rate": 1.0, "n": 3}}}) == ""
+    with pytest.raises(ValueError, match="psi"):
+        stages.episode_conditions("pick_place", phi, psi[:2])
+    with pytest.raises(ValueError, match="scene"):
+        stages.episode_conditions("reach", phi, psi)

@@ -37,6 +37,7 @@ def test_table_gathers_cells_and_refuses_duplicates(tmp_path):
     md = (out / "paper_table.md").read_text()
     assert "Protocol paper, 200 demonstrations per scene, 3x8 LSTM" in md and "Protocol random, 50 demonstrations" in md
     assert "/ 100%" in md  # the paper's rate beside the measured one
+    assert "success by condition" not in md  # no cell holds a breakdown
     _write(tmp_path / "c" / "sweep-3", [_cell("paper", "stack", "ac_lstm", 200, [0.5])])
     with pytest.raises(ValueError, match="both"):
         paper_table.run(paper_table.Config(runs=(str(tmp_path / "b"), str(tmp_path / "c")), out=str(out)))
@@ -56,3 +57,15 @@ def test_setting_names_what_a_cell_was_trained_with():
                      "gradient through feedback, phi from feedback, sampled")
     # a cell from before the one-horizon hold
     assert paper_table.setting({"hyper": base}).endswith("held +52 steps")
+
+
+def test_table_shows_the_success_breakdown_of_cells_that_hold_one(tmp_path):
+    by = {"grasp_mode": {"top": {"rate": 0.75, "n": 4}, "side": {"rate": 0.25, "n": 4}}}
+    _write(tmp_path / "a" / "sweep-1", [dict(_cell("random", "stack", "ac_lstm_mdn", 200, [0.5, 0.5]), success_by=by),
+                                        _cell("random", "pick_place", "ac_lstm_mdn", 200, [0.5, 0.5])])
+    out = tmp_path / "out"
+    paper_table.run(paper_table.Config(runs=(str(tmp_path / "a"),), out=str(out)))
+    md = (out / "paper_table.md").read_text()
+    rows = [line for line in md.splitlines() if "grasp_mode:" in line]
+    assert len(rows) == 1 and "| random | stack | ac_lstm_mdn | 200 |" in rows[0]
+    assert "top 75.0% (n 4), side 25.0% (n 4)" in rows[0]
