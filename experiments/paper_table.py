@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +78,15 @@ def setting(cell: dict[str, Any]) -> str:
         + ("" if h.get("phi_input", "data") == "data" else ", phi from feedback")
     return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{held}{ac}"
             + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how]))
+
+
+def setting_tag(cell: dict[str, Any]) -> str:
+    """The `setting` and the device kind as a file-name part: 'w64_2000steps_lr0.001_cosine_heldto360steps_cpu'
+    ('_h100', '_h200' for those GPUs): one per setting and device, so no two cells share a plot."""
+    tag = setting(cell).replace("3x", "w", 1).replace(" LSTM", "").replace(", ", "_").replace(" ", "")
+    device = str(cell.get("device")).lower()
+    chip = re.search(r"\b[a-z]\d{2,4}\b", device)
+    return tag + ("_cpu" if "cpu" in device else f"_{chip.group(0)}" if chip else "")
 
 
 def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, Path]]:
@@ -200,10 +210,8 @@ def run(config: Config) -> dict[str, Any]:
             if "lr_scale" in ex:  # one row per sweep point of the run: this cell's learning rate
                 rows = np.isclose(ex["lr_scale"], c.get("lr_scale", 1.0))
                 ex = {k: v[rows] if k in ("ee_pos", "goal", "gripper", "phi", "qpos") else v for k, v in ex.items()}
-            tag = setting(c).split("lr ")[1].replace(", ", "_").replace(" ", "") + (
-                "_cpu" if "cpu" in str(c.get("device")).lower() else "")
             written.append(plot_adaptation(
-                ex["ee_pos"], ex["goal"], out / f"adaptation_{scene}_{proto}_n{n}_lr{tag}.png",
+                ex["ee_pos"], ex["goal"], out / f"adaptation_{scene}_{proto}_n{n}_{setting_tag(c)}.png",
                 title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos, {train}): gripper path",
                 longest_demo=c["longest_demo"], gripper=ex.get("gripper")))
     print(markdown(cells))

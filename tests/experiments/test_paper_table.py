@@ -69,3 +69,12 @@ def test_table_shows_the_success_breakdown_of_cells_that_hold_one(tmp_path):
     rows = [line for line in md.splitlines() if "grasp_mode:" in line]
     assert len(rows) == 1 and "| random | stack | ac_lstm_mdn | 200 |" in rows[0]
     assert "top 75.0% (n 4), side 25.0% (n 4)" in rows[0]
+
+
+def test_setting_tags_name_size_length_and_device_apart():
+    base = {"hyper": {"hidden": 64, "n_steps": 2000, "learning_rate": 1e-3, "lr_schedule": "cosine", "hold_steps": 81,
+                      "feedback": "sample"}, "held_to": 360, "device": "1 x cpu"}
+    wide = dict(base, hyper=dict(base["hyper"], hidden=128, n_steps=4000, batch_size=64), device="1 x NVIDIA H200")
+    assert paper_table.setting_tag(base) == "w64_2000steps_lr0.001_cosine_heldto360steps_feedbacksample_cpu"
+    assert paper_table.setting_tag(wide) == "w128_4000steps_batch64_lr0.001_cosine_heldto360steps_feedbacksample_h200"
+    assert paper_table.setting_tag(dict(base, device="1 x NVIDIA H100 80GB HBM3")).endswith("feedbacksample_h100")
