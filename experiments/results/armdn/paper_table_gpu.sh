@@ -57,10 +57,12 @@ for c in $CELLS; do
   h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}; r=${r:-$LR}
   tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r${o:+-${o//[=,]/-}}"
   extra=""; for kv in ${o//,/ }; do extra="$extra --${kv%%=*} ${kv#*=}"; done
-  timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
-    --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$r" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
-    --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
-    --demos-dir "$D" --out "$R/$tag" $extra > "$L/sweep_$tag.log" 2>&1 &
+  { timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
+      --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$r" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
+      --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
+      --demos-dir "$D" --out "$R/$tag" $extra > "$L/sweep_$tag.log" 2>&1
+    [ $? -eq 124 ] && echo "cell $tag: stopped at the script's time limit ($left s left when it started)" | tee -a "$L/sweep_$tag.log"
+  } &
 done
 wait
 for d in "$R"/*/sweep-*; do
