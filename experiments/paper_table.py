@@ -63,9 +63,9 @@ def setting(cell: dict[str, Any]) -> str:
     and learning rate a cell was trained with, how its training sequences were held at rest
     (', held to 360 steps': every one to the longest demonstration + `hold_steps`; cells made
     before that rule held each one `hold_steps` past its own end: ', held +124 steps'), and how
-    its policy read the model when it was not the mixture mean (', sampled'), and the
-    auto-conditioning options that differ from the defaults (', feedback sample', ', gradient
-    through feedback', ', phi from feedback')."""
+    its policy read the model when it was not the mixture mean (', sampled'), and, for the
+    auto-conditioned variants, the auto-conditioning options that differ from the defaults
+    (', feedback sample', ', gradient through feedback', ', phi from feedback')."""
     h = cell.get("hyper") or {}
     lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
     how = cell.get("eval_how", "mean")
@@ -76,6 +76,8 @@ def setting(cell: dict[str, Any]) -> str:
     ac = ("" if h.get("feedback", "mean") == "mean" else f", feedback {h['feedback']}") \
         + ("" if h.get("stop_gradient", True) else ", gradient through feedback") \
         + ("" if h.get("phi_input", "data") == "data" else ", phi from feedback")
+    if not scenes.VARIANTS.get(cell.get("variant"), ("", True))[1]:
+        ac = ""  # teacher forcing feeds nothing back: the options do not act
     return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{held}{ac}"
             + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how]))
 

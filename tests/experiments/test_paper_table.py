@@ -55,6 +55,9 @@ def test_setting_names_what_a_cell_was_trained_with():
                                                batch_size=64), "held_to": 160, "eval_how": "sample"})
     assert named == ("3x64 LSTM, 2000 steps, batch 64, lr 0.003, cosine, held to 160 steps, feedback sample, "
                      "gradient through feedback, phi from feedback, sampled")
+    # a teacher-forced variant trained beside an auto-conditioned one with the same flags: the options do not act
+    assert paper_table.setting({"hyper": dict(base, feedback="sample", stop_gradient=False), "held_to": 160,
+                                "variant": "lstm_mdn"}) == paper_table.setting(cell)
     # a cell from before the one-horizon hold
     assert paper_table.setting({"hyper": base}).endswith("held +52 steps")
 
