@@ -125,5 +125,7 @@ def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_
             kept = {k: np.asarray(v) for k, v in kept.items()}
         if progress is not None:
             progress(batch * n_seeds)
-    cut = lambda d: {k: v[:, :n_episodes] for k, v in d.items()}
+    def cut(per_episode: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {k: v[:, :n_episodes] for k, v in per_episode.items()}
+
     return EvalResult(succ[:, :n_episodes], dist[:, :n_episodes], env.config.horizon, cut(stages), cut(conditions)), kept

@@ -92,15 +92,18 @@ def stage_line(summary: dict[str, Any]) -> str:
 
 
 def episode_conditions(scene: str, phi: np.ndarray, psi: np.ndarray) -> dict[str, np.ndarray]:
-    """What each manipulation episode asked for, to break success down by: {condition: [E] int},
-    label i meaning `CONDITIONS[condition][i]`.
+    """What each manipulation episode asked for, and where its target move found the block, to
+    break success down by: {condition: [E] int}, label i meaning `CONDITIONS[condition][i]`.
 
-    phi [E, T, >= 6] as in `task_stages`; psi [E, >= 1, 5] the task description (one-hot task,
-    then one-hot grasp mode; `envs.core.EnvState`). "grasp_mode": the mode psi asks for at the
-    first step (-1 when none is asked, which `success_by` leaves out). pick_place also gets
-    "target_move": 0 when the target never moved more than 1 mm, else 1 when the block was less
-    than 1 cm up at the first step the target had moved, 2 when it was lifted then (the paper
-    protocol moves it on the lift; the random one at a time, before or during the transport).
+    phi [E, T, >= 6] as in `task_stages`; psi [E, >= 1, >= 2] the task description, whose last
+    two entries are the one-hot grasp mode (`envs.core.Env.task_description`). "grasp_mode": the
+    mode psi asks for at the first step (-1 when none is asked, which `success_by` leaves out).
+    pick_place also gets "target_move": 0 when the target never moved more than 1 mm, else 1
+    when the block was less than 1 cm up at the first step the target had moved, 2 when it was
+    lifted then. The paper protocol moves the target on the lift; the random one at a time in
+    its schedule, so there "target_move" depends on the policy's timing as well as on the
+    episode: label 1 holds the grasps that had not lifted the block by then, the failed ones
+    and a block set down before the move included, and two models differ in its counts.
     """
     if scene not in MANIPULATION:
         raise ValueError(f"scene: episode conditions are defined for {MANIPULATION}, got {scene!r}")
@@ -120,22 +123,30 @@ def episode_conditions(scene: str, phi: np.ndarray, psi: np.ndarray) -> dict[str
     return out
 
 
-def success_by(success: np.ndarray, conditions: dict[str, np.ndarray]) -> dict[str, dict[str, dict[str, float]]]:
-    """{condition: {label name: {"rate": success rate, "n": episodes}}} over the labels that occur.
+def success_by(success: np.ndarray, conditions: dict[str, np.ndarray]) -> dict[str, dict[str, dict[str, Any]]]:
+    """{condition: {label name: {"rate": success rate (float), "n": episodes (int)}}} over the
+    labels that occur.
 
-    success [..., E] bool and every label array [..., E] int (the same shape: e.g. [seeds,
-    episodes], pooled); negative labels are left out."""
+    success [..., E] bool; every label array [..., E] int, of success's shape or one that
+    broadcasts to it (e.g. [E] labels for [seeds, E] success, pooled); negative labels are left out."""
     success = np.asarray(success, bool)
     out = {}
     for cond, labels in conditions.items():
-        labels = np.broadcast_to(np.asarray(labels), success.shape)
+        if cond not in CONDITIONS:
+            raise ValueError(f"conditions: expected keys among {tuple(CONDITIONS)}, got {cond!r}")
+        labels = np.asarray(labels)
+        try:
+            labels = np.broadcast_to(labels, success.shape)
+        except ValueError:
+            raise ValueError(f"conditions[{cond!r}]: labels of shape {labels.shape} do not broadcast to "
+                             f"success's {success.shape}") from None
         names = CONDITIONS[cond]
         out[cond] = {names[i]: {"rate": float(success[labels == i].mean()), "n": int((labels == i).sum())}
                      for i in range(len(names)) if (labels == i).any()}
     return out
 
 
-def success_by_line(by: dict[str, dict[str, dict[str, float]]]) -> str:
+def success_by_line(by: dict[str, dict[str, dict[str, Any]]]) -> str:
     """'grasp_mode: top 61.0% (n 190), side 40.2% (n 194); target_move: ...'; conditions with one label are left out."""
     parts = [f"{cond}: " + ", ".join(f"{name} {100 * v['rate']:.1f}% (n {v['n']})" for name, v in labels.items())
              for cond, labels in by.items() if len(labels) > 1]

@@ -5,7 +5,8 @@
 Restores every seed's checkpoint, rolls each policy out on the same randomised episodes
 (goal / target changes mid-episode, a horizon longer than every demonstration; batched and
 jitted, in chunks of --batch), and writes eval.json (success per seed and pooled, with the 95%
-Wilson interval; median final distance), examples.npz and adaptation.png into the run folder.
+Wilson interval; median final distance; for the manipulation scenes the task stages and success
+by grasp mode and target move), examples.npz and adaptation.png into the run folder.
 Launched as several processes (`lfd_common.sharding.maybe_initialize`) each process rolls out
 its shard of every chunk's episodes, and process 0 alone prints and writes.
 """
@@ -86,6 +87,7 @@ def run(config: Config) -> dict[str, Any]:
                "longest_demo": train_metrics.get("longest_demo"), "episodes_per_seed": config.episodes,
                "success": stats.success_summary(ev.success),
                "final_dist_cm_median": float(100 * np.median(ev.final_dist)), "stages": stages.stage_summary(ev.stages),
+               "success_by": stages.success_by(ev.success, ev.conditions),
                "eval_s": wall, "config": dataclasses.asdict(config)}
     if not main:
         return summary
@@ -101,5 +103,7 @@ def run(config: Config) -> dict[str, Any]:
                   f"{summary['final_dist_cm_median']:.1f} cm; {wall:.0f} s")
     if summary["stages"]:
         console.print(f"stages: {stages.stage_line(summary['stages'])}")
+    if stages.success_by_line(summary["success_by"]):
+        console.print(f"success by {stages.success_by_line(summary['success_by'])}")
     console.print(f"wrote {run_dir / 'eval.json'} and {png}")
     return summary

@@ -63,7 +63,8 @@ def setting(cell: dict[str, Any]) -> str:
     and learning rate a cell was trained with, how its training sequences were held at rest
     (', held to 360 steps': every one to the longest demonstration + `hold_steps`; cells made
     before that rule held each one `hold_steps` past its own end: ', held +124 steps'), and how
-    its policy read the model when it was not the mixture mean (', sampled'), and, for the
+    its policy read the model when it was not the mixture mean (', sampled'), for a mixture head
+    a sigma floor or beta-NLL other than the defaults (', sigma >= 0.03', ', beta-NLL 1'), and, for the
     auto-conditioned variants, the auto-conditioning options that differ from the defaults
     (', feedback sample', ', gradient through feedback', ', phi from feedback')."""
     h = cell.get("hyper") or {}
@@ -73,22 +74,27 @@ def setting(cell: dict[str, Any]) -> str:
     held = "" if not hold else f", held to {cell['held_to']} steps" if cell.get("held_to") else f", held +{hold} steps"
     cos = ", cosine" if h.get("lr_schedule", "constant") == "cosine" else ""
     batch = "" if h.get("batch_size", 16) == 16 else f", batch {h['batch_size']}"
-    ac = ("" if h.get("feedback", "mean") == "mean" else f", feedback {h['feedback']}") \
-        + ("" if h.get("stop_gradient", True) else ", gradient through feedback") \
-        + ("" if h.get("phi_input", "data") == "data" else ", phi from feedback")
-    if not scenes.VARIANTS.get(cell.get("variant"), ("", True))[1]:
-        ac = ""  # teacher forcing feeds nothing back: the options do not act
-    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{held}{ac}"
+    head_kind, auto = scenes.VARIANTS.get(cell.get("variant"), ("mdn", True))
+    # teacher forcing feeds nothing back, and an MSE head has no sigma: those options do not act
+    ac = "" if not auto else (("" if h.get("feedback", "mean") == "mean" else f", feedback {h['feedback']}")
+                              + ("" if h.get("stop_gradient", True) else ", gradient through feedback")
+                              + ("" if h.get("phi_input", "data") == "data" else ", phi from feedback"))
+    default = scenes.Hyper()
+    head = "" if head_kind != "mdn" else (
+        ("" if h.get("min_scale", default.min_scale) == default.min_scale else f", sigma >= {h['min_scale']:g}")
+        + ("" if h.get("nll_beta", default.nll_beta) == default.nll_beta else f", beta-NLL {h['nll_beta']:g}"))
+    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{held}{head}{ac}"
             + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how]))
 
 
 def setting_tag(cell: dict[str, Any]) -> str:
     """The `setting` and the device kind as a file-name part: 'w64_2000steps_lr0.001_cosine_heldto360steps_cpu'
-    ('_h100', '_h200' for those GPUs): one per setting and device, so no two cells share a plot."""
+    ('_h100', '_h200' for one of those GPUs, else the device string without spaces and
+    punctuation): one per setting and device, so no two cells share a plot."""
     tag = setting(cell).replace("3x", "w", 1).replace(" LSTM", "").replace(", ", "_").replace(" ", "")
     device = str(cell.get("device")).lower()
-    chip = re.search(r"\b[a-z]\d{2,4}\b", device)
-    return tag + ("_cpu" if "cpu" in device else f"_{chip.group(0)}" if chip else "")
+    chip = re.fullmatch(r"1 x nvidia ([a-z]\d{2,4})\b.*", device)
+    return tag + "_" + ("cpu" if "cpu" in device else chip.group(1) if chip else re.sub(r"[^a-z0-9]+", "", device))
 
 
 def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, Path]]:

@@ -68,13 +68,17 @@ def test_episode_conditions_and_success_by_count_hand_made_episodes():
     target[1, 5:] = moved    # moved at step 5: the block is on the table
     target[2, 15:] = moved   # moved at step 15: the block is 5 cm up
     target[3, 20:] = g + [0.0005, 0, 0]  # 0.5 mm: not a move
+    set_down = _block_path([start, start, up, start, start], length=41)  # lifted, set down at step 30
+    block, target = np.concatenate([block, set_down[None]]), np.concatenate([target, target[:1]])
+    target[4, 35:] = moved   # moved at step 35, the block back on the table
     phi = np.concatenate([block, target], -1)
-    psi = np.zeros((4, phi.shape[1], 5))
-    psi[[0, 2], :, 3] = 1.0  # top
-    psi[1, :, 4] = 1.0       # side; episode 3 asks for no mode
+    psi = np.zeros((5, phi.shape[1], 5))
+    psi[[0, 2, 4], :, 3] = 1.0  # top
+    psi[1, :, 4] = 1.0          # side; episode 3 asks for no mode
     cond = stages.episode_conditions("pick_place", phi, psi)
-    np.testing.assert_array_equal(cond["grasp_mode"], [0, 1, 0, -1])
-    np.testing.assert_array_equal(cond["target_move"], [0, 1, 2, 0])
+    np.testing.assert_array_equal(cond["grasp_mode"], [0, 1, 0, -1, 0])
+    np.testing.assert_array_equal(cond["target_move"], [0, 1, 2, 0, 1])
+    phi, psi, cond = phi[:4], psi[:4], {k: v[:4] for k, v in cond.items()}
     assert set(stages.episode_conditions("stack", phi, psi)) == {"grasp_mode"}
 
     success = np.array([[True, False, True, True], [False, False, True, False]])  # two seeds
@@ -86,6 +90,11 @@ def test_episode_conditions_and_success_by_count_hand_made_episodes():
     line = stages.success_by_line(by)
     assert "top 75.0% (n 4), side 0.0% (n 2)" in line and "while lifted 100.0% (n 2)" in line
     assert stages.success_by_line({"grasp_mode": {"top": {"rate": 1.0, "n": 3}}}) == ""
+    assert stages.success_by(success, cond) == by  # [E] labels broadcast over the seeds
+    with pytest.raises(ValueError, match="broadcast"):
+        stages.success_by(success, {"grasp_mode": np.zeros(3, int)})
+    with pytest.raises(ValueError, match="keys"):
+        stages.success_by(success, {"mode": cond["grasp_mode"]})
     with pytest.raises(ValueError, match="psi"):
         stages.episode_conditions("pick_place", phi, psi[:2])
     with pytest.raises(ValueError, match="scene"):

@@ -58,6 +58,10 @@ def test_setting_names_what_a_cell_was_trained_with():
     # a teacher-forced variant trained beside an auto-conditioned one with the same flags: the options do not act
     assert paper_table.setting({"hyper": dict(base, feedback="sample", stop_gradient=False), "held_to": 160,
                                 "variant": "lstm_mdn"}) == paper_table.setting(cell)
+    floor = dict(base, min_scale=0.03, nll_beta=1.0)
+    assert paper_table.setting({"hyper": floor, "held_to": 160, "variant": "ac_lstm_mdn"}).endswith(
+        "held to 160 steps, sigma >= 0.03, beta-NLL 1")
+    assert paper_table.setting({"hyper": floor, "held_to": 160, "variant": "ac_lstm"}) == paper_table.setting(cell)
     # a cell from before the one-horizon hold
     assert paper_table.setting({"hyper": base}).endswith("held +52 steps")
 
@@ -81,3 +85,5 @@ def test_setting_tags_name_size_length_and_device_apart():
     assert paper_table.setting_tag(base) == "w64_2000steps_lr0.001_cosine_heldto360steps_feedbacksample_cpu"
     assert paper_table.setting_tag(wide) == "w128_4000steps_batch64_lr0.001_cosine_heldto360steps_feedbacksample_h200"
     assert paper_table.setting_tag(dict(base, device="1 x NVIDIA H100 80GB HBM3")).endswith("feedbacksample_h100")
+    assert paper_table.setting_tag(dict(base, device="8 x NVIDIA H100 80GB HBM3")).endswith("_8xnvidiah10080gbhbm3")
+    assert paper_table.setting_tag(dict(base, device=None)).endswith("feedbacksample_none")

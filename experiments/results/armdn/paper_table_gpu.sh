@@ -52,6 +52,7 @@ wait
 cp "$D"/*.summary.json "$L"/ 2>/dev/null
 
 left=$(( LIMIT - ($(date +%s) - start) - 20 ))
+if [ "$left" -lt 1 ]; then echo "no time left for the cells (LIMIT=$LIMIT s, datasets took $(( $(date +%s) - start )) s)"; exit 1; fi
 for c in $CELLS; do
   IFS=: read -r p s v n h w k b r o <<< "$c"
   h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}; r=${r:-$LR}
