@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -176,18 +177,23 @@ def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for (proto, scene, variant, train, _), cs in sorted(groups.items()):
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    ticks = set()
+    for (proto, scene, variant, train, device), cs in sorted(groups.items()):
         n = [c["n_demos"] for c in cs]
+        ticks.update(n)
         r = np.array([100 * c["success"]["rate"] for c in cs])
         lo = r - np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[0] for c in cs])
         hi = np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[1] for c in cs]) - r
-        ax.errorbar(n, r, yerr=np.maximum(0.0, [lo, hi]), marker="o", capsize=3, label=f"{scene} {variant} ({proto}, {train})")
+        label = textwrap.fill(f"{scene} {variant} ({proto}, {train}; {device})", 70)
+        ax.errorbar(n, r, yerr=np.maximum(0.0, [lo, hi]), marker="o", capsize=3, label=label)
     ax.set_xscale("log")
+    ax.minorticks_off()
+    ax.set_xticks(sorted(ticks), [str(t) for t in sorted(ticks)])
     ax.set_xlabel("demonstrations")
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 100)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="lower right")
     ax.set_title("armdn: success vs demonstrations (95% bootstrap over seeds and episodes)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
