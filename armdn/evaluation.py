@@ -114,10 +114,10 @@ def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_
             dist[s, sl] = traj.final_metrics["dist"]
             if scene in MANIPULATION:
                 phi = np.concatenate([traj.obs["phi"], traj.final_obs["phi"][:, None]], 1)
-                for k, v in task_stages(scene, phi, traj.final_obs["gripper"][:, 0], succ[s, sl]).items():
-                    stages.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
-                for k, v in episode_conditions(scene, phi, traj.obs["psi"]).items():
-                    conditions.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
+                for per_episode, part in ((stages, task_stages(scene, phi, traj.final_obs["gripper"][:, 0], succ[s, sl])),
+                                          (conditions, episode_conditions(scene, phi, traj.obs["psi"]))):
+                    for k, v in part.items():
+                        per_episode.setdefault(k, np.zeros((n_seeds, n_chunks * batch), v.dtype))[s, sl] = v
         if lo == 0 and keep:
             kept = {"ee_pos": trajs.obs["ee_pos"][:, :keep], "goal": trajs.goal[:, :keep],
                     "phi": trajs.obs["phi"][:, :keep], "qpos": trajs.obs["qpos"][:, :keep],

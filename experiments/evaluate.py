@@ -103,7 +103,7 @@ def run(config: Config) -> dict[str, Any]:
                   f"{summary['final_dist_cm_median']:.1f} cm; {wall:.0f} s")
     if summary["stages"]:
         console.print(f"stages: {stages.stage_line(summary['stages'])}")
-    if stages.success_by_line(summary["success_by"]):
-        console.print(f"success by {stages.success_by_line(summary['success_by'])}")
+    if by := stages.success_by_line(summary["success_by"]):
+        console.print(f"success by {by}")
     console.print(f"wrote {run_dir / 'eval.json'} and {png}")
     return summary

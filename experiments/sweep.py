@@ -308,8 +308,8 @@ def run(config: Config) -> dict[str, Any]:
                                                   f"{'+'.join(group)})")
                                     if cell["stages"]:
                                         console.print(f"  stages: {stages.stage_line(cell['stages'])}")
-                                    if stages.success_by_line(cell["success_by"]):
-                                        console.print(f"  success by {stages.success_by_line(cell['success_by'])}")
+                                    if by := stages.success_by_line(cell["success_by"]):
+                                        console.print(f"  success by {by}")
                         progress.remove_task(task)
                         results["wall_s"] = time.perf_counter() - t_start
                         if main:
