@@ -64,7 +64,7 @@ def make_env(scene: str, *, protocol: str = "random", backend: str = "auto", bat
 
 def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_episodes: int, *, seed: int = 1000,
              protocol: str = "random", backend: str = "auto", batch: int = 256, horizon: int | None = None,
-             how: str = "mean",
+             how: str = "mean", reset_keys: jax.Array | None = None,
              progress: Callable[[int], None] | None = None, keep: int = 0, mesh=None) -> tuple[EvalResult, dict]:
     """Roll every seed's policy out on the same `n_episodes` episodes, in chunks of `batch`.
 
@@ -80,6 +80,8 @@ def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_
     """
     if n_episodes < 1 or batch < 1:
         raise ValueError(f"n_episodes, batch: expected >= 1, got {n_episodes}, {batch}")
+    if reset_keys is not None and reset_keys.shape != (n_episodes,):
+        raise ValueError(f"reset_keys: expected [{n_episodes}] keys, got shape {reset_keys.shape}")
     n_seeds = int(jax.tree.leaves(states.step)[0].shape[0])
     batch = min(batch, n_episodes)
     mesh = None if mesh is None and jax.device_count() == 1 else mesh
@@ -91,13 +93,17 @@ def evaluate(config: train.TrainConfig, states: train.TrainState, scene: str, n_
     policy = make_policy(config.model, how=how)
     all_params = policy_params(states.params, states.norm)
     n_chunks = math.ceil(n_episodes / batch)
-    keys = jnp.concatenate([jax.random.split(jax.random.fold_in(jax.random.key(seed), c), batch)
-                            for c in range(n_chunks)])
+    if reset_keys is None:
+        keys = jnp.concatenate([jax.random.split(jax.random.fold_in(jax.random.key(seed), c), batch)
+                                for c in range(n_chunks)])
+    else:  # the last chunk padded with the first keys (their results are cut)
+        keys = jnp.concatenate([reset_keys, reset_keys[:n_chunks * batch - n_episodes]])
+    exact = reset_keys is not None
     if together:
-        chunks = episode_chunks(env, policy, all_params, keys, params_axis="seed", max_batch=batch)
+        chunks = episode_chunks(env, policy, all_params, keys, params_axis="seed", max_batch=batch, exact_reset=exact)
     else:
         per_seed = [episode_chunks(env, policy, jax.tree.map(lambda x: jnp.asarray(x[s]), all_params), keys,
-                                   max_batch=batch, mesh=mesh) for s in range(n_seeds)]
+                                   max_batch=batch, mesh=mesh, exact_reset=exact) for s in range(n_seeds)]
         chunks = ((parts[0][0], parts[0][1], jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]),
                                                           *(t for _, _, t in parts)))
                   for parts in zip(*per_seed))

@@ -1,31 +1,36 @@
-"""`python -m experiments side-by-side`: armdn and hsmm on the same pick_place / stack episodes.
+"""`python -m experiments side-by-side`: a trained armdn run and the TP-HSMM plan on the same episodes.
 
-    python -m experiments side-by-side --scene pick_place --episodes 1000 --demos demos.npz
+    python -m experiments train --scene pick_place --protocol paper --demos pp_paper.npz --n-demos 200 ...
+    python -m experiments side-by-side --run runs/train-pick_place-ac_lstm_mdn-<stamp> --episodes 1000
 
-Trains the armdn variant (`--variant`, default the best of the reach sweep) on the scene's
-demonstrations and rolls it out closed loop in the episodes `env.reset(k)` for k in
-split(key(--seed), --episodes), the same episodes (`hsmm.scene_planner.evaluate`) on
-which the TP-HSMM plans are executed. No target change (the hsmm plan is made once at reset).
-Writes side_by_side_<scene>.json with both methods' success (95% Wilson interval) and final
-block distances; the hsmm numbers are read from --hsmm-results (made by `hsmm-scenes` with
-the same seed, episodes and episode horizon) and left out when that file is absent or does
-not match.
+Both methods run in one env (`armdn.evaluation.make_env`: the run's scene and protocol, the
+target change on: under "paper" once the block is lifted 2 cm, under "random" at 2.7-3.7 s in
+every pick_place episode; stacking has none), at one horizon (`--horizon`, 0: the scene's
+evaluation horizon, longer than every demonstration) and in the episodes `env.reset(k)` for k
+in split(key(--seed), --episodes):
 
-The JSON also records what each method was given: the demonstrations (`demos_record`: the
-file's path and sha256, the hash of the arrays used, their number, task and protocol), the
-armdn TrainConfig (`armdn.train.config_to_dict`) and training seed, the episodes' horizon and
-control period, the scene protocol, and for hsmm what its results file says it was given
-(`hsmm_record`).
+- armdn: every seed of the `train` run folder (`--run`), closed loop (`armdn.evaluation.evaluate`
+  with these reset keys; the prediction `--how`);
+- hsmm: skills learned here from the first `--hsmm-demos` (at most 50) of the same
+  demonstrations the run was trained on (`hsmm.scenes.learn_skills`, `hsmm-scenes`' settings),
+  or read from `--hsmm-skills`; the sequenced plan ("plan") and, with `--independent`, the
+  skills run one after the other ("independent"), replanned from the episode's state when the
+  target moves (`hsmm.scene_planner.evaluate`).
+
+What each method is given is written into the JSON (`GIVEN`, the demonstrations' file and hashes,
+the armdn training config, the hsmm skill settings); both see the same task: the block's pose
+(position and yaw) and the target (pick_place) or the other block (stack), and the grasp mode
+the task asks for. Writes side_by_side_<scene>_<protocol>.json (success per method with its 95%
+Wilson interval, per armdn seed, by grasp mode; final block distances) and a bar plot of it.
 
 Evaluation episodes are kept apart from the demonstrations by what they start from, not by
 seed numbers (a dataset does not store its seed, and demonstration resets derive their keys
-from the seed differently): `check_episodes_apart` refuses the run, before training, when an
+from the seed differently): `check_episodes_apart` refuses the run, before any rollout, when an
 evaluation episode's task input at reset (obs["phi"]; in pick_place the block and target
 positions and the block's yaw) equals a demonstration's first phi within `EPISODE_TOL`. The
-same reset key reproduces phi to float precision; two independent resets of the random
-protocol agree in every entry within 1e-4 with negligible probability. It runs on the armdn
-demonstrations (generated or loaded from a file) and on the hsmm demonstrations when the hsmm
-results name a dataset file that exists.
+same reset key reproduces phi to float precision; two independent resets agree in every entry
+within 1e-4 with negligible probability (under "paper" the block's pose is preset, and the
+target still differs). The hsmm demonstrations are the first of armdn's, so one check covers both.
 """
 
 from __future__ import annotations
@@ -41,35 +46,56 @@ import jax
 import numpy as np
 from rich.console import Console
 
-from armdn import scenes, train
-from armdn.policy import make_policy, policy_params
-from envs import data
+from armdn import evaluation, scenes
+from envs import stages
 from envs.core import MANIPULATION
-from envs.run import run_episodes
+from experiments.evaluate import restore_seeds
 from hsmm import scene_planner
+from hsmm import scenes as hsmm_scenes
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
 
 EPISODE_TOL = 1e-4  # max |phi_eval(reset) - phi_demo(0)| below which two episodes are the same
 
+GIVEN = {
+    "armdn": "at every step its own state (joint positions, the last joint increment and gripper command), "
+             "phi = obs['phi'] (the block's xyz, the target's or the bottom block's xyz, cos and sin of the "
+             "block's yaw; the target as it moves) and psi = obs['psi'] (the task and the grasp mode asked for)",
+    "hsmm": "at reset the task frames (world; the block's pose: R_z(yaw) and position; the target or the bottom "
+            "block) and the grasp mode asked for (info['grasp_mode'], the mode psi names); when the target moves, "
+            "the moved target (from phi) and the arm's commanded joints and measured joint state to replan from",
+}
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    scene: str = dataclasses.field(default="pick_place", metadata={"help": "scene", "choices": MANIPULATION})
-    variant: str = dataclasses.field(default="ac_lstm", metadata={"help": "armdn variant", "choices": tuple(scenes.VARIANTS)})
-    demos: str = dataclasses.field(default="", metadata={"help": "dataset (.npz; empty: generate 50 with the expert)"})
-    train_seed: int = dataclasses.field(default=0, metadata={"help": "armdn training seed"})
-    n_steps: int = dataclasses.field(default=scenes.Hyper.n_steps, metadata={"help": "armdn optimiser steps"})
+    run: str = dataclasses.field(default="", metadata={"help": "a `train` run folder of a pick_place or stack scene"})
+    hsmm_skills: str = dataclasses.field(default="", metadata={
+        "help": "skills file (`hsmm-scenes`' skills_<scene>.npz); empty: learn them from the run's demonstrations"})
+    hsmm_demos: int = dataclasses.field(default=hsmm_scenes.MAX_DEMOS, metadata={
+        "help": "the first demonstrations the skills are learned from (at most 50)"})
+    independent: bool = dataclasses.field(default=False, metadata={
+        "help": "also run the hsmm skills one after the other (the sequencing paper's baseline)"})
     episodes: int = dataclasses.field(default=1000, metadata={"help": "evaluation episodes"})
-    seed: int = dataclasses.field(default=1, metadata={"help": "episodes: split(key(SEED), EPISODES) (hsmm-scenes' default)"})
+    seed: int = dataclasses.field(default=1, metadata={"help": "episodes: split(key(SEED), EPISODES)"})
+    horizon: int = dataclasses.field(default=0, metadata={"help": "control steps (0: the scene's evaluation horizon)"})
+    how: str = dataclasses.field(default="mean", metadata={
+        "help": "armdn's prediction", "choices": ("mean", "mode", "sample")})
     batch: int = dataclasses.field(default=64, metadata={"help": "episodes simulated together"})
-    hsmm_results: str = dataclasses.field(default="experiments/results/hsmm_scenes/results.json", metadata={
-        "help": "hsmm-scenes results.json for the same seed and episodes"})
-    out: str = dataclasses.field(default="experiments/results", metadata={"help": "output folder"})
+    backend: str = dataclasses.field(default="auto", metadata={
+        "help": "MJX backend: auto (warp on CPU, jax on GPU), jax or warp", "choices": ("auto", "jax", "warp")})
+    out: str = dataclasses.field(default="experiments/results/side_by_side", metadata={"help": "output folder"})
 
     def __post_init__(self):
-        if self.episodes < 1 or self.batch < 1:
-            raise ValueError(f"episodes, batch: expected >= 1, got {self.episodes}, {self.batch}")
+        if not self.run or not (Path(self.run) / "checkpoints").is_dir() or not (Path(self.run) / "config.json").is_file():
+            raise ValueError(f"run: expected a `train` run folder with config.json and checkpoints/, got {self.run!r}")
+        if self.hsmm_skills and not Path(self.hsmm_skills).is_file():
+            raise ValueError(f"hsmm_skills: no such file {self.hsmm_skills!r}")
+        if not 1 <= self.hsmm_demos <= hsmm_scenes.MAX_DEMOS:
+            raise ValueError(f"hsmm_demos: expected 1..{hsmm_scenes.MAX_DEMOS}, got {self.hsmm_demos}")
+        if self.episodes < 1 or self.batch < 1 or self.horizon < 0:
+            raise ValueError(f"episodes, batch: expected >= 1, horizon >= 0, got {self.episodes}, {self.batch}, "
+                             f"{self.horizon}")
 
 
 def file_sha256(path: str | Path) -> str:
@@ -137,89 +163,137 @@ def check_episodes_apart(demo_phi0, eval_phi0, what: str = "demonstrations",
     return {"n_demos": int(len(d)), "n_episodes": int(len(e)), "tol": tol, "closest": float(gap.min())}
 
 
-def hsmm_record(h: dict[str, Any], scene: str, results_path: str) -> dict[str, Any]:
-    """What the hsmm results file says hsmm was given in `scene`: its demonstrations, the skill
-    settings of its config, the horizons and the learned skills' file."""
-    cfg = h.get("config", {})
-    r = h.get(scene, {})
-    keys = ("n_demos", "demo_seed", "n_states", "n_iter", "n_init", "reg", "alpha", "lqt_r", "goal_change_prob",
-            "backend")
-    return {"results": str(Path(results_path).absolute()), "demos": r.get("demos"),
-            "config": {k: cfg[k] for k in keys if k in cfg}, "env_horizon": r.get("env_horizon"),
-            "plan_horizon": r.get("plan_horizon"), "skills_file": r.get("skills_file")}
+def run_demos(run_dir: Path) -> tuple[dict[str, Any], Any, str]:
+    """(the run's config.json, the demonstrations it was trained on, their file or ''), checked
+    against the dataset hash in the run's metrics.json: a file changed since training is refused."""
+    cfg = json.loads((run_dir / "config.json").read_text())
+    if cfg.get("scene") not in MANIPULATION:
+        raise ValueError(f"{run_dir}: expected a run of a {MANIPULATION} scene, got {cfg.get('scene')!r}")
+    demos, _ = scenes.load_demos(cfg["scene"], cfg.get("demos", ""), cfg["n_demos"],
+                                 protocol=cfg.get("protocol", "random"), backend=cfg.get("backend", "auto"))
+    metrics = run_dir / "metrics.json"
+    trained_on = json.loads(metrics.read_text()).get("dataset_hash") if metrics.exists() else None
+    if trained_on is not None and trained_on != scenes.dataset_hash(demos):
+        raise ValueError(f"{run_dir}: its demonstrations {cfg.get('demos') or '(generated)'} no longer hash to "
+                         f"what the run was trained on ({trained_on})")
+    return cfg, demos, cfg.get("demos", "")
 
 
-def armdn_episodes(tcfg, state, scene: str, reset_keys, batch: int, env=None):
-    """(success [n], final_dist [n]) of the armdn policy in the episodes of reset_keys (in
-    `env`, by default the scene's env for `batch` episodes)."""
-    env = scene_planner.make_env(scene, batch) if env is None else env
-    pol = make_policy(tcfg.model, how="mean")
-    params = policy_params(state.params, state.norm)
-    ep = scene_planner.episodes_of(env, run_episodes(env, pol, params, reset_keys, exact_reset=True, max_batch=batch))
-    return np.asarray(ep.success), np.asarray(ep.final_dist)
+def first(demos, n: int):
+    """The first n demonstrations."""
+    return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in scenes.PER_DEMO})
 
 
-def hsmm_demos_apart(h: dict[str, Any], scene: str, eval_phi0) -> dict[str, Any]:
-    """`check_episodes_apart` on the demonstrations the hsmm results name, when they name a
-    dataset file that exists (the first `n` of it, as `hsmm-scenes` used); else why not."""
-    demos = h.get(scene, {}).get("demos") or {}
-    source = demos.get("source")
-    if not source or not Path(source).is_file():
-        return {"checked": False, "why": f"the hsmm demonstrations are not a file here ({source!r}); "
-                                         "hsmm-scenes refuses generated ones made with its evaluation seed"}
-    d = data.load(source)
-    n = int(demos.get("n", len(d.lengths)))
-    return {"checked": True, "path": str(Path(source).absolute()),
-            **check_episodes_apart(np.asarray(d.phi)[:n, 0], eval_phi0, f"hsmm demonstrations {source}")}
+def method_summary(success, final_dist, grasp_mode) -> dict[str, Any]:
+    """Success (`lfd_common.stats.success_summary`, [S, E] or [E]), the median final block
+    distance (mm) and success by the grasp mode asked for."""
+    success = np.atleast_2d(np.asarray(success, bool))
+    return {"success": stats.success_summary(success),
+            "final_dist_mm_median": float(1e3 * np.median(final_dist)),
+            "success_by": stages.success_by(success, {"grasp_mode": np.asarray(grasp_mode)})}
+
+
+def plot_side_by_side(res: dict[str, Any], path: Path) -> Path:
+    """Bars: each method's success with its 95% Wilson interval, pooled and by grasp mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [m for m in ("armdn", "hsmm_plan", "hsmm_independent") if m in res]
+    groups = ["all"] + sorted({g for m in methods for g in res[m]["success_by"].get("grasp_mode", {})},
+                              key=("top", "side").index)
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    width = 0.8 / len(methods)
+    for i, m in enumerate(methods):
+        for j, g in enumerate(groups):
+            if g == "all":
+                s = res[m]["success"]
+                rate, (lo, hi) = s["rate"], s["ci95"]
+            else:
+                v = res[m]["success_by"]["grasp_mode"].get(g)
+                if v is None:
+                    continue
+                rate = v["rate"]
+                lo, hi = stats.wilson_interval(round(rate * v["n"]), v["n"])
+            ax.bar(j + (i - (len(methods) - 1) / 2) * width, 100 * rate, width, color=f"C{i}",
+                   yerr=[[100 * (rate - lo)], [100 * (hi - rate)]], capsize=3, label=m if j == 0 else None)
+    ax.set_xticks(range(len(groups)), [g if g == "all" else f"{g} grasps" for g in groups])
+    ax.set_ylim(0, 118)
+    ax.set_yticks(range(0, 101, 20))
+    ax.set_ylabel("success (%)")
+    ax.set_title(f"{res['scene']}, {res['protocol']} protocol: {res['n_episodes']} episodes, horizon {res['horizon']}",
+                 fontsize=9)
+    ax.legend(fontsize=8, loc="upper center", ncols=len(methods), frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def run(config: Config) -> dict[str, Any]:
     console = Console()
-    demos, n = scenes.load_demos(config.scene, config.demos, 50)
-    env = scene_planner.make_env(config.scene, config.batch)
-    if str(demos.protocol) != env.config.protocol:
-        raise ValueError(f"demos: demonstrations of the {str(demos.protocol)!r} protocol, evaluation episodes of "
-                         f"the {env.config.protocol!r} protocol; expected the same")
+    run_dir = Path(config.run)
+    cfg, demos, demos_path = run_demos(run_dir)
+    scene, protocol = cfg["scene"], cfg.get("protocol", "random")
+    tcfg, states = restore_seeds(run_dir)
+    n_seeds = int(np.asarray(states.step).shape[0])
+    env = evaluation.make_env(scene, protocol=protocol, backend=config.backend, batch=config.batch,
+                              horizon=config.horizon or None)
     keys = jax.random.split(jax.random.key(config.seed), config.episodes)
-    eval_phi0 = reset_phi(env, keys, config.batch)
-    apart = {"armdn": {"checked": True, **check_episodes_apart(np.asarray(demos.phi)[:, 0], eval_phi0,
-                                                               f"demonstrations {config.demos or '(generated)'}")}}
-    hp = Path(config.hsmm_results)
-    h = json.loads(hp.read_text()) if hp.exists() else {}
-    same = h.get("config", {}).get("seed") == config.seed and h.get("config", {}).get("n_episodes") == config.episodes
-    same = same and config.scene in h and h[config.scene].get("env_horizon", env.config.horizon) == env.config.horizon
-    if same:  # before training: a run that must be refused is refused at once
-        apart["hsmm"] = hsmm_demos_apart(h, config.scene, eval_phi0)
-    tcfg = scenes.train_config(config.variant, config.scene)
-    tcfg = dataclasses.replace(tcfg, n_steps=config.n_steps)
+    apart = check_episodes_apart(np.asarray(demos.phi)[:, 0], reset_phi(env, keys, config.batch),
+                                 f"demonstrations {demos_path or '(generated)'}")
+    n_hsmm = min(config.hsmm_demos, len(np.asarray(demos.lengths)))
+    hsmm_given: dict[str, Any] = {"skills_file": str(Path(config.hsmm_skills).absolute()) if config.hsmm_skills else None}
     t0 = time.perf_counter()
-    with console.status(f"training armdn {config.variant} on {n} {config.scene} demonstrations ..."):
-        trained = scenes.train_seeds(tcfg, train.data_from_demos(demos, tcfg.model), [config.train_seed])
-    train_s = time.perf_counter() - t0
+    if config.hsmm_skills:
+        model = hsmm_scenes.load_model(config.hsmm_skills)
+        if model.scene != scene:
+            raise ValueError(f"hsmm_skills: skills of {model.scene!r}, the run is of {scene!r}")
+        hsmm_given["demos"] = "those the skills file was learned from"
+    else:
+        with console.status(f"hsmm: learning the skills from {n_hsmm} {scene} demonstrations ..."):
+            model = hsmm_scenes.learn_skills(scene, first(demos, n_hsmm))
+        hsmm_given["demos"] = demos_record(first(demos, n_hsmm), demos_path)
+        hsmm_given["settings"] = "hsmm.scenes.learn_skills defaults (n_states (10, 3, 6, 3, 6), 30 EM iterations, " \
+                                 "4 k-means restarts, reg 1e-5)"
+    learn_s = time.perf_counter() - t0
+    res: dict[str, Any] = {
+        "scene": scene, "protocol": protocol, "episodes": f"split(key({config.seed}), {config.episodes})",
+        "n_episodes": config.episodes, "horizon": int(env.config.horizon), "ctrl_dt_s": float(env.config.ctrl_dt),
+        "target_change": {"prob": float(env.config.goal_change_prob),
+                          "trigger": str(getattr(env.config, "goal_change_trigger", "none"))},
+        "episodes_apart_from_demos": apart,
+        "given": {"armdn": {"inputs": GIVEN["armdn"], "demos": demos_record(demos, demos_path),
+                            "run": str(run_dir.absolute()), "variant": cfg.get("variant"), "seeds": n_seeds,
+                            "how": config.how, "train_config": cfg},
+                  "hsmm": {"inputs": GIVEN["hsmm"], **hsmm_given}},
+        "config": dataclasses.asdict(config), "seconds": {"hsmm_learn": learn_s}}
     t0 = time.perf_counter()
-    with console.status(f"armdn: {config.episodes} episodes ..."):
-        succ, dist = armdn_episodes(tcfg, scenes.seed_state(trained.state, 0), config.scene, keys, config.batch, env)
-    eval_s = time.perf_counter() - t0
-    res: dict[str, Any] = {"scene": config.scene, "episodes": f"split(key({config.seed}), {config.episodes})",
-                           "horizon": int(env.config.horizon), "ctrl_dt_s": float(env.config.ctrl_dt),
-                           "protocol": str(demos.protocol), "episodes_apart_from_demos": apart,
-                           "armdn": {"variant": config.variant, "demos": demos_record(demos, config.demos),
-                                     "train_config": train.config_to_dict(tcfg), "train_seed": config.train_seed,
-                                     "success": stats.success_summary(succ),
-                                     "final_dist_mm_median": float(1e3 * np.median(dist)), "train_s": train_s,
-                                     "eval_s": eval_s}}
-    if same:
-        res["hsmm_given"] = hsmm_record(h, config.scene, config.hsmm_results)
-        for method in ("plan", "independent"):
-            r = h[config.scene][method]
-            res[f"hsmm_{method}"] = {"success": {"rate": r["success_rate"], "ci95": r["success_ci95"],
-                                                 "n_episodes": r["episodes"]},
-                                     "final_dist_mm_median": 1e3 * r["final_dist_median"]}
-    path = write_json_atomic(Path(config.out) / f"side_by_side_{config.scene}.json", res)
-    for k, v in res.items():
-        if isinstance(v, dict) and "success" in v:
-            s = v["success"]
-            console.print(f"{config.scene} {k}: success {100 * s['rate']:.1f}% [{100 * s['ci95'][0]:.1f}, "
-                          f"{100 * s['ci95'][1]:.1f}], median final block distance {v['final_dist_mm_median']:.1f} mm")
-    console.print(f"wrote {path}")
+    with console.status(f"armdn: {n_seeds} seeds x {config.episodes} episodes ..."):
+        ev, _ = evaluation.evaluate(tcfg, states, scene, config.episodes, protocol=protocol, backend=config.backend,
+                                    batch=config.batch, horizon=config.horizon or None, how=config.how,
+                                    reset_keys=keys)
+    res["seconds"]["armdn"] = time.perf_counter() - t0
+    res["armdn"] = method_summary(ev.success, ev.final_dist, ev.conditions["grasp_mode"][0])
+    for method in ("plan", "independent") if config.independent else ("plan",):
+        t0 = time.perf_counter()
+        with console.status(f"hsmm {method}: {config.episodes} episodes ..."):
+            h = scene_planner.evaluate(env, model, keys, method, batch=config.batch)
+        res["seconds"][f"hsmm_{method}"] = time.perf_counter() - t0
+        res[f"hsmm_{method}"] = {**method_summary(h.success, h.final_dist, h.mode),
+                                 "replanned": int(np.sum(h.replanned)) if h.replanned is not None else 0}
+    out = Path(config.out)
+    stem = f"side_by_side_{scene}_{protocol}"
+    path = write_json_atomic(out / f"{stem}.json", res)
+    png = plot_side_by_side(res, out / f"{stem}.png")
+    for k in ("armdn", "hsmm_plan", "hsmm_independent"):
+        if k in res:
+            s = res[k]["success"]
+            seeds = f", per seed {np.round(100 * np.array(s['per_seed']), 1).tolist()}" if len(s["per_seed"]) > 1 else ""
+            by = stages.success_by_line(res[k]["success_by"])
+            console.print(f"{scene} {protocol} {k}: success {100 * s['rate']:.1f}% [{100 * s['ci95'][0]:.1f}, "
+                          f"{100 * s['ci95'][1]:.1f}]{seeds}, median final block distance "
+                          f"{res[k]['final_dist_mm_median']:.1f} mm" + (f"; {by}" if by else ""))
+    console.print(f"wrote {path} and {png}")
     return res

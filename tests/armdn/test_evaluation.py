@@ -88,3 +88,22 @@ def test_evaluation_conditions_are_the_episodes_grasp_modes():
     assert set(ev.conditions) == {"grasp_mode", "target_move"} and ev.conditions["grasp_mode"].shape == (2, 6)
     np.testing.assert_array_equal(ev.conditions["grasp_mode"], np.broadcast_to(drawn, (2, 6)))
     np.testing.assert_array_equal(ev.conditions["target_move"], 0)  # 3 steps: no move yet
+
+
+def test_evaluation_on_given_reset_keys_runs_the_episodes_of_env_reset():
+    """With reset_keys, episode i is env.reset(reset_keys[i]) (the episodes another method runs
+    from the same keys): its phi at the first step and its grasp mode are that reset's, also in
+    the padded last chunk; keys of another shape are refused."""
+    cfg = scenes.train_config("ac_lstm_mdn", "pick_place", scenes.Hyper(hidden=8, n_components=2))
+    one = [train.TrainState(model.init(jax.random.key(s), cfg.model), (), np.int32(0), model.identity_normalizer(cfg.model))
+           for s in range(2)]
+    states = jax.tree.map(lambda *x: np.stack(x), *one)
+    keys = jax.random.split(jax.random.key(11), 7)
+    ev, kept = evaluation.evaluate(cfg, states, "pick_place", 7, batch=3, horizon=2, reset_keys=keys, keep=3)
+    env = evaluation.make_env("pick_place", batch=7, horizon=2)
+    reset = jax.vmap(env.reset)(keys)
+    np.testing.assert_array_equal(ev.conditions["grasp_mode"], np.broadcast_to(np.asarray(reset.info["grasp_mode"]), (2, 7)))
+    for s in range(2):
+        np.testing.assert_allclose(kept["phi"][s, :, 0], np.asarray(reset.obs["phi"])[:3], atol=1e-6)
+    with pytest.raises(ValueError, match=r"reset_keys: expected \[6\] keys"):
+        evaluation.evaluate(cfg, states, "pick_place", 6, batch=3, horizon=2, reset_keys=keys)

@@ -66,21 +66,60 @@ def test_reset_phi_finds_a_demonstration_among_the_evaluation_episodes(tmp_path)
     demos.phi[1, 0] = phi0[5]  # a demonstration recorded from evaluation episode 5's reset
     with pytest.raises(ValueError, match="episode 5 = demonstration 1"):
         side_by_side.check_episodes_apart(demos.phi[:, 0], phi0)
-    # the hsmm results name a dataset file: it is checked too
-    demos = demos._replace(phi=data.pad_repeat_last(demos.phi, demos.lengths))  # the format's padding
+
+
+def _run_folder(tmp_path, demos, **metrics):
+    """A `train` run folder's config.json / metrics.json / checkpoints/ (no checkpoint in it)."""
     path = data.save(tmp_path / "pp.npz", demos)
-    h = {"config": {"seed": 1, "n_episodes": 6, "n_states": [3] * 5},
-         "pick_place": {"demos": {"source": str(path), "n": 3}, "env_horizon": env.config.horizon,
-                        "plan_horizon": 100, "skills_file": "skills_pick_place.npz"}}
-    with pytest.raises(ValueError, match="hsmm demonstrations .*episode 5 = demonstration 1"):
-        side_by_side.hsmm_demos_apart(h, "pick_place", phi0)
-    h["pick_place"]["demos"]["n"] = 1  # hsmm-scenes used only the first demonstration
-    assert side_by_side.hsmm_demos_apart(h, "pick_place", phi0)["checked"]
-    h["pick_place"]["demos"]["source"] = "generated (seed 0)"
-    assert not side_by_side.hsmm_demos_apart(h, "pick_place", phi0)["checked"]
-    rec = side_by_side.hsmm_record(h, "pick_place", str(tmp_path / "results.json"))
-    assert rec["config"] == {"n_states": [3] * 5} and rec["env_horizon"] == env.config.horizon
-    assert rec["demos"]["source"] == "generated (seed 0)"
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"scene": "pick_place", "protocol": "random", "variant": "ac_lstm_mdn",
+                                                 "demos": str(path), "n_demos": 3, "backend": "auto"}))
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    return run, path
+
+
+def test_run_demos_are_the_ones_the_run_was_trained_on(tmp_path):
+    """The run's demonstrations are read back and checked against the hash it was trained on; a
+    file changed since training, a run of reach and a folder that is no run are refused."""
+    demos, _ = _synthetic(n=4)
+    run, path = _run_folder(tmp_path, demos)
+    loaded = scenes.load_demos("pick_place", str(path), 3)[0]
+    (run / "metrics.json").write_text(json.dumps({"dataset_hash": scenes.dataset_hash(loaded)}))
+    cfg, got, got_path = side_by_side.run_demos(run)
+    assert got_path == str(path) and len(got.lengths) == 3 and cfg["n_demos"] == 3
+    assert scenes.dataset_hash(got) == scenes.dataset_hash(loaded)
+    changed = demos._replace(phi=demos.phi + 1e-3)
+    data.save(path, changed)
+    with pytest.raises(ValueError, match="no longer hash to what the run was trained on"):
+        side_by_side.run_demos(run)
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "scene": "reach"}))
+    with pytest.raises(ValueError, match="expected a run of a"):
+        side_by_side.run_demos(run)
+    with pytest.raises(ValueError, match="run: expected a `train` run folder"):
+        side_by_side.Config(run=str(tmp_path))
+    with pytest.raises(ValueError, match=r"hsmm_demos: expected 1\.\.50, got 51"):
+        side_by_side.Config(run=str(run), hsmm_demos=51)
+    first = side_by_side.first(got, 2)
+    assert len(first.lengths) == 2 and np.array_equal(first.phi, got.phi[:2])
+
+
+def test_method_summary_and_its_plot(tmp_path):
+    """Pooled and per-seed success, the median distance and success by grasp mode, counted by hand."""
+    success = np.array([[1, 1, 0, 0, 1], [1, 0, 0, 0, 1]], bool)  # 2 seeds x 5 episodes
+    modes = np.array([0, 0, 1, 1, 0])
+    dist = np.array([[0.001, 0.002, 0.3, 0.2, 0.004]] * 2)
+    s = side_by_side.method_summary(success, dist, modes)
+    assert s["success"]["rate"] == pytest.approx(5 / 10) and s["success"]["per_seed"] == pytest.approx([0.6, 0.4])
+    assert s["final_dist_mm_median"] == pytest.approx(4.0)  # of 1, 1, 2, 2, 4, 4, 200, 200, 300, 300
+    assert s["success_by"]["grasp_mode"] == {"top": {"rate": pytest.approx(5 / 6), "n": 6},
+                                             "side": {"rate": 0.0, "n": 4}}
+    one = side_by_side.method_summary(success[0], dist[0], modes)  # one run of [E] episodes
+    assert one["success"]["n_episodes"] == 5 and one["success"]["per_seed"] == pytest.approx([0.6])
+    res = {"scene": "pick_place", "protocol": "random", "n_episodes": 5, "horizon": 9, "armdn": s, "hsmm_plan": one}
+    png = side_by_side.plot_side_by_side(res, tmp_path / "sbs.png")
+    assert png.stat().st_size > 1000
 
 
 # --------------------------------------------------------------------------- bench_hsmm's external reference
