@@ -201,8 +201,8 @@ def plot_side_by_side(res: dict[str, Any], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     methods = [m for m in ("armdn", "hsmm_plan", "hsmm_independent") if m in res]
-    groups = ["all"] + sorted({g for m in methods for g in res[m]["success_by"].get("grasp_mode", {})},
-                              key=("top", "side").index)
+    modes = sorted({g for m in methods for g in res[m]["success_by"].get("grasp_mode", {})}, key=("top", "side").index)
+    groups = ["all"] + (modes if len(modes) > 1 else [])
     fig, ax = plt.subplots(figsize=(5.5, 3.2))
     width = 0.8 / len(methods)
     for i, m in enumerate(methods):
@@ -258,6 +258,8 @@ def run(config: Config) -> dict[str, Any]:
         hsmm_given["settings"] = "hsmm.scenes.learn_skills defaults (n_states (10, 3, 6, 3, 6), 30 EM iterations, " \
                                  "4 k-means restarts, reg 1e-5)"
     learn_s = time.perf_counter() - t0
+    console.print(f"hsmm skills: {'read' if config.hsmm_skills else f'learned from {n_hsmm} demonstrations'} "
+                  f"({learn_s:.0f} s)")
     res: dict[str, Any] = {
         "scene": scene, "protocol": protocol, "episodes": f"split(key({config.seed}), {config.episodes})",
         "n_episodes": config.episodes, "horizon": int(env.config.horizon), "ctrl_dt_s": float(env.config.ctrl_dt),
@@ -275,12 +277,14 @@ def run(config: Config) -> dict[str, Any]:
                                     batch=config.batch, horizon=config.horizon or None, how=config.how,
                                     reset_keys=keys)
     res["seconds"]["armdn"] = time.perf_counter() - t0
+    console.print(f"armdn: {n_seeds} seeds x {config.episodes} episodes ({res['seconds']['armdn']:.0f} s)")
     res["armdn"] = method_summary(ev.success, ev.final_dist, ev.conditions["grasp_mode"][0])
     for method in ("plan", "independent") if config.independent else ("plan",):
         t0 = time.perf_counter()
         with console.status(f"hsmm {method}: {config.episodes} episodes ..."):
             h = scene_planner.evaluate(env, model, keys, method, batch=config.batch)
         res["seconds"][f"hsmm_{method}"] = time.perf_counter() - t0
+        console.print(f"hsmm {method}: {config.episodes} episodes ({res['seconds'][f'hsmm_{method}']:.0f} s)")
         res[f"hsmm_{method}"] = {**method_summary(h.success, h.final_dist, h.mode),
                                  "replanned": int(np.sum(h.replanned)) if h.replanned is not None else 0}
     out = Path(config.out)
