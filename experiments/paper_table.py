@@ -92,7 +92,8 @@ def setting_tag(cell: dict[str, Any]) -> str:
     """The `setting` and the device kind as a file-name part: 'w64_2000steps_lr0.001_cosine_heldto360steps_cpu'
     ('_h100', '_h200' for one of those GPUs, else the device string without spaces and
     punctuation): one per setting and device, so no two cells share a plot."""
-    tag = setting(cell).replace("3x", "w", 1).replace(" LSTM", "").replace(", ", "_").replace(" ", "")
+    tag = setting(cell).replace("3x", "w", 1).replace(" LSTM", "").replace(", ", "_").replace(" >= ", "_min")
+    tag = re.sub(r"[^A-Za-z0-9._+-]+", "", tag)
     device = str(cell.get("device")).lower()
     chip = re.fullmatch(r"1 x nvidia ([a-z]\d{2,4})\b.*", device)
     return tag + "_" + ("cpu" if "cpu" in device else chip.group(1) if chip else re.sub(r"[^a-z0-9]+", "", device))

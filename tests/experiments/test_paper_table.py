@@ -87,3 +87,5 @@ def test_setting_tags_name_size_length_and_device_apart():
     assert paper_table.setting_tag(dict(base, device="1 x NVIDIA H100 80GB HBM3")).endswith("feedbacksample_h100")
     assert paper_table.setting_tag(dict(base, device="8 x NVIDIA H100 80GB HBM3")).endswith("_8xnvidiah10080gbhbm3")
     assert paper_table.setting_tag(dict(base, device=None)).endswith("feedbacksample_none")
+    floor = dict(base, hyper=dict(base["hyper"], min_scale=0.3))  # file-name characters only
+    assert paper_table.setting_tag(floor) == "w64_2000steps_lr0.001_cosine_heldto360steps_sigma_min0.3_feedbacksample_cpu"
