@@ -217,7 +217,7 @@ def plot_side_by_side(res: dict[str, Any], path: Path) -> Path:
                 rate = v["rate"]
                 lo, hi = stats.wilson_interval(round(rate * v["n"]), v["n"])
             ax.bar(j + (i - (len(methods) - 1) / 2) * width, 100 * rate, width, color=f"C{i}",
-                   yerr=[[100 * (rate - lo)], [100 * (hi - rate)]], capsize=3, label=m if j == 0 else None)
+                   yerr=[[100 * max(rate - lo, 0.0)], [100 * max(hi - rate, 0.0)]], capsize=3, label=m if j == 0 else None)
     ax.set_xticks(range(len(groups)), [g if g == "all" else f"{g} grasps" for g in groups])
     ax.set_ylim(0, 118)
     ax.set_yticks(range(0, 101, 20))

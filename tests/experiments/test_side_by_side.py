@@ -107,7 +107,7 @@ def test_run_demos_are_the_ones_the_run_was_trained_on(tmp_path):
 
 def test_method_summary_and_its_plot(tmp_path):
     """Pooled and per-seed success, the median distance and success by grasp mode, counted by hand."""
-    success = np.array([[1, 1, 0, 0, 1], [1, 0, 0, 0, 1]], bool)  # 2 seeds x 5 episodes
+    success = np.array([[1, 1, 0, 0, 1], [1, 0, 0, 0, 1]], bool)  # 2 seeds x 5 episodes; no side grasp succeeds
     modes = np.array([0, 0, 1, 1, 0])
     dist = np.array([[0.001, 0.002, 0.3, 0.2, 0.004]] * 2)
     s = side_by_side.method_summary(success, dist, modes)
@@ -117,7 +117,9 @@ def test_method_summary_and_its_plot(tmp_path):
                                              "side": {"rate": 0.0, "n": 4}}
     one = side_by_side.method_summary(success[0], dist[0], modes)  # one run of [E] episodes
     assert one["success"]["n_episodes"] == 5 and one["success"]["per_seed"] == pytest.approx([0.6])
-    res = {"scene": "pick_place", "protocol": "random", "n_episodes": 5, "horizon": 9, "armdn": s, "hsmm_plan": one}
+    full = side_by_side.method_summary(np.ones(500, bool), np.zeros(500), np.r_[np.zeros(275, int), np.ones(225, int)])
+    res = {"scene": "pick_place", "protocol": "random", "n_episodes": 5, "horizon": 9, "armdn": s, "hsmm_plan": one,
+           "hsmm_independent": full}  # rates of 0 and 1 (Wilson bounds a rounding error past them)
     png = side_by_side.plot_side_by_side(res, tmp_path / "sbs.png")
     assert png.stat().st_size > 1000
 
