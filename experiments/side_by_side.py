@@ -58,9 +58,10 @@ from lfd_common.io import write_json_atomic
 EPISODE_TOL = 1e-4  # max |phi_eval(reset) - phi_demo(0)| below which two episodes are the same
 
 GIVEN = {
-    "armdn": "at every step its own state (joint positions, the last joint increment and gripper command), "
-             "phi = obs['phi'] (the block's xyz, the target's or the bottom block's xyz, cos and sin of the "
-             "block's yaw; the target as it moves) and psi = obs['psi'] (the task and the grasp mode asked for)",
+    "armdn": "at every step the last joint-target increment and gripper command it sent, phi = obs['phi'] with "
+             "its points relative to the measured end effector (the block's xyz, the target's or the bottom block's "
+             "xyz, the target as it moves; then cos and sin of the block's yaw) and psi = obs['psi'] (the task and "
+             "the grasp mode asked for)",
     "hsmm": "at reset the task frames (world; the block's pose: R_z(yaw) and position; the target or the bottom "
             "block) and the grasp mode asked for (info['grasp_mode'], the mode psi names); when the target moves, "
             "the moved target (from phi) and the arm's commanded joints and measured joint state to replan from",
