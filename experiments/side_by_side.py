@@ -30,7 +30,8 @@ evaluation episode's task input at reset (obs["phi"]; in pick_place the block an
 positions and the block's yaw) equals a demonstration's first phi within `EPISODE_TOL`. The
 same reset key reproduces phi to float precision; two independent resets agree in every entry
 within 1e-4 with negligible probability (under "paper" the block's pose is preset, and the
-target still differs). The hsmm demonstrations are the first of armdn's, so one check covers both.
+target still differs). The hsmm demonstrations are the first of armdn's, so one check covers both
+(skills read from `--hsmm-skills` come from demonstrations this check does not see).
 """
 
 from __future__ import annotations
