@@ -165,7 +165,8 @@ def markdown(cells: list[dict[str, Any]]) -> str:
 
 def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     """Success against the number of demonstrations, one line per (protocol, scene, variant,
-    training setting, device)."""
+    training setting, device); the lines are set a little apart along x so that equal rates
+    (e.g. several at 100%) stay visible."""
     groups: dict[tuple, list] = {}
     for c in cells:
         k = key_of(c)
@@ -180,20 +181,23 @@ def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     ticks = set()
-    for (proto, scene, variant, train, device), cs in sorted(groups.items()):
+    markers = "osD^vP"
+    for i, ((proto, scene, variant, train, device), cs) in enumerate(sorted(groups.items())):
         n = [c["n_demos"] for c in cs]
         ticks.update(n)
+        dodge = 1.0 + 0.025 * (i - (len(groups) - 1) / 2)
         r = np.array([100 * c["success"]["rate"] for c in cs])
         lo = r - np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[0] for c in cs])
         hi = np.array([100 * c["success"].get("ci95_seeds", c["success"]["ci95"])[1] for c in cs]) - r
         label = textwrap.fill(f"{scene} {variant} ({proto}, {train}; {device})", 70)
-        ax.errorbar(n, r, yerr=np.maximum(0.0, [lo, hi]), marker="o", capsize=3, label=label)
+        ax.errorbar(np.array(n) * dodge, r, yerr=np.maximum(0.0, [lo, hi]), marker=markers[i % len(markers)],
+                    capsize=3, label=label)
     ax.set_xscale("log")
     ax.minorticks_off()
     ax.set_xticks(sorted(ticks), [str(t) for t in sorted(ticks)])
     ax.set_xlabel("demonstrations")
     ax.set_ylabel("success (%)")
-    ax.set_ylim(0, 100)
+    ax.set_ylim(0, 102)
     ax.legend(fontsize=7, loc="lower right")
     ax.set_title("armdn: success vs demonstrations (95% bootstrap over seeds and episodes)", fontsize=8)
     fig.tight_layout()
