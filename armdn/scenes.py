@@ -115,7 +115,12 @@ def load_demos(scene: str, path: str = "", n_demos: int = 50, *, protocol: str =
         demos, _ = data.generate(scene, n_demos, protocol=protocol, seed=0, backend=backend, only_success=True,
                                  goal_change_prob=1.0 if scene != "stack" else -1.0)
     n = min(n_demos, len(np.asarray(demos.lengths)))
-    return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in PER_DEMO}), n
+    return first_demos(demos, n), n
+
+
+def first_demos(demos, n: int):
+    """The first n demonstrations of a dataset (every per-demonstration field cut to n)."""
+    return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in PER_DEMO})
 
 
 def phi_jacobian(demos, model_config: model.ModelConfig) -> np.ndarray:

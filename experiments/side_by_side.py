@@ -181,11 +181,6 @@ def run_demos(run_dir: Path) -> tuple[dict[str, Any], Any, str]:
     return cfg, demos, cfg.get("demos", "")
 
 
-def first(demos, n: int):
-    """The first n demonstrations."""
-    return demos._replace(**{k: np.asarray(getattr(demos, k))[:n] for k in scenes.PER_DEMO})
-
-
 def method_summary(success, final_dist, grasp_mode) -> dict[str, Any]:
     """Success (`lfd_common.stats.success_summary`, [S, E] or [E]), the median final block
     distance (mm) and success by the grasp mode asked for."""
@@ -255,8 +250,8 @@ def run(config: Config) -> dict[str, Any]:
         hsmm_given["demos"] = "those the skills file was learned from"
     else:
         with console.status(f"hsmm: learning the skills from {n_hsmm} {scene} demonstrations ..."):
-            model = hsmm_scenes.learn_skills(scene, first(demos, n_hsmm))
-        hsmm_given["demos"] = demos_record(first(demos, n_hsmm), demos_path)
+            model = hsmm_scenes.learn_skills(scene, scenes.first_demos(demos, n_hsmm))
+        hsmm_given["demos"] = demos_record(scenes.first_demos(demos, n_hsmm), demos_path)
         hsmm_given["settings"] = "hsmm.scenes.learn_skills defaults (n_states (10, 3, 6, 3, 6), 30 EM iterations, " \
                                  "4 k-means restarts, reg 1e-5)"
     learn_s = time.perf_counter() - t0
@@ -266,7 +261,8 @@ def run(config: Config) -> dict[str, Any]:
         "scene": scene, "protocol": protocol, "episodes": f"split(key({config.seed}), {config.episodes})",
         "n_episodes": config.episodes, "horizon": int(env.config.horizon), "ctrl_dt_s": float(env.config.ctrl_dt),
         "target_change": {"prob": float(env.config.goal_change_prob),
-                          "trigger": str(getattr(env.config, "goal_change_trigger", "none"))},
+                          "trigger": str(getattr(env.config, "goal_change_trigger", "none"))
+                          if env.config.goal_change_prob > 0 else "none"},
         "episodes_apart_from_demos": apart,
         "given": {"armdn": {"inputs": GIVEN["armdn"], "demos": demos_record(demos, demos_path),
                             "run": str(run_dir.absolute()), "variant": cfg.get("variant"), "seeds": n_seeds,

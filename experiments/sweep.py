@@ -244,7 +244,7 @@ def run(config: Config) -> dict[str, Any]:
             for scene in config.scenes:
                 all_demos, _ = load_sweep_demos(scene, protocol, max(config.n_demos), config, console)
                 for n_demos in config.n_demos:
-                    demos = all_demos._replace(**{k: np.asarray(getattr(all_demos, k))[:n_demos] for k in scenes.PER_DEMO})
+                    demos = scenes.first_demos(all_demos, n_demos)
                     max_len = int(np.asarray(demos.lengths).max())
                     for group in scenes.head_groups(config.variants):
                         gname = cell_name({"scene": scene, "variant": "+".join(group), "protocol": protocol,

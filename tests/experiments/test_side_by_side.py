@@ -101,8 +101,8 @@ def test_run_demos_are_the_ones_the_run_was_trained_on(tmp_path):
         side_by_side.Config(run=str(tmp_path))
     with pytest.raises(ValueError, match=r"hsmm_demos: expected 1\.\.50, got 51"):
         side_by_side.Config(run=str(run), hsmm_demos=51)
-    first = side_by_side.first(got, 2)
-    assert len(first.lengths) == 2 and np.array_equal(first.phi, got.phi[:2])
+    first = scenes.first_demos(got, 2)
+    assert all(len(getattr(first, k)) == 2 for k in scenes.PER_DEMO) and np.array_equal(first.phi, got.phi[:2])
 
 
 def test_method_summary_and_its_plot(tmp_path):
