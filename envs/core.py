@@ -132,6 +132,12 @@ class EnvConfig:
         the mode is part of the task description psi).
       protocol: the protocol this config was made for ("random" or "paper"; `envs.make`
         applies the scene's preset, recorded here so result files can name it).
+      solver_iterations, ls_iterations, solver_tolerance: the constraint solver's iteration
+        limit, line-search iteration limit and tolerance (0: the model file's 5, 8 and 1e-8).
+      joint_friction: scale of the joints' dry friction (frictionloss; 1: the model file's,
+        0: none, which also drops its constraint rows from the solver).
+      The physics settings default to the model file's, which every result of the project uses;
+      the others are for measuring what the physics costs (`experiments.studies.physics_budget`).
     """
 
     ctrl_dt: float = 0.025
@@ -147,6 +153,10 @@ class EnvConfig:
     lift_height: float = 0.02
     p_side: float = 0.0
     protocol: str = "random"
+    solver_iterations: int = 0
+    ls_iterations: int = 0
+    solver_tolerance: float = 0.0
+    joint_friction: float = 1.0
 
     @property
     def n_substeps(self) -> int:
@@ -173,10 +183,32 @@ def validate_config(config: EnvConfig) -> None:
         raise ValueError(f"p_side: expected in [0, 1], got {config.p_side}")
     if config.protocol not in PROTOCOLS:
         raise ValueError(f"protocol: expected one of {PROTOCOLS}, got {config.protocol!r}")
+    if not (isinstance(config.solver_iterations, int) and isinstance(config.ls_iterations, int)
+            and config.solver_iterations >= 0 and config.ls_iterations >= 0):
+        raise ValueError(f"solver_iterations, ls_iterations: expected integers >= 0 (0: the model file's), got "
+                         f"{config.solver_iterations!r}, {config.ls_iterations!r}")
+    if not (np.isfinite(config.solver_tolerance) and config.solver_tolerance >= 0):
+        raise ValueError(f"solver_tolerance: expected a finite value >= 0 (0: the model file's), got {config.solver_tolerance}")
+    if not (np.isfinite(config.joint_friction) and config.joint_friction >= 0):
+        raise ValueError(f"joint_friction: expected a finite scale >= 0, got {config.joint_friction}")
     if config.max_batch < 1 or config.naconmax < 0 or config.njmax < 0:
         raise ValueError(f"max_batch, naconmax, njmax: expected >= 1, >= 0, >= 0, got "
                          f"{config.max_batch}, {config.naconmax}, {config.njmax}")
     resolve_impl(config.impl)
+
+
+def apply_physics(m: mujoco.MjModel, config: EnvConfig) -> mujoco.MjModel:
+    """The MjModel `m` with `config`'s physics settings: the time step sim_dt, the solver's
+    limits and tolerance where set, the joints' frictionloss scaled by joint_friction."""
+    m.opt.timestep = config.sim_dt
+    if config.solver_iterations:
+        m.opt.iterations = config.solver_iterations
+    if config.ls_iterations:
+        m.opt.ls_iterations = config.ls_iterations
+    if config.solver_tolerance:
+        m.opt.tolerance = config.solver_tolerance
+    m.dof_frictionloss[:] = m.dof_frictionloss * config.joint_friction
+    return m
 
 
 def check_box(name: str, low, high) -> None:
@@ -237,8 +269,7 @@ class Env:
         validate_config(config)
         self.config = config
         self.impl = resolve_impl(config.impl)
-        m = sawyer.load_model(self.name)
-        m.opt.timestep = config.sim_dt
+        m = apply_physics(sawyer.load_model(self.name), config)
         if self.impl == "warp":
             quiet_warp()  # before put_model, which initialises Warp
         self.mj_model = m

@@ -39,8 +39,9 @@ def _actions(env, n_steps: int) -> np.ndarray:
     return np.concatenate([q, t], axis=1).astype(np.float32)
 
 
-def bench_mjx(scene: str, impl: str, batch: int, n_steps: int, n_runs: int) -> dict[str, Any]:
-    env = envs.make(scene, impl=impl, max_batch=max(batch, 1))
+def bench_mjx(scene: str, impl: str, batch: int, n_steps: int, n_runs: int, **overrides) -> dict[str, Any]:
+    """env-steps/s of `batch` vmapped envs stepping `n_steps` (`overrides`: config fields, e.g. physics)."""
+    env = envs.make(scene, impl=impl, max_batch=max(batch, 1), **overrides)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), batch))
     acts = jnp.asarray(_actions(env, n_steps))
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -177,3 +178,49 @@ def test_same_scene_code_on_both_backends():
     for k in ("qpos", "qvel", "gripper", "ee_pos", "phi"):
         np.testing.assert_allclose(np.asarray(out["jax"].obs[k]), np.asarray(out["warp"].obs[k]), atol=2e-4, err_msg=k)
     np.testing.assert_array_equal(np.asarray(out["jax"].metrics["success"]), np.asarray(out["warp"].metrics["success"]))
+
+
+def test_physics_settings_reach_the_simulator():
+    """sim_dt, the solver's limits and tolerance and the joint friction scale land in the model
+    (checked against the model file), bad values are refused, and a warp env with non-default
+    physics steps as C MuJoCo with the same settings set by hand does (and not as the default)."""
+    file = sawyer.load_model("pick_place")
+    ov = {"sim_dt": 0.0125, "solver_iterations": 3, "ls_iterations": 4, "solver_tolerance": 1e-6, "joint_friction": 0.0}
+    env = envs.make("pick_place", impl="warp", max_batch=1, **ov)
+    m = env.mj_model
+    assert (m.opt.timestep, m.opt.iterations, m.opt.ls_iterations, m.opt.tolerance) == (0.0125, 3, 4, 1e-6)
+    assert env.config.n_substeps == 2 and np.all(m.dof_frictionloss == 0) and np.any(file.dof_frictionloss > 0)
+    half = envs.make("pick_place", impl="warp", max_batch=1, joint_friction=0.5).mj_model
+    np.testing.assert_allclose(half.dof_frictionloss, 0.5 * file.dof_frictionloss)
+    ref = envs.make("pick_place", impl="warp", max_batch=1).mj_model
+    assert (ref.opt.timestep, ref.opt.iterations, ref.opt.ls_iterations, ref.opt.tolerance) == \
+        (file.opt.timestep, file.opt.iterations, file.opt.ls_iterations, file.opt.tolerance)
+    np.testing.assert_array_equal(ref.dof_frictionloss, file.dof_frictionloss)
+    for bad in ({"solver_iterations": -1}, {"ls_iterations": 2.5}, {"solver_tolerance": float("nan")},
+                {"joint_friction": -0.1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            envs.make("pick_place", **bad)
+
+    s = s0 = jax.jit(env.reset)(jax.random.key(2))
+    # small target offsets: no servo saturates (test_same_scene_code_on_both_backends)
+    action = np.concatenate([np.asarray(s.obs["qpos"]) + 0.01 * np.array([1, -1, 1, 1, -1, 1, 1]), [0.3]])
+    step = jax.jit(env.step)
+    for _ in range(4):
+        s = step(s, jnp.asarray(action, jnp.float32))
+
+    def c_mujoco(m):
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(s0.data.qpos)
+        mujoco.mj_forward(m, d)
+        f = sawyer.FINGER_OPEN * (1.0 - action[7])
+        d.ctrl[:] = np.concatenate([np.clip(action[:7], env.ctrl_lo, env.ctrl_hi), [f, f]])
+        for _ in range(4 * int(round(0.025 / m.opt.timestep))):
+            mujoco.mj_step(m, d)
+        return d.qpos[env.arm_qadr]
+
+    by_hand = sawyer.load_model("pick_place")
+    by_hand.opt.timestep, by_hand.opt.iterations, by_hand.opt.ls_iterations, by_hand.opt.tolerance = 0.0125, 3, 4, 1e-6
+    by_hand.dof_frictionloss[:] = 0.0
+    got = np.asarray(s.obs["qpos"])
+    np.testing.assert_allclose(got, c_mujoco(by_hand), atol=1e-5)
+    assert np.abs(got - c_mujoco(sawyer.load_model("pick_place"))).max() > 1e-4

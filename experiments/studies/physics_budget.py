@@ -1,0 +1,172 @@
+"""Study: what the contact scenes' physics can shed, measured against what the experiments need.
+
+    python -m experiments.studies.physics_budget --scenes pick_place stack --episodes 200     # CPU
+    python -m experiments.studies.physics_budget --episodes 1000 --speed true                 # a GPU
+
+For each candidate physics setting (`CANDIDATES`: `envs.EnvConfig`'s sim_dt, solver_iterations,
+ls_iterations, solver_tolerance and joint_friction; "reference" is the model file's, which every
+result of the project uses) and scene it measures:
+
+* fidelity: the scripted expert's success on `--episodes` episodes of the random protocol
+  (target change on; Wilson interval), and the state difference to C MuJoCo: the first
+  `--replay` of those demonstrations, their actions replayed from the same reset state in C
+  MuJoCo (float64) with the reference settings, the largest block-position and arm-joint gap
+  over each demonstration (median and maximum over demonstrations);
+* the solver's work: C MuJoCo's iteration count per physics step on those replays with the
+  candidate's settings (islands off, as MJX solves), the episode mean and the maximum over the
+  replayed episodes, which a vmapped batch pays;
+* with `--speed true` (on a GPU): env-steps/s of the scene at batch 1024 and 8192
+  (`experiments.bench_envs.bench_mjx`, the same moving-arm sweep as `envs_gpu.json`) and of
+  the expert's closed loop, compile time apart, with the reference run in the same process.
+
+Writes `experiments/results/studies/physics_budget_<device>.json` after every candidate (an
+interrupted run keeps what it finished).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import mujoco
+import numpy as np
+
+import envs
+from envs import expert, sawyer
+from envs.core import apply_physics
+from experiments.bench_envs import bench_mjx
+from experiments.bench_harness import device_info, time_fn
+from experiments.studies.solver_iterations import ctrl_of
+from lfd_common import stats
+
+OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
+
+CANDIDATES: dict[str, dict[str, Any]] = {
+    "reference": {},
+    "tolerance 1e-6": {"solver_tolerance": 1e-6},
+    "3 solver iterations": {"solver_iterations": 3},
+    "4 line-search iterations": {"ls_iterations": 4},
+    "no joint friction": {"joint_friction": 0.0},
+    "3 physics steps per control step": {"sim_dt": 0.025 / 3},
+    "2 physics steps per control step": {"sim_dt": 0.0125},
+}
+
+
+def replay_in_c(m: mujoco.MjModel, env, demo: dict[str, np.ndarray], i: int) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos [length, nq] before each action, solver iterations [length * substeps]) of
+    demonstration i's actions replayed in C MuJoCo model `m` from the demonstration's first
+    state (at rest), `env.config.ctrl_dt` per action."""
+    m = copy.copy(m)
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_ISLAND
+    d = mujoco.MjData(m)
+    length = int(demo["length"][i])
+    sub = max(1, int(round(env.config.ctrl_dt / m.opt.timestep)))
+    d.qpos[:] = demo["sim_qpos"][i, 0]
+    mujoco.mj_forward(m, d)
+    qpos, iters = np.zeros((length, m.nq)), np.zeros(length * sub, np.int32)
+    for t in range(length):
+        qpos[t] = d.qpos
+        d.ctrl[:] = ctrl_of(env, demo["action"][i, t])
+        for s in range(sub):
+            mujoco.mj_step(m, d)
+            iters[t * sub + s] = d.solver_niter[0]
+    return qpos, iters
+
+
+def fidelity(scene: str, overrides: dict[str, Any], episodes: int, replay: int, batch: int, seed: int) -> dict[str, Any]:
+    """The expert's success and the gap to reference C MuJoCo under `overrides` (module docstring)."""
+    change = {} if scene == "stack" else {"goal_change_prob": 1.0}
+    env = envs.make(scene, protocol="random", max_batch=batch, **change, **overrides)
+    key, success, first = jax.random.key(seed), [], None
+    t0 = time.perf_counter()
+    for _ in range(-(-episodes // batch)):
+        key, sub = jax.random.split(key)
+        demo = expert.to_numpy(expert.demonstrations(env, sub, batch))
+        success.append(demo["success"])
+        first = demo if first is None else first
+    expert_s = time.perf_counter() - t0
+    success = np.concatenate(success)[:episodes]
+    reference = apply_physics(sawyer.load_model(scene), envs.make(scene).config)
+    cand = env.mj_model
+    free = np.flatnonzero(cand.jnt_type == mujoco.mjtJoint.mjJNT_FREE)
+    block = (cand.jnt_qposadr[free][:, None] + np.arange(3)).ravel()  # every block's position
+    arm = env.arm_qadr
+    gaps_block, gaps_arm, iters = [], [], []
+    for i in range(min(replay, len(first["length"]))):
+        q_ref, _ = replay_in_c(reference, env, first, i)
+        _, it = replay_in_c(cand, env, first, i)
+        q_env = first["sim_qpos"][i, : len(q_ref)]
+        gaps_block.append(np.abs(q_env[:, block] - q_ref[:, block]).max())
+        gaps_arm.append(np.abs(q_env[:, arm] - q_ref[:, arm]).max())
+        iters.append(it)
+    longest = max(len(x) for x in iters)
+    padded = np.stack([np.pad(x, (0, longest - len(x))) for x in iters])
+    k = int(success.sum())
+    return {"expert_success": {"rate": k / len(success), "ci95": list(stats.wilson_interval(k, len(success))),
+                               "n_episodes": int(len(success))},
+            "expert_seconds": expert_s,
+            "gap_to_c_mujoco": {"n_demos": len(gaps_block),
+                                "block_m_median": float(np.median(gaps_block)), "block_m_max": float(np.max(gaps_block)),
+                                "arm_rad_median": float(np.median(gaps_arm)), "arm_rad_max": float(np.max(gaps_arm))},
+            "c_solver_iterations": {"limit": int(cand.opt.iterations),
+                                    "mean_per_step": float(np.concatenate(iters).mean()),
+                                    "batch_max_per_step": float(padded.max(0).mean())},
+            "n_substeps": int(env.config.n_substeps), "backend": env.impl}
+
+
+def expert_speed(scene: str, overrides: dict[str, Any], batch: int, n_runs: int = 3) -> dict[str, Any]:
+    """env-steps/s of the expert's closed loop (plan, IK, physics) at `batch`, compile apart."""
+    env = envs.make(scene, protocol="random", max_batch=batch, **overrides)
+    rec = time_fn(f"{scene} expert", lambda k: expert.demonstrations(env, k, batch).qpos, jax.random.key(0),
+                  n_runs=n_runs, n_warmup=1, jit=False,
+                  sizes={"batch": batch, "horizon": int(env.config.horizon)})
+    rec["env_steps_per_s"] = batch * int(env.config.horizon) / rec["median_s"]
+    return rec
+
+
+def main(argv=None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenes", nargs="+", default=["pick_place", "stack"], choices=envs.core.MANIPULATION)
+    p.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
+    p.add_argument("--episodes", type=int, default=200, help="expert episodes per scene and candidate")
+    p.add_argument("--replay", type=int, default=8, help="demonstrations replayed in C MuJoCo")
+    p.add_argument("--batch", type=int, default=200, help="expert episodes simulated together")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--speed", type=lambda s: s.lower() in ("1", "true", "yes"), default=False,
+                   help="also time the scenes at batch 1024 and 8192 (a GPU)")
+    p.add_argument("--out", default=str(OUT))
+    a = p.parse_args(argv)
+    if a.episodes < 1 or a.replay < 1 or a.batch < 1:
+        p.error(f"--episodes, --replay, --batch: expected >= 1, got {a.episodes}, {a.replay}, {a.batch}")
+    dev = device_info()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tag = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].split()[1].lower()
+    path = out / f"physics_budget_{tag}.json"
+    res: dict[str, Any] = {"device": dev, "args": vars(a), "candidates": {}}
+    for name in a.candidates:
+        ov = CANDIDATES[name]
+        res["candidates"][name] = row = {"overrides": ov, "scenes": {}}
+        for scene in a.scenes:
+            row["scenes"][scene] = r = fidelity(scene, ov, a.episodes, a.replay, a.batch, a.seed)
+            if a.speed:
+                r["speed"] = {str(b): {"sweep": bench_mjx(scene, "jax", b, 100, 5, **ov)["env_steps_per_s"],
+                                       "expert": expert_speed(scene, ov, b)["env_steps_per_s"]} for b in (1024, 8192)}
+            e, g, it = r["expert_success"], r["gap_to_c_mujoco"], r["c_solver_iterations"]
+            print(f"{name:34s} {scene:10s} expert {100 * e['rate']:5.1f}% [{100 * e['ci95'][0]:.1f}, "
+                  f"{100 * e['ci95'][1]:.1f}]  gap to C MuJoCo: block {1e3 * g['block_m_median']:.2f} mm median "
+                  f"({1e3 * g['block_m_max']:.2f} max), arm {g['arm_rad_median']:.2e} rad  C iterations "
+                  f"{it['mean_per_step']:.2f} mean, {it['batch_max_per_step']:.2f} batch max"
+                  + (f"  speed {r['speed']}" if a.speed else ""), flush=True)
+            path.write_text(json.dumps(res, indent=1) + "\n")
+    print(f"wrote {path}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
