@@ -10,7 +10,8 @@
 # Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch[:lr[:options]]]]
 # (variants comma-separated: those of one head train as one program; `--hold-steps`, default 0;
 # the next four default to HIDDEN, STEPS, BATCH, LR; options: more sweep flags as
-# name=value,name=value, e.g. phi-input=fed,feedback=sample); LR, SCHEDULE (constant / cosine), SEEDS,
+# name=value,name=value, e.g. phi-input=fed,feedback=sample; several values joined by +, e.g.
+# how=mean+mode); LR, SCHEDULE (constant / cosine), SEEDS,
 # EPISODES and LRS set the rest; DEMOS names a
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
@@ -56,8 +57,8 @@ if [ "$left" -lt 1 ]; then echo "no time left for the cells (LIMIT=$LIMIT s, dat
 for c in $CELLS; do
   IFS=: read -r p s v n h w k b r o <<< "$c"
   h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}; r=${r:-$LR}
-  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r${o:+-${o//[=,]/-}}"
-  extra=""; for kv in ${o//,/ }; do extra="$extra --${kv%%=*} ${kv#*=}"; done
+  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r${o:+-${o//[=,+]/-}}"
+  extra=""; for kv in ${o//,/ }; do val=${kv#*=}; extra="$extra --${kv%%=*} ${val//+/ }"; done
   { timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
       --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$r" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
       --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
