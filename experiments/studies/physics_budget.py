@@ -12,6 +12,9 @@ result of the project uses) and scene it measures:
   `--replay` of those demonstrations, their actions replayed from the same reset state in C
   MuJoCo (float64) with the reference settings, the largest block-position and arm-joint gap
   over each demonstration (median and maximum over demonstrations);
+* with `--hsmm-episodes N`: the TP-HSMM plan's success (`hsmm.scene_planner.evaluate`,
+  replanned when the target moves) on N episodes of the candidate's physics, the skills learned
+  once per scene from the first 50 reference demonstrations (`hsmm.scenes.learn_skills`);
 * the solver's work: C MuJoCo's iteration count per physics step on those replays with the
   candidate's settings (islands off, as MJX solves), the episode mean and the maximum over the
   replayed episodes, which a vmapped batch pays;
@@ -37,11 +40,13 @@ import mujoco
 import numpy as np
 
 import envs
-from envs import expert, sawyer
+from envs import data, expert, sawyer
 from envs.core import apply_physics
 from experiments.bench_envs import bench_mjx
 from experiments.bench_harness import device_info, time_fn
 from experiments.studies.solver_iterations import ctrl_of
+from hsmm import scene_planner
+from hsmm import scenes as hsmm_scenes
 from lfd_common import stats
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
@@ -106,9 +111,7 @@ def fidelity(scene: str, overrides: dict[str, Any], episodes: int, replay: int, 
         iters.append(it)
     longest = max(len(x) for x in iters)
     padded = np.stack([np.pad(x, (0, longest - len(x))) for x in iters])
-    k = int(success.sum())
-    return {"expert_success": {"rate": k / len(success), "ci95": list(stats.wilson_interval(k, len(success))),
-                               "n_episodes": int(len(success))},
+    return {"expert_success": rate(success),
             "expert_seconds": expert_s,
             "gap_to_c_mujoco": {"n_demos": len(gaps_block),
                                 "block_m_median": float(np.median(gaps_block)), "block_m_max": float(np.max(gaps_block)),
@@ -117,6 +120,28 @@ def fidelity(scene: str, overrides: dict[str, Any], episodes: int, replay: int, 
                                     "mean_per_step": float(np.concatenate(iters).mean()),
                                     "batch_max_per_step": float(padded.max(0).mean())},
             "n_substeps": int(env.config.n_substeps), "backend": env.impl}
+
+
+def rate(success) -> dict[str, Any]:
+    """Success rate with its 95% Wilson interval."""
+    success = np.asarray(success, bool)
+    k = int(success.sum())
+    return {"rate": k / len(success), "ci95": list(stats.wilson_interval(k, len(success))), "n_episodes": int(len(success))}
+
+
+def reference_skills(scene: str, n_demos: int = 50, seed: int = 0):
+    """TP-HSMM skills of `scene` learned from `n_demos` successful reference-physics demonstrations."""
+    demos, _ = data.generate(scene, n_demos, protocol="random", seed=seed, batch=n_demos, only_success=True,
+                             goal_change_prob=1.0 if scene != "stack" else -1.0)
+    return hsmm_scenes.learn_skills(scene, demos)
+
+
+def hsmm_success(scene: str, overrides: dict[str, Any], skills, episodes: int, batch: int, seed: int) -> dict[str, Any]:
+    """The hsmm plan's success on `episodes` random-protocol episodes under `overrides`."""
+    change = {} if scene == "stack" else {"goal_change_prob": 1.0}
+    env = envs.make(scene, protocol="random", max_batch=batch, **change, **overrides)
+    keys = jax.random.split(jax.random.key(seed + 1), episodes)
+    return rate(scene_planner.evaluate(env, skills, keys, "plan", batch=batch).success)
 
 
 def expert_speed(scene: str, overrides: dict[str, Any], batch: int, n_runs: int = 3) -> dict[str, Any]:
@@ -137,23 +162,29 @@ def main(argv=None) -> dict[str, Any]:
     p.add_argument("--replay", type=int, default=8, help="demonstrations replayed in C MuJoCo")
     p.add_argument("--batch", type=int, default=200, help="expert episodes simulated together")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hsmm-episodes", type=int, default=0, help="episodes of the hsmm plan per candidate (0: none)")
     p.add_argument("--speed", type=lambda s: s.lower() in ("1", "true", "yes"), default=False,
                    help="also time the scenes at batch 1024 and 8192 (a GPU)")
     p.add_argument("--out", default=str(OUT))
     a = p.parse_args(argv)
-    if a.episodes < 1 or a.replay < 1 or a.batch < 1:
-        p.error(f"--episodes, --replay, --batch: expected >= 1, got {a.episodes}, {a.replay}, {a.batch}")
+    if a.episodes < 1 or a.replay < 1 or a.batch < 1 or a.hsmm_episodes < 0:
+        p.error(f"--episodes, --replay, --batch, --hsmm-episodes: expected >= 1, >= 1, >= 1, >= 0, got "
+                f"{a.episodes}, {a.replay}, {a.batch}, {a.hsmm_episodes}")
     dev = device_info()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].split()[1].lower()
     path = out / f"physics_budget_{tag}.json"
     res: dict[str, Any] = {"device": dev, "args": vars(a), "candidates": {}}
+    skills = {scene: reference_skills(scene) for scene in a.scenes} if a.hsmm_episodes else {}
     for name in a.candidates:
         ov = CANDIDATES[name]
         res["candidates"][name] = row = {"overrides": ov, "scenes": {}}
         for scene in a.scenes:
             row["scenes"][scene] = r = fidelity(scene, ov, a.episodes, a.replay, a.batch, a.seed)
+            if skills:
+                r["hsmm_plan_success"] = hsmm_success(scene, ov, skills[scene], a.hsmm_episodes,
+                                                      min(a.batch, a.hsmm_episodes), a.seed)
             if a.speed:
                 r["speed"] = {str(b): {"sweep": bench_mjx(scene, "jax", b, 100, 5, **ov)["env_steps_per_s"],
                                        "expert": expert_speed(scene, ov, b)["env_steps_per_s"]} for b in (1024, 8192)}
@@ -162,6 +193,7 @@ def main(argv=None) -> dict[str, Any]:
                   f"{100 * e['ci95'][1]:.1f}]  gap to C MuJoCo: block {1e3 * g['block_m_median']:.2f} mm median "
                   f"({1e3 * g['block_m_max']:.2f} max), arm {g['arm_rad_median']:.2e} rad  C iterations "
                   f"{it['mean_per_step']:.2f} mean, {it['batch_max_per_step']:.2f} batch max"
+                  + (f"  hsmm plan {100 * r['hsmm_plan_success']['rate']:.1f}%" if skills else "")
                   + (f"  speed {r['speed']}" if a.speed else ""), flush=True)
             path.write_text(json.dumps(res, indent=1) + "\n")
     print(f"wrote {path}")
