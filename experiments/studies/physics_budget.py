@@ -42,6 +42,7 @@ import numpy as np
 import envs
 from envs import data, expert, sawyer
 from envs.core import apply_physics
+from experiments import logs
 from experiments.bench_envs import bench_mjx
 from experiments.bench_harness import device_info, time_fn
 from experiments.studies.solver_iterations import ctrl_of
@@ -155,6 +156,17 @@ def expert_speed(scene: str, overrides: dict[str, Any], batch: int, n_runs: int 
 
 
 def main(argv=None) -> dict[str, Any]:
+    """The command line; MJX-Warp's solver-limit warnings counted and reported once (`experiments.logs`)."""
+    logs.quiet_third_party()
+    with logs.filtering() as stdout_filter:
+        res = study(argv)
+        hits = stdout_filter.take()
+    if hits:
+        print(logs.describe(hits, "physics_budget"))
+    return res
+
+
+def study(argv=None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenes", nargs="+", default=["pick_place", "stack"], choices=envs.core.MANIPULATION)
     p.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES))
