@@ -84,10 +84,16 @@ def replay_in_c(m: mujoco.MjModel, env, demo: dict[str, np.ndarray], i: int) -> 
     return qpos, iters
 
 
+def study_env(scene: str, batch: int, overrides: dict[str, Any]):
+    """The scene under the random protocol, the target moved in every pick_place episode (stack
+    has no target move), with the candidate's physics `overrides`."""
+    change = {} if scene == "stack" else {"goal_change_prob": 1.0}
+    return envs.make(scene, protocol="random", max_batch=batch, **change, **overrides)
+
+
 def fidelity(scene: str, overrides: dict[str, Any], episodes: int, replay: int, batch: int, seed: int) -> dict[str, Any]:
     """The expert's success and the gap to reference C MuJoCo under `overrides` (module docstring)."""
-    change = {} if scene == "stack" else {"goal_change_prob": 1.0}
-    env = envs.make(scene, protocol="random", max_batch=batch, **change, **overrides)
+    env = study_env(scene, batch, overrides)
     key, success, first = jax.random.key(seed), [], None
     t0 = time.perf_counter()
     for _ in range(-(-episodes // batch)):
@@ -97,7 +103,7 @@ def fidelity(scene: str, overrides: dict[str, Any], episodes: int, replay: int, 
         first = demo if first is None else first
     expert_s = time.perf_counter() - t0
     success = np.concatenate(success)[:episodes]
-    reference = apply_physics(sawyer.load_model(scene), envs.make(scene).config)
+    reference = apply_physics(sawyer.load_model(scene), envs.default_config(scene))
     cand = env.mj_model
     free = np.flatnonzero(cand.jnt_type == mujoco.mjtJoint.mjJNT_FREE)
     block = (cand.jnt_qposadr[free][:, None] + np.arange(3)).ravel()  # every block's position
@@ -112,7 +118,7 @@ def fidelity(scene: str, overrides: dict[str, Any], episodes: int, replay: int, 
         iters.append(it)
     longest = max(len(x) for x in iters)
     padded = np.stack([np.pad(x, (0, longest - len(x))) for x in iters])
-    return {"expert_success": rate(success),
+    return {"expert_success": stats.success_summary(success),
             "expert_seconds": expert_s,
             "gap_to_c_mujoco": {"n_demos": len(gaps_block),
                                 "block_m_median": float(np.median(gaps_block)), "block_m_max": float(np.max(gaps_block)),
@@ -121,13 +127,6 @@ def fidelity(scene: str, overrides: dict[str, Any], episodes: int, replay: int, 
                                     "mean_per_step": float(np.concatenate(iters).mean()),
                                     "batch_max_per_step": float(padded.max(0).mean())},
             "n_substeps": int(env.config.n_substeps), "backend": env.impl}
-
-
-def rate(success) -> dict[str, Any]:
-    """Success rate with its 95% Wilson interval."""
-    success = np.asarray(success, bool)
-    k = int(success.sum())
-    return {"rate": k / len(success), "ci95": list(stats.wilson_interval(k, len(success))), "n_episodes": int(len(success))}
 
 
 def reference_skills(scene: str, n_demos: int = 50, seed: int = 0):
@@ -139,15 +138,14 @@ def reference_skills(scene: str, n_demos: int = 50, seed: int = 0):
 
 def hsmm_success(scene: str, overrides: dict[str, Any], skills, episodes: int, batch: int, seed: int) -> dict[str, Any]:
     """The hsmm plan's success on `episodes` random-protocol episodes under `overrides`."""
-    change = {} if scene == "stack" else {"goal_change_prob": 1.0}
-    env = envs.make(scene, protocol="random", max_batch=batch, **change, **overrides)
     keys = jax.random.split(jax.random.key(seed + 1), episodes)
-    return rate(scene_planner.evaluate(env, skills, keys, "plan", batch=batch).success)
+    return stats.success_summary(scene_planner.evaluate(study_env(scene, batch, overrides), skills, keys, "plan",
+                                                        batch=batch).success)
 
 
 def expert_speed(scene: str, overrides: dict[str, Any], batch: int, n_runs: int = 3) -> dict[str, Any]:
     """env-steps/s of the expert's closed loop (plan, IK, physics) at `batch`, compile apart."""
-    env = envs.make(scene, protocol="random", max_batch=batch, **overrides)
+    env = study_env(scene, batch, overrides)
     rec = time_fn(f"{scene} expert", lambda k: expert.demonstrations(env, k, batch).qpos, jax.random.key(0),
                   n_runs=n_runs, n_warmup=1, jit=False,
                   sizes={"batch": batch, "horizon": int(env.config.horizon)})
