@@ -60,6 +60,9 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "no joint friction": {"joint_friction": 0.0},
     "3 physics steps per control step": {"sim_dt": 0.025 / 3},
     "2 physics steps per control step": {"sim_dt": 0.0125},
+    "solver limits": {"solver_tolerance": 1e-6, "solver_iterations": 3, "ls_iterations": 4},
+    "solver limits, no joint friction": {"solver_tolerance": 1e-6, "solver_iterations": 3, "ls_iterations": 4,
+                                         "joint_friction": 0.0},
 }
 
 

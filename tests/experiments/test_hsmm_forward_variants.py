@@ -1,0 +1,34 @@
+"""The forward formulations of the HSMM variants study agree with the explicit recursion."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hsmm
+from experiments.studies import hsmm_forward_variants as study
+from tests.helpers import enable_x64
+from tests.hsmm import reference as ref
+
+
+@pytest.mark.parametrize("name", study.VARIANTS)
+def test_variant_matches_explicit_recursion(name):
+    """float64, impossible starts, successors and durations included (-inf entries), a sequence
+    longer than D so that the ring wraps and the shifted messages drop their oldest slot."""
+    rng = np.random.default_rng(3)
+    K, D, T = 4, 7, 30
+    params = hsmm.HSMMParams(*ref.random_params(rng, K, D))
+    ll = rng.normal(size=(T, K)) * 2
+    want = ref.forward_ref(params, ll)
+    with enable_x64():
+        alpha, occ = study.variant_forward(name, hsmm.HSMMParams(*(jnp.asarray(p) for p in params)), jnp.asarray(ll))
+        alpha, occ = np.asarray(alpha), np.asarray(occ)
+    for got, exp in ((alpha, want["log_alpha"]), (occ, want["log_occupancy"])):
+        np.testing.assert_array_equal(np.isfinite(got), np.isfinite(exp))
+        np.testing.assert_allclose(got[np.isfinite(exp)], exp[np.isfinite(exp)], rtol=1e-9, atol=1e-9)
+
+
+def test_unknown_variant_is_a_value_error():
+    with pytest.raises(ValueError, match="variant"):
+        study.run(batch=1, variants=["nope"])
