@@ -13,16 +13,19 @@ Every variant computes `hsmm.forward`'s log alpha and log occupancy of B sequenc
 * "ring_kd_online": ring_kd with each log-sum-exp as one variadic reduction carrying
   (max, scaled sum) pairs, so the messages are read once per weight instead of twice;
 * "shifted", "shifted_kd": the shifted layout (the CPU default), [D, K] and [K, D];
+* "viterbi_ring", "viterbi_ring_kd": the max-product pass of `hsmm.viterbi` (delta, without the
+  backtracking) in the two ring layouts; its gap is to float64 max-product (the same kernel
+  pass with x64 on).
 * "linear": the shifted recursion in the linear domain, messages [K, D] scaled per state
   (sigma_k: M(k, d) = sigma_k * M_lin(k, d), max_d M_lin = 1 after each step), duration weights
   exp(log p): one exponential per state and step instead of two per message. Inexact where a
   weight or message falls below float32's range while it matters; its gap to float64 is recorded.
 
 Each record has the median time (compile apart), the largest |difference| (absolute, and
-relative to max(1, |value|)) of the finite log alpha / occupancy entries to float64 (`bench_hsmm.numpy_forward_vectorised`, on 8 of the
-sequences), and the ratio to the
-ring in the same run. Writes experiments/results/studies/hsmm_forward_variants_<device>.json
-after each variant.
+relative to max(1, |value|)) of the finite log alpha / occupancy entries to float64
+(`bench_hsmm.numpy_forward_vectorised`, on 8 of the sequences), and the ratio to the ring
+(Viterbi: viterbi_ring) in the same run. Writes
+experiments/results/studies/hsmm_forward_variants_<device>.json after each variant.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ from lfd_common.io import write_json_atomic
 
 OUT_DIR = Path(__file__).resolve().parents[1] / "results" / "studies"
 VARIANTS = ("ring", "ring_kd", "ring_kd_online", "shifted", "shifted_kd", "linear")
+# Viterbi's max-product pass (delta_t(k) before the backtracking), in the two ring layouts.
+VITERBI_VARIANTS = ("viterbi_ring", "viterbi_ring_kd")
 
 
 def _lse_online(x: jax.Array, axis: int) -> jax.Array:
@@ -86,7 +91,7 @@ def _ring_kd(p: kernels._Prepared, weights: jax.Array, reduce) -> tuple[jax.Arra
         M = jnp.where(s[None, :] <= tau[:, None], -jnp.inf, W + A[:, None])
         w = lax.dynamic_slice_in_dim(window, jnp.int32(D - 1) - r, D, axis=2)
         red = reduce(M[None] + w, 2)
-        nxt = kernels._lse(red[0][:, None] + p.log_trans, 0)
+        nxt = (kernels._max if reduce is kernels._max else kernels._lse)(red[0][:, None] + p.log_trans, 0)
         c = lax.stop_gradient(kernels._finite_or_zero(jnp.max(nxt)))
         return (W, A, nxt, c, tau), (red, c)
 
@@ -152,6 +157,12 @@ def variant_forward(name: str, params: hsmm.HSMMParams, log_lik: jax.Array) -> t
     """(log alpha [T, K], log occupancy [T, K]) of one complete sequence by variant `name`."""
     T = log_lik.shape[0]
     p = kernels._prepare(params, log_lik, jnp.ones((T,), bool), T)
+    if name in VITERBI_VARIANTS:
+        w = p.log_dur[None]
+        red, c = ((lambda: kernels._ring_scan(p, w, kernels._max)[::2]) if name == "viterbi_ring"
+                  else (lambda: _ring_kd(p, w, kernels._max)))()
+        delta = red[:, 0] + kernels._exclusive_cumsum(c)[:, None]
+        return delta, delta
     if name in ("ring", "shifted"):
         fw = kernels.forward_kernel(params, log_lik, jnp.ones((T,), bool), T, censored=False, layout=name)
         return fw.log_alpha, fw.log_occupancy
@@ -165,7 +176,7 @@ def variant_forward(name: str, params: hsmm.HSMMParams, log_lik: jax.Array) -> t
     elif name == "linear":
         red, c = _linear(p)
     else:
-        raise ValueError(f"variant: expected one of {VARIANTS}, got {name!r}")
+        raise ValueError(f"variant: expected one of {VARIANTS + VITERBI_VARIANTS}, got {name!r}")
     o = kernels._exclusive_cumsum(c)
     return red[:, 0] + o[:, None], red[:, 1] + o[:, None]
 
@@ -183,19 +194,24 @@ def _max_gap(a: np.ndarray, b: np.ndarray, relative: bool = False) -> float:
     return float(np.max(gap))
 
 
-def run(batch: int = 4096, variants: Sequence[str] = VARIANTS, size=bench_hsmm.GPU_SIZE, n_runs: int = 10,
+def run(batch: int = 4096, variants: Sequence[str] = VARIANTS + VITERBI_VARIANTS, size=bench_hsmm.GPU_SIZE, n_runs: int = 10,
         out_dir: Path = OUT_DIR) -> list[dict[str, Any]]:
     """Time each variant at `batch` sequences and compare it to float64; write the JSON after each."""
-    bad = [v for v in variants if v not in VARIANTS]
+    bad = [v for v in variants if v not in VARIANTS + VITERBI_VARIANTS]
     if bad:
-        raise ValueError(f"variants: expected some of {VARIANTS}, got {bad}")
+        raise ValueError(f"variants: expected some of {VARIANTS + VITERBI_VARIANTS}, got {bad}")
     T, K, D = size
     params, _ = bench_hsmm.make_problem(T, K, D)
     rng = np.random.default_rng(1)
     lls = np.stack([bench_hsmm.make_problem(T, K, D, seed=int(s))[1] for s in rng.integers(0, 1 << 30, size=8)])
     x = jnp.asarray(np.resize(lls, (batch, T, K)))
     jp = jax.tree_util.tree_map(jnp.asarray, params)
-    ref = [np.stack(a) for a in zip(*(bench_hsmm.numpy_forward_vectorised(params, l)[:2] for l in lls))]
+    refs = {"forward": [np.stack(a) for a in zip(*(bench_hsmm.numpy_forward_vectorised(params, l)[:2] for l in lls))]}
+    if any(v in VITERBI_VARIANTS for v in variants):
+        with jax.enable_x64(True):
+            p64 = hsmm.HSMMParams(*(jnp.asarray(a, jnp.float64) for a in params))
+            refs["viterbi"] = [np.asarray(a) for a in jax.jit(jax.vmap(
+                functools.partial(variant_forward, "viterbi_ring", p64)))(jnp.asarray(lls, jnp.float64))]
     path = out_dir / f"hsmm_forward_variants_{jax.default_backend()}.json"
     records: list[dict[str, Any]] = []
     for name in variants:
@@ -203,10 +219,12 @@ def run(batch: int = 4096, variants: Sequence[str] = VARIANTS, size=bench_hsmm.G
         rec = bench_harness.time_fn(f"forward {name}", fn, x, n_runs=n_runs, n_warmup=2,
                                     sizes=dict(T=T, K=K, D=D, B=batch), variant=name)
         alpha, occ = (np.asarray(a[:8]) for a in fn(x))
+        ref = [r[: len(alpha)] for r in refs["viterbi" if name in VITERBI_VARIANTS else "forward"]]
         rec["max_gap_to_float64"] = {"log_alpha": _max_gap(alpha, ref[0]), "log_occupancy": _max_gap(occ, ref[1]),
                                      "log_alpha_relative": _max_gap(alpha, ref[0], True),
                                      "log_occupancy_relative": _max_gap(occ, ref[1], True)}
-        base = next((r for r in records if r["variant"] == "ring"), None)
+        base = next((r for r in records if r["variant"] == ("viterbi_ring" if name in VITERBI_VARIANTS else "ring")),
+                    None)
         if base is not None:
             bench_harness.add_ratio(rec, base, key="speedup_vs_ring")
         records.append(rec)
@@ -221,7 +239,7 @@ def run(batch: int = 4096, variants: Sequence[str] = VARIANTS, size=bench_hsmm.G
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=4096)
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS + VITERBI_VARIANTS))
     parser.add_argument("--runs", type=int, default=10)
     parser.add_argument("--out", type=Path, default=OUT_DIR)
     args = parser.parse_args(argv)

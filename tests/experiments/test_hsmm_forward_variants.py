@@ -12,15 +12,20 @@ from tests.helpers import enable_x64
 from tests.hsmm import reference as ref
 
 
-@pytest.mark.parametrize("name", study.VARIANTS)
+@pytest.mark.parametrize("name", study.VARIANTS + study.VITERBI_VARIANTS)
 def test_variant_matches_explicit_recursion(name):
     """float64, impossible starts, successors and durations included (-inf entries), a sequence
-    longer than D so that the ring wraps and the shifted messages drop their oldest slot."""
+    longer than D so that the ring wraps and the shifted messages drop their oldest slot; the
+    Viterbi variants' delta against the explicit max-product."""
     rng = np.random.default_rng(3)
     K, D, T = 4, 7, 30
     params = hsmm.HSMMParams(*ref.random_params(rng, K, D))
     ll = rng.normal(size=(T, K)) * 2
-    want = ref.forward_ref(params, ll)
+    if name in study.VITERBI_VARIANTS:
+        delta = ref.viterbi_ref(params, ll)["delta"]
+        want = {"log_alpha": delta, "log_occupancy": delta}
+    else:
+        want = ref.forward_ref(params, ll)
     with enable_x64():
         alpha, occ = study.variant_forward(name, hsmm.HSMMParams(*(jnp.asarray(p) for p in params)), jnp.asarray(ll))
         alpha, occ = np.asarray(alpha), np.asarray(occ)

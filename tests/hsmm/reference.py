@@ -301,4 +301,4 @@ def viterbi_ref(params, log_lik, mask=None, length=None, censored=False):
         if s > 0:
             k = int(pred[s, k])
         t = s - 1
-    return dict(states=states, log_prob=log_prob)
+    return dict(states=states, log_prob=log_prob, delta=delta)
