@@ -112,7 +112,7 @@ def forward(params: HSMMParams, log_lik: Array, mask: Array | None = None,
       mask: [T] bool, True where xi_t is observed (default all True).
       length: int (may be traced under vmap), 1 <= length <= T; steps >= length are padding.
       censored: if True the last segment may continue past length - 1 (survival S instead of p).
-      layout: how the in-progress segment messages [D, K] are kept from step to step, which
+      layout: how the in-progress segment messages [K, D] are kept from step to step, which
         changes the speed, not the results: "shifted" (moved by one duration slot per step),
         "ring" (a ring buffer, one row written per step: fewer bytes moved, faster on GPUs) or
         "auto" (shifted on CPUs, the ring elsewhere, chosen when the kernel is lowered).

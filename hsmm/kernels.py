@@ -47,7 +47,7 @@ from jax import lax
 Array = jax.Array
 
 # Partial unroll of the forward and Viterbi time scans (fewer loop iterations, compile size
-# independent of T); the posterior's scans, which stack [D, K] messages, run faster without.
+# independent of T); the posterior's scans, which stack [K, D] messages, run faster without.
 _UNROLL = 2
 # How the forward and Viterbi kernels may lay out the in-progress segment messages (the `layout`
 # argument, see `_segment_scan`); the posterior always shifts (it keeps them).
@@ -157,31 +157,31 @@ def _log_survival(log_dur: Array) -> Array:
 
 
 def _log_cumulative(x: Array) -> Array:
-    """[D, K] log sum_{d' <= d} exp x(d', k)."""
-    D = x.shape[0]
+    """[K, D] log sum_{d' <= d} exp x(k, d')."""
+    D = x.shape[1]
     lower = np.tril(np.ones((D, D), bool))  # lower[d, d'] = d' <= d
-    return _lse(jnp.where(lower[:, :, None], x[None, :, :], -jnp.inf), axis=1)
+    return _lse(jnp.where(lower[None], x[:, None, :], -jnp.inf), axis=2)
 
 
 def _shift_in(front: Array, M: Array) -> Array:
-    """[D, K]: row 0 = front, row d = M[d - 1] (the oldest duration slot drops out)."""
-    return jnp.concatenate([front[None, :], M[:-1]], axis=0)
+    """[K, D]: column 0 = front, column d = M[:, d - 1] (the oldest duration slot drops out)."""
+    return jnp.concatenate([front[:, None], M[:, :-1]], axis=1)
 
 
 def _shift_out(R: Array) -> Array:
-    """[D, K]: row d = R[d + 1], last row -inf."""
-    return jnp.concatenate([R[1:], jnp.full_like(R[:1], -jnp.inf)], axis=0)
+    """[K, D]: column d = R[:, d + 1], last column -inf."""
+    return jnp.concatenate([R[:, 1:], jnp.full_like(R[:, :1], -jnp.inf)], axis=1)
 
 
 # ----------------------------------------------------------------------------------------------
-# shared preparation (messages are laid out [D, K]: reductions over durations run along the
-# major axis, which XLA:CPU compiles to fewer, vectorised loops)
+# shared preparation (messages are laid out state-major, [K, D]: reductions over durations run
+# along the minor axis, which is faster on CPUs and GPUs: experiments/studies/hsmm_forward_variants.py)
 
 class _Prepared(NamedTuple):
     log_init: Array  # [K]
     log_trans: Array  # [K, K] (h, k), diagonal -inf
-    log_dur: Array  # [D, K] log p_k(d)
-    log_surv: Array  # [D, K] log S_k(d)
+    log_dur: Array  # [K, D] log p_k(d)
+    log_surv: Array  # [K, D] log S_k(d)
     ll: Array  # [T, K], 0 where unobserved or padding
     length: Array  # [] int32
     valid: Array  # [T] bool, t < length
@@ -199,7 +199,7 @@ def _prepare(params: HSMMParams, log_lik: Array, mask: Array, length: Array) -> 
     valid = jnp.arange(T) < length
     keep = valid & jnp.asarray(mask, bool)
     ll = jnp.where(keep[:, None], jnp.asarray(log_lik, dtype), jnp.zeros((), dtype))
-    return _Prepared(log_init, log_trans, log_dur.T, _log_survival(log_dur).T, ll, length, valid)
+    return _Prepared(log_init, log_trans, log_dur, _log_survival(log_dur), ll, length, valid)
 
 
 def _exclusive_cumsum(c: Array) -> Array:
@@ -215,10 +215,10 @@ Reduce = Callable[[Array, int], Array]  # log-sum-exp (forward) or max (Viterbi)
 class _Scan(NamedTuple):
     """Per-step outputs of a segment scan; a scaled value's true log is it plus o_t = sum_{u<t} c_u.
 
-    red: [T, n, K] reduce_d M_t(k, d) + weights[i, d, k] (alpha for i = 0 with weights log p).
+    red: [T, n, K] reduce_d M_t(k, d) + weights[i, k, d] (alpha for i = 0 with weights log p).
     start: [T, K] log start_t (start_0 = pi, start_t = reduce_h red_{t-1}[0, h] + log a_hk).
     c: [T] the rescaling after step t (max_k of the next start).
-    M: [T, D, K] the messages (only with keep_messages).
+    M: [T, K, D] the messages (only with keep_messages).
     """
 
     red: Array
@@ -229,25 +229,25 @@ class _Scan(NamedTuple):
 
 def _shifted_scan(p: _Prepared, weights: Array, reduce: Reduce, keep_messages: bool = False,
                   unroll: int | None = None) -> _Scan:
-    """Segment recursion with the [D, K] messages shifted by one duration slot per step.
+    """Segment recursion with the [K, D] messages shifted by one duration slot per step.
 
     M_t = shift(M_{t-1}) with start_t in slot 0, plus log b(xi_t) - c_{t-1} in every slot (the
     carry is rescaled lazily: the previous step's c enters this step's shift-and-add, so the
     messages are read and written once per step).
     """
-    D, K = p.log_dur.shape
+    K, D = p.log_dur.shape
     dtype = p.log_dur.dtype
 
     def step(carry, ll_t):
         M, start, c_prev = carry
-        M = _shift_in(start, M) + (ll_t - c_prev)[None, :]
-        red = reduce(M[None] + weights, 1)
+        M = _shift_in(start, M) + (ll_t - c_prev)[:, None]
+        red = reduce(M[None] + weights, 2)
         nxt = reduce(red[0][:, None] + p.log_trans, 0)
         # any c gives the same result (it cancels exactly), so no gradient flows through it
         c = lax.stop_gradient(_finite_or_zero(jnp.max(nxt)))
         return (M, nxt, c), (red, start - c_prev, c, M if keep_messages else None)
 
-    M0 = jnp.full((D, K), -jnp.inf, dtype)
+    M0 = jnp.full((K, D), -jnp.inf, dtype)
     _, out = lax.scan(step, (M0, p.log_init, jnp.zeros((), dtype)), p.ll,
                       unroll=unroll or (1 if keep_messages else _UNROLL))
     return _Scan(*out)
@@ -263,7 +263,7 @@ def _ring_scan(p: _Prepared, weights: Array, reduce: Reduce, unroll: int | None 
     log-likelihood of k at t ends every segment of k covering t: tau(k) = t, slots that started
     at s <= tau(k) are masked, and A(k) restarts at 0 (no -inf enters A or W).
     """
-    D, K = p.log_dur.shape
+    K, D = p.log_dur.shape
     T = p.ll.shape[0]
     dtype = p.ll.dtype
     n_chunks = -(-T // D)
@@ -271,32 +271,33 @@ def _ring_scan(p: _Prepared, weights: Array, reduce: Reduce, unroll: int | None 
     ll = jnp.concatenate([p.ll, jnp.zeros((n_chunks * P - T, K), dtype)]).reshape(n_chunks, P, K)
     ts = jnp.arange(n_chunks * P, dtype=jnp.int32).reshape(n_chunks, P)
     # slot j at step t holds the start s_j = t - ((t - j) mod D), of duration d = t - s_j + 1:
-    # its weight is weights[d - 1] = window[j + D - 1 - t mod D] of the reversed, doubled weights
-    rev = weights[:, ::-1]
-    window = jnp.concatenate([rev, rev], axis=1)  # [n, 2D, K]
+    # its weight is weights[..., d - 1] = window[..., j + D - 1 - t mod D] of the reversed,
+    # doubled weights
+    rev = weights[:, :, ::-1]
+    window = jnp.concatenate([rev, rev], axis=2)  # [n, K, 2D]
     slots = jnp.arange(D, dtype=jnp.int32)
 
     def step(carry, xs):
         W, A, start, c_prev, tau = carry
         t, ll_t = xs
         r = t % D
-        W = lax.dynamic_update_slice(W, (start - A)[None], (r, jnp.int32(0)))
+        W = lax.dynamic_update_slice(W, (start - A)[:, None], (jnp.int32(0), r))
         dead = ll_t == -jnp.inf
         A = jnp.where(dead, jnp.zeros_like(A), A + ll_t - c_prev)
         tau = jnp.where(dead, t, tau)
         s = t - (t - slots) % D
-        M = jnp.where(s[:, None] <= tau[None, :], -jnp.inf, W + A[None])
-        w = lax.dynamic_slice_in_dim(window, jnp.int32(D - 1) - r, D, axis=1)
-        red = reduce(M[None] + w, 1)
+        M = jnp.where(s[None, :] <= tau[:, None], -jnp.inf, W + A[:, None])
+        w = lax.dynamic_slice_in_dim(window, jnp.int32(D - 1) - r, D, axis=2)
+        red = reduce(M[None] + w, 2)
         nxt = reduce(red[0][:, None] + p.log_trans, 0)
         c = lax.stop_gradient(_finite_or_zero(jnp.max(nxt)))
         return (W, A, nxt, c, tau), (red, start - c_prev, c)
 
     def chunk(carry, xs):
         W, A, start, c_prev, tau = carry
-        return lax.scan(step, (W + A[None], jnp.zeros_like(A), start, c_prev, tau), xs, unroll=unroll or _UNROLL)
+        return lax.scan(step, (W + A[:, None], jnp.zeros_like(A), start, c_prev, tau), xs, unroll=unroll or _UNROLL)
 
-    init = (jnp.full((D, K), -jnp.inf, dtype), jnp.zeros((K,), dtype), p.log_init, jnp.zeros((), dtype),
+    init = (jnp.full((K, D), -jnp.inf, dtype), jnp.zeros((K,), dtype), p.log_init, jnp.zeros((), dtype),
             jnp.full((K,), -1, jnp.int32))
     _, out = lax.scan(chunk, init, (ts, ll))
     flat = lambda x: x.reshape((n_chunks * P,) + x.shape[2:])[:T]
@@ -351,14 +352,14 @@ def forward_kernel(params, log_lik, mask, length, censored: bool, layout: str,
 def posterior_kernel(params, log_lik, mask, length, censored: bool) -> Posterior:
     p = _prepare(params, log_lik, mask, length)
     T, K = p.ll.shape
-    D = p.log_dur.shape[0]
+    D = p.log_dur.shape[1]
     dtype = p.ll.dtype
     fw = _shifted_scan(p, p.log_dur[None], _lse, keep_messages=True)
-    alpha, c, Ms = fw.red[:, 0], fw.c, fw.M  # [T, K], [T], [T, D, K]
+    alpha, c, Ms = fw.red[:, 0], fw.c, fw.M  # [T, K], [T], [T, K, D]
     o = _exclusive_cumsum(c)
     last = p.length - 1
     M_last = Ms[last]
-    zs = _lse(M_last + p.log_surv, axis=0) if censored else alpha[last]
+    zs = _lse(M_last + p.log_surv, axis=1) if censored else alpha[last]
     zs = _lse(zs, axis=0)  # log p(data) - o_{L-1}
     ok = zs > -jnp.inf
     zs_safe = jnp.where(ok, zs, jnp.zeros_like(zs))
@@ -371,15 +372,15 @@ def posterior_kernel(params, log_lik, mask, length, censored: bool) -> Posterior
     def step(R, xs):
         t, ll1, c_t, M_t = xs
         w = ll1 - c_t
-        bs = w + R[0]  # scaled log bstart_{t+1}
+        bs = w + R[:, 0]  # scaled log bstart_{t+1}
         beta = _lse(trans_T + bs[:, None], axis=0)
-        R_new = _logaddexp(p.log_dur + beta[None, :], _shift_out(R) + w[None, :])
+        R_new = _logaddexp(p.log_dur + beta[:, None], _shift_out(R) + w[:, None])
         is_last = t == last
         beta = jnp.where(is_last, -zs_safe, beta)
         R_new = jnp.where(is_last, R_last, R_new)
-        return R_new, (_lse(M_t + R_new, axis=0), beta, bs)
+        return R_new, (_lse(M_t + R_new, axis=1), beta, bs)
 
-    R_T = jnp.full((D, K), -jnp.inf, dtype)
+    R_T = jnp.full((K, D), -jnp.inf, dtype)
     R0, (gamma, beta, bs) = lax.scan(step, R_T, (ts, ll_next, c, Ms), reverse=True)
 
     rows = p.valid[:, None]
@@ -387,18 +388,18 @@ def posterior_kernel(params, log_lik, mask, length, censored: bool) -> Posterior
     # Segments of k with duration d ending at e: M_e(d, k) p_k(d) beta_e(k) / p(data).
     ends = (ts < last) if censored else p.valid
     beta = jnp.where(ends[:, None], beta, -jnp.inf)
-    dur = _lse(Ms + p.log_dur[None] + beta[:, None, :], axis=0)
+    dur = _lse(Ms + p.log_dur[None] + beta[:, :, None], axis=0)
     if censored:  # the last segment, observed for d_n steps, counts p_k(d) / S_k(d_n) at d >= d_n
         dur = _logaddexp(dur, _log_cumulative(M_last) - zs_safe + p.log_dur)
     # Transitions h -> k into a segment starting at s = t + 1 <= L - 1.
     starts = (ts < last)[:, None, None]
     trans = _lse(jnp.where(starts, alpha[:, :, None] + p.log_trans[None] + bs[:, None, :], -jnp.inf), axis=0)
-    init = p.log_init + p.ll[0] + R0[0]
+    init = p.log_init + p.ll[0] + R0[:, 0]
     none = jnp.full((), -jnp.inf, dtype)
     return Posterior(
         log_gamma=jnp.where(ok, log_gamma, none),
         log_trans_counts=jnp.where(ok, trans, none),
-        log_dur_counts=jnp.where(ok, dur.T, none),
+        log_dur_counts=jnp.where(ok, dur, none),
         log_init_counts=jnp.where(ok, init, none),
         log_likelihood=zs + o[last],
     )
@@ -412,7 +413,7 @@ def viterbi_kernel(params, log_lik, mask, length, censored: bool, layout: str,
                     unroll: int | None = None) -> ViterbiResult:
     p = _prepare(params, log_lik, mask, length)
     T, K = p.ll.shape
-    D = p.log_dur.shape[0]
+    D = p.log_dur.shape[1]
     dtype = p.ll.dtype
     last = p.length - 1
     ts = jnp.arange(T, dtype=jnp.int32)
@@ -431,7 +432,7 @@ def viterbi_kernel(params, log_lik, mask, length, censored: bool, layout: str,
     # Windows of the last D steps, state-major, padded in front: column t + j <-> step t - D + 1 + j.
     pad = lambda x, v: jnp.concatenate([jnp.full((D - 1,) + x.shape[1:], v, dtype), x]).T
     starts_w, ll_w, c_w = pad(starts, -jnp.inf), pad(p.ll, 0.0), pad(c[:, None], 0.0)[0]
-    dur_p, dur_s = p.log_dur.T, p.log_surv.T  # [K, D]
+    dur_p, dur_s = p.log_dur, p.log_surv  # [K, D]
 
     def best_duration(t, k):
         """argmax_d of log start_{t-d+1}(k) + sum_{u=t-d+1..t} log b_k(xi_u) + log p_k(d) (scaled)."""

@@ -1,4 +1,4 @@
-"""Study: formulations of the HSMM forward recursion, timed against today's kernel in one process.
+"""Study: formulations of the HSMM forward recursion, timed against the kernels in one process.
 
     python -m experiments.studies.hsmm_forward_variants               # a GPU: B = 4096
     python -m experiments.studies.hsmm_forward_variants --batch 8     # a CPU check
@@ -7,15 +7,15 @@ Every variant computes `hsmm.forward`'s log alpha and log occupancy of B sequenc
 (T, K, D) = (500, 20, 100) (the problem of `experiments/bench_hsmm.py`), as
 `jax.jit(jax.vmap(variant))`. Variants:
 
-* "ring": `hsmm.kernels`' ring layout, [D, K] messages (the GPU default, the baseline);
-* "ring_kd": the same ring with the messages state-major, [K, D], so the reductions over
-  durations run along the minor axis;
-* "ring_kd_online": ring_kd with each log-sum-exp as one variadic reduction carrying
+* "ring": `hsmm.kernels`' ring layout (the GPU default, the baseline), its messages
+  state-major, [K, D], so the reductions over durations run along the minor axis;
+* "ring_dk": the same ring with duration-major [D, K] messages, the kernels' layout before;
+* "ring_online": the ring with each log-sum-exp as one variadic reduction carrying
   (max, scaled sum) pairs, so the messages are read once per weight instead of twice;
-* "shifted", "shifted_kd": the shifted layout (the CPU default), [D, K] and [K, D];
-* "viterbi_ring", "viterbi_ring_kd": the max-product pass of `hsmm.viterbi` (delta, without the
-  backtracking) in the two ring layouts; its gap is to float64 max-product (the same kernel
-  pass with x64 on).
+* "shifted", "shifted_dk": the shifted layout (the CPU default), [K, D] and [D, K];
+* "viterbi_ring", "viterbi_ring_dk": the max-product pass of `hsmm.viterbi` (delta, without the
+  backtracking) in the ring, [K, D] and [D, K]; its gap is to float64 max-product (the same
+  kernel pass with x64 on).
 * "linear": the shifted recursion in the linear domain, messages [K, D] scaled per state
   (sigma_k: M(k, d) = sigma_k * M_lin(k, d), max_d M_lin = 1 after each step), duration weights
   exp(log p): one exponential per state and step instead of two per message. Inexact where a
@@ -47,9 +47,9 @@ from hsmm import kernels
 from lfd_common.io import write_json_atomic
 
 OUT_DIR = Path(__file__).resolve().parents[1] / "results" / "studies"
-VARIANTS = ("ring", "ring_kd", "ring_kd_online", "shifted", "shifted_kd", "linear")
+VARIANTS = ("ring", "ring_dk", "ring_online", "shifted", "shifted_dk", "linear")
 # Viterbi's max-product pass (delta_t(k) before the backtracking), in the two ring layouts.
-VITERBI_VARIANTS = ("viterbi_ring", "viterbi_ring_kd")
+VITERBI_VARIANTS = ("viterbi_ring", "viterbi_ring_dk")
 
 
 def _lse_online(x: jax.Array, axis: int) -> jax.Array:
@@ -66,60 +66,62 @@ def _lse_online(x: jax.Array, axis: int) -> jax.Array:
     return jnp.where(s > 0, m + jnp.log(jnp.where(s > 0, s, 1)), -jnp.inf)
 
 
-def _ring_kd(p: kernels._Prepared, weights: jax.Array, reduce) -> tuple[jax.Array, jax.Array]:
-    """`kernels._ring_scan` with [K, D] messages; returns (red [T, n, K], c [T])."""
-    D, K = p.log_dur.shape
+def _ring_dk(p: kernels._Prepared, weights: jax.Array, reduce) -> tuple[jax.Array, jax.Array]:
+    """`kernels._ring_scan` with duration-major [D, K] messages (the kernels' layout before they
+    became state-major); returns (red [T, n, K], c [T])."""
+    K, D = p.log_dur.shape
     T = p.ll.shape[0]
     dtype = p.ll.dtype
     n_chunks = -(-T // D)
     P = -(-T // n_chunks)
     ll = jnp.concatenate([p.ll, jnp.zeros((n_chunks * P - T, K), dtype)]).reshape(n_chunks, P, K)
     ts = jnp.arange(n_chunks * P, dtype=jnp.int32).reshape(n_chunks, P)
-    rev = jnp.swapaxes(weights, 1, 2)[:, :, ::-1]  # [n, K, D] reversed in d
-    window = jnp.concatenate([rev, rev], axis=2)  # [n, K, 2D]
+    rev = jnp.swapaxes(weights, 1, 2)[:, ::-1]  # [n, D, K] reversed in d
+    window = jnp.concatenate([rev, rev], axis=1)  # [n, 2D, K]
     slots = jnp.arange(D, dtype=jnp.int32)
+    next_reduce = kernels._max if reduce is kernels._max else kernels._lse
 
     def step(carry, xs):
         W, A, start, c_prev, tau = carry
         t, ll_t = xs
         r = t % D
-        W = lax.dynamic_update_slice(W, (start - A)[:, None], (jnp.int32(0), r))
+        W = lax.dynamic_update_slice(W, (start - A)[None], (r, jnp.int32(0)))
         dead = ll_t == -jnp.inf
         A = jnp.where(dead, jnp.zeros_like(A), A + ll_t - c_prev)
         tau = jnp.where(dead, t, tau)
         s = t - (t - slots) % D
-        M = jnp.where(s[None, :] <= tau[:, None], -jnp.inf, W + A[:, None])
-        w = lax.dynamic_slice_in_dim(window, jnp.int32(D - 1) - r, D, axis=2)
-        red = reduce(M[None] + w, 2)
-        nxt = (kernels._max if reduce is kernels._max else kernels._lse)(red[0][:, None] + p.log_trans, 0)
+        M = jnp.where(s[:, None] <= tau[None, :], -jnp.inf, W + A[None])
+        w = lax.dynamic_slice_in_dim(window, jnp.int32(D - 1) - r, D, axis=1)
+        red = reduce(M[None] + w, 1)
+        nxt = next_reduce(red[0][:, None] + p.log_trans, 0)
         c = lax.stop_gradient(kernels._finite_or_zero(jnp.max(nxt)))
         return (W, A, nxt, c, tau), (red, c)
 
     def chunk(carry, xs):
         W, A, start, c_prev, tau = carry
-        return lax.scan(step, (W + A[:, None], jnp.zeros_like(A), start, c_prev, tau), xs, unroll=2)
+        return lax.scan(step, (W + A[None], jnp.zeros_like(A), start, c_prev, tau), xs, unroll=2)
 
-    init = (jnp.full((K, D), -jnp.inf, dtype), jnp.zeros((K,), dtype), p.log_init, jnp.zeros((), dtype),
+    init = (jnp.full((D, K), -jnp.inf, dtype), jnp.zeros((K,), dtype), p.log_init, jnp.zeros((), dtype),
             jnp.full((K,), -1, jnp.int32))
     _, (red, c) = lax.scan(chunk, init, (ts, ll))
     flat = lambda x: x.reshape((n_chunks * P,) + x.shape[2:])[:T]
     return flat(red), flat(c)
 
 
-def _shifted_kd(p: kernels._Prepared, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """`kernels._shifted_scan` with [K, D] messages; returns (red [T, n, K], c [T])."""
-    D, K = p.log_dur.shape
-    w = jnp.swapaxes(weights, 1, 2)  # [n, K, D]
+def _shifted_dk(p: kernels._Prepared, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`kernels._shifted_scan` with duration-major [D, K] messages; returns (red [T, n, K], c [T])."""
+    K, D = p.log_dur.shape
+    w = jnp.swapaxes(weights, 1, 2)  # [n, D, K]
 
     def step(carry, ll_t):
         M, start, c_prev = carry
-        M = jnp.concatenate([start[:, None], M[:, :-1]], axis=1) + (ll_t - c_prev)[:, None]
-        red = kernels._lse(M[None] + w, 2)
+        M = jnp.concatenate([start[None], M[:-1]], axis=0) + (ll_t - c_prev)[None]
+        red = kernels._lse(M[None] + w, 1)
         nxt = kernels._lse(red[0][:, None] + p.log_trans, 0)
         c = lax.stop_gradient(kernels._finite_or_zero(jnp.max(nxt)))
         return (M, nxt, c), (red, c)
 
-    init = (jnp.full((K, D), -jnp.inf, p.ll.dtype), p.log_init, jnp.zeros((), p.ll.dtype))
+    init = (jnp.full((D, K), -jnp.inf, p.ll.dtype), p.log_init, jnp.zeros((), p.ll.dtype))
     _, (red, c) = lax.scan(step, init, p.ll, unroll=2)
     return red, c
 
@@ -127,9 +129,9 @@ def _shifted_kd(p: kernels._Prepared, weights: jax.Array) -> tuple[jax.Array, ja
 def _linear(p: kernels._Prepared) -> tuple[jax.Array, jax.Array]:
     """The shifted recursion in the linear domain with per-state scales; returns
     (red [T, 2, K] = log alpha, log occupancy scaled by c, c [T])."""
-    D, K = p.log_dur.shape
+    K, D = p.log_dur.shape
     dtype = p.ll.dtype
-    pw = jnp.exp(jnp.stack([p.log_dur.T, p.log_surv.T]))  # [2, K, D]
+    pw = jnp.exp(jnp.stack([p.log_dur, p.log_surv]))  # [2, K, D]
 
     def step(carry, ll_t):
         M, sigma, start, c_prev = carry  # M [K, D] linear, sigma [K] log scale, start [K] log
@@ -159,20 +161,20 @@ def variant_forward(name: str, params: hsmm.HSMMParams, log_lik: jax.Array) -> t
     p = kernels._prepare(params, log_lik, jnp.ones((T,), bool), T)
     if name in VITERBI_VARIANTS:
         w = p.log_dur[None]
-        red, c = ((lambda: kernels._ring_scan(p, w, kernels._max)[::2]) if name == "viterbi_ring"
-                  else (lambda: _ring_kd(p, w, kernels._max)))()
+        red, c = (kernels._ring_scan(p, w, kernels._max)[::2] if name == "viterbi_ring"
+                  else _ring_dk(p, w, kernels._max))
         delta = red[:, 0] + kernels._exclusive_cumsum(c)[:, None]
         return delta, delta
     if name in ("ring", "shifted"):
         fw = kernels.forward_kernel(params, log_lik, jnp.ones((T,), bool), T, censored=False, layout=name)
         return fw.log_alpha, fw.log_occupancy
     weights = jnp.stack([p.log_dur, p.log_surv])
-    if name == "ring_kd":
-        red, c = _ring_kd(p, weights, kernels._lse)
-    elif name == "ring_kd_online":
-        red, c = _ring_kd(p, weights, _lse_online)
-    elif name == "shifted_kd":
-        red, c = _shifted_kd(p, weights)
+    if name == "ring_dk":
+        red, c = _ring_dk(p, weights, kernels._lse)
+    elif name == "ring_online":
+        red, _, c, _ = kernels._ring_scan(p, weights, _lse_online)
+    elif name == "shifted_dk":
+        red, c = _shifted_dk(p, weights)
     elif name == "linear":
         red, c = _linear(p)
     else:
