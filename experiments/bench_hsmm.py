@@ -14,7 +14,7 @@ and are typed into this script (`REFERENCE_MS`), with the ratio of this run's ji
 to them.
 
 GPU suite: `jax.jit(jax.vmap(kernel))` over B padded sequences at (500, 20, 100), B in
-{1, 256, 4096} (posterior: {1, 256, 1024}, its O(T K D) memory per sequence), as sequences/s;
+{1, 256, 4096} (posterior also 1024; its O(T K D) memory per sequence), as sequences/s;
 with a count of the floating-point operations, transcendentals and bytes of one batch, the
 device's measured ceilings (a copy; fused chains of exponentials and of multiply-adds) and the
 floor time they imply.
@@ -55,7 +55,9 @@ REFERENCE_SOURCE = {
             "run's medians, so they mix two machines and two measurement procedures",
 }
 GPU_SIZE = (500, 20, 100)
-GPU_BATCHES = {"forward": (1, 256, 4096), "viterbi": (1, 256, 4096), "posterior": (1, 256, 1024)}
+GPU_BATCHES = {"forward": (1, 256, 4096), "viterbi": (1, 256, 4096), "posterior": (1, 256, 1024, 4096)}
+# The goals at B = 4096 (seconds): forward, Viterbi and posterior.
+GPU_GOALS_S = {"forward": 0.025, "viterbi": 0.015, "posterior": 0.1}
 # The layout study: the forward and Viterbi kernels with each message layout and scan unroll.
 LAYOUTS = ("shifted", "ring")
 # The layout of the public forward / Viterbi rows (`hsmm.forward(..., layout=...)`; "auto", the
@@ -318,7 +320,7 @@ def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,
         rec.update(counts)
         rec.update(ceilings=ceilings, sequences_per_s=B / rec["median_s"], floor_s=floor, layout=layout_used,
                    unroll=unroll, floor_with_carry_s=floor_carry, fraction_of_floor=floor / rec["median_s"],
-                   goal_s=0.05 if B == 4096 and name != "posterior" else None)
+                   goal_s=GPU_GOALS_S[name] if B == 4096 else None)
         records.append(rec)
         if on_record is not None:
             on_record(records)

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The scale studies on one GPU, as run on the lent machine: the HSMM forward formulations
-# (`experiments.studies.hsmm_forward_variants`), then the physics budget of the contact scenes
+# (`experiments.studies.hsmm_forward_variants`), the HSMM kernels' GPU suite
+# (`experiments.bench_hsmm --suite gpu`), then the physics budget of the contact scenes
 # (`experiments.studies.physics_budget --speed true`) for the candidates in CANDIDATES until
 # LIMIT seconds have passed. Each study writes its JSON after every case, so a run stopped at the
 # limit keeps what it finished; the JSONs and logs go to $OUT (default /tmp/out).
@@ -8,11 +9,11 @@
 #   CANDIDATES="reference|solver limits" SCENES="pick_place" bash experiments/studies/scale_gpu.sh
 #
 # CANDIDATES are `physics_budget.CANDIDATES` names separated by |; STUDIES (default
-# "hsmm physics") picks the studies; EPISODES (1000) and HSMM_EPISODES (1000) the fidelity runs.
+# "hsmm bench physics") picks the studies; EPISODES (1000) and HSMM_EPISODES (1000) the fidelity runs.
 set -u
 OUT=${OUT:-/tmp/out}
 LIMIT=${LIMIT:-570}
-STUDIES=${STUDIES:-hsmm physics}
+STUDIES=${STUDIES:-hsmm bench physics}
 SCENES=${SCENES:-pick_place stack}
 CANDIDATES=${CANDIDATES:-reference|solver limits}
 EPISODES=${EPISODES:-1000}
@@ -29,6 +30,8 @@ left() { echo $(( LIMIT - ($(date +%s) - start) )); }
 for s in $STUDIES; do
   case $s in
     hsmm) timeout "$(left)" python3 -m experiments.studies.hsmm_forward_variants --out "$OUT" 2>&1 | tee "$OUT/hsmm_forward_variants.log" ;;
+    bench) timeout "$(left)" python3 -m experiments.bench_hsmm --suite gpu --out "$OUT" > "$OUT/bench_hsmm.log" 2>&1
+      echo "bench_hsmm rc $?"; grep -E "^\| (forward|viterbi|posterior)" "$OUT/bench_hsmm.log" | cut -c1-160 ;;
     physics)
       IFS='|' read -r -a cands <<< "$CANDIDATES"
       timeout "$(left)" python3 -m experiments.studies.physics_budget --scenes $SCENES --candidates "${cands[@]}" \
