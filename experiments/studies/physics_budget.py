@@ -23,7 +23,8 @@ result of the project uses) and scene it measures:
   the expert's closed loop, compile time apart, with the reference run in the same process.
 
 Writes `experiments/results/studies/physics_budget_<device>.json` after every candidate (an
-interrupted run keeps what it finished).
+interrupted run keeps what it finished); the candidates of an earlier run on the same kind of
+device that this run does not name are kept, each with the arguments it ran with.
 """
 
 from __future__ import annotations
@@ -156,6 +157,19 @@ def expert_speed(scene: str, overrides: dict[str, Any], batch: int, n_runs: int 
     return rec
 
 
+def previous_candidates(path: Path, device: dict[str, Any]) -> dict[str, Any]:
+    """The candidates of an earlier run in `path` on the same kind of device, each with the
+    arguments it ran with (a rerun replaces the candidates it names and keeps the others); {}
+    when there is no such file or it cannot be read."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if doc.get("device", {}).get("device_kind") != device["device_kind"]:
+        return {}
+    return {name: {**row, "args": row.get("args", doc.get("args"))} for name, row in doc.get("candidates", {}).items()}
+
+
 def main(argv=None) -> dict[str, Any]:
     """The command line; MJX-Warp's solver-limit warnings counted and reported once (`experiments.logs`)."""
     logs.quiet_third_party()
@@ -188,11 +202,11 @@ def study(argv=None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     tag = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].split()[1].lower()
     path = out / f"physics_budget_{tag}.json"
-    res: dict[str, Any] = {"device": dev, "args": vars(a), "candidates": {}}
+    res: dict[str, Any] = {"device": dev, "args": vars(a), "candidates": previous_candidates(path, dev)}
     skills = {scene: reference_skills(scene) for scene in a.scenes} if a.hsmm_episodes else {}
     for name in a.candidates:
         ov = CANDIDATES[name]
-        res["candidates"][name] = row = {"overrides": ov, "scenes": {}}
+        res["candidates"][name] = row = {"overrides": ov, "args": vars(a), "scenes": {}}
         for scene in a.scenes:
             row["scenes"][scene] = r = fidelity(scene, ov, a.episodes, a.replay, a.batch, a.seed)
             if skills:

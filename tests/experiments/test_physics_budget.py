@@ -21,3 +21,19 @@ def test_gap_to_c_mujoco_is_small_for_the_reference_and_grows_with_the_time_step
         it = r["c_solver_iterations"]
         assert 0 < it["mean_per_step"] <= it["batch_max_per_step"] <= it["limit"] == 5
         assert r["expert_success"]["n_episodes"] == 2 and 0 <= r["expert_success"]["rate"] <= 1
+
+
+def test_a_rerun_keeps_the_candidates_it_does_not_name(tmp_path):
+    """An earlier file's candidates come back with the arguments they ran with; a file from
+    another kind of device, or one that cannot be read, gives none."""
+    import json
+
+    path = tmp_path / "physics_budget_cpu.json"
+    device = {"device_kind": "cpu"}
+    path.write_text(json.dumps({"device": device, "args": {"episodes": 200},
+                                "candidates": {"reference": {"overrides": {}, "scenes": {}}}}))
+    kept = physics_budget.previous_candidates(path, device)
+    assert kept == {"reference": {"overrides": {}, "scenes": {}, "args": {"episodes": 200}}}
+    assert physics_budget.previous_candidates(path, {"device_kind": "NVIDIA H100 80GB HBM3"}) == {}
+    path.write_text("{not json")
+    assert physics_budget.previous_candidates(path, device) == {}
