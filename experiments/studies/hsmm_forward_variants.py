@@ -79,7 +79,6 @@ def _ring_dk(p: kernels._Prepared, weights: jax.Array, reduce) -> tuple[jax.Arra
     rev = jnp.swapaxes(weights, 1, 2)[:, ::-1]  # [n, D, K] reversed in d
     window = jnp.concatenate([rev, rev], axis=1)  # [n, 2D, K]
     slots = jnp.arange(D, dtype=jnp.int32)
-    next_reduce = kernels._max if reduce is kernels._max else kernels._lse
 
     def step(carry, xs):
         W, A, start, c_prev, tau = carry
@@ -93,7 +92,7 @@ def _ring_dk(p: kernels._Prepared, weights: jax.Array, reduce) -> tuple[jax.Arra
         M = jnp.where(s[:, None] <= tau[None, :], -jnp.inf, W + A[None])
         w = lax.dynamic_slice_in_dim(window, jnp.int32(D - 1) - r, D, axis=1)
         red = reduce(M[None] + w, 1)
-        nxt = next_reduce(red[0][:, None] + p.log_trans, 0)
+        nxt = reduce(red[0][:, None] + p.log_trans, 0)
         c = lax.stop_gradient(kernels._finite_or_zero(jnp.max(nxt)))
         return (W, A, nxt, c, tau), (red, c)
 
