@@ -14,9 +14,11 @@ interrupted sweep keeps what it finished), results.md (the table with 95% Wilson
 for the manipulation scenes how far the episodes got, `envs.stages.task_stages`, and success by
 grasp mode and target move, `envs.stages.success_by`),
 success.png (bars with intervals), examples_<cell>[_<how>].npz (a few trajectories of every
-sweep point for `python -m experiments plot`), and checkpoints/<cell>_<i> (orbax) per sweep
-point, where <cell> is `cell_name`: scene, variant, protocol and demonstration count. With
-several `--how` values every trained model is evaluated once per value.
+sweep point for `python -m experiments plot`), and runs/<cell>/ per trained cell, a `train` run
+folder (config.json, metrics.json, checkpoints/seed_<i>) that `eval --run` and `side-by-side --run`
+read (`save_cell_runs`; <cell> is `cell_name`: scene, variant, protocol and demonstration count,
+and the learning-rate scale when several are swept). With several `--how` values every trained
+model is evaluated once per value.
 """
 
 from __future__ import annotations
@@ -135,6 +137,46 @@ def load_sweep_demos(scene: str, protocol: str, n_demos: int, config: Config, co
 def cell_name(cell: dict[str, Any]) -> str:
     """'<scene>_<variant>_<protocol>_n<demos>': the file-name stem of a cell's checkpoints and examples."""
     return f"{cell['scene']}_{cell['variant']}_{cell.get('protocol', 'random')}_n{cell['n_demos']}"
+
+
+def cell_run_name(cell: dict[str, Any], lr_scale: float, lr_scales: tuple[float, ...]) -> str:
+    """The folder name of a cell's trained models under runs/: `cell_name`, plus `_lrx<scale>`
+    when several learning-rate scales are swept."""
+    return cell_name(cell) + (f"_lrx{lr_scale:g}" if len(lr_scales) > 1 else "")
+
+
+def save_cell_runs(run_dir: Path, config: Config, cell: dict[str, Any], demos, states, loss: np.ndarray,
+                   points: list[tuple[int, Any]], train_s: float) -> list[Path]:
+    """Write one cell's trained models as `train` run folders, one per learning-rate scale:
+    runs/<cell_run_name>/ with config.json (the `train` settings that reproduce it: its scene,
+    variant, protocol, demonstrations and hyperparameters, the learning rate scaled), metrics.json
+    (the dataset hash, loss) and checkpoints/seed_<j> (orbax), so `eval`, `side-by-side` and
+    `bench --checkpoints` read them as they read a `train` run.
+
+    Args:
+      cell: scene, variant, protocol, n_demos.
+      states, loss: the group's seed-stacked TrainState and its [P, n_steps] loss.
+      points: (row in `states`, `armdn.scenes.Point`) of this variant's sweep points.
+    """
+    tcfg = scenes.train_config(cell["variant"], cell["scene"], config.hyper())
+    hyper = dataclasses.asdict(config.hyper())
+    folders = []
+    for lr in sorted({p.lr_scale for _, p in points}, key=config.lr_scales.index):
+        rows = [(i, p.seed) for i, p in points if p.lr_scale == lr]
+        folder = run_dir / "runs" / cell_run_name(cell, lr, config.lr_scales)
+        for i, seed in rows:
+            save_checkpoint(folder / "checkpoints" / f"seed_{seed}", scenes.seed_state(states, i), tcfg)
+        settings = {**cell, "demos": demos_path(config.demos_dir, cell["scene"], cell["protocol"]),
+                    "seeds": len(rows), **hyper, "learning_rate": hyper["learning_rate"] * lr,
+                    "backend": config.backend, "sweep": str(run_dir), "lr_scale": lr}
+        write_json_atomic(folder / "config.json", settings)
+        sel = np.array([i for i, _ in rows])
+        write_json_atomic(folder / "metrics.json", {
+            **cell, "dataset_hash": scenes.dataset_hash(demos), "hyper": {**hyper, "learning_rate": settings["learning_rate"]},
+            "longest_demo": int(np.asarray(demos.lengths).max()), "train_s": train_s,
+            "loss_first": loss[sel, :50].mean(axis=1).tolist(), "loss_last": loss[sel, -50:].mean(axis=1).tolist()})
+        folders.append(folder)
+    return folders
 
 
 def examples_name(cell: dict[str, Any]) -> str:
@@ -257,14 +299,12 @@ def run(config: Config) -> dict[str, Any]:
                                                               mesh=sweep_mesh())
                         train_s = time.perf_counter() - t0
                         rows = {v: [i for i, p in enumerate(gpoints) if p.variant == v] for v in group}
+                        loss = np.asarray(trained.metrics["loss"])
                         if main:
                             for v in group:
-                                vcfg = scenes.train_config(v, scene, config.hyper())
-                                name = cell_name({"scene": scene, "variant": v, "protocol": protocol, "n_demos": n_demos})
-                                for j, i in enumerate(rows[v]):
-                                    save_checkpoint(run_dir / "checkpoints" / f"{name}_{j}",
-                                                      scenes.seed_state(trained.state, i), vcfg)
-                        loss = np.asarray(trained.metrics["loss"])
+                                save_cell_runs(run_dir, config, {"scene": scene, "variant": v, "protocol": protocol,
+                                                                 "n_demos": n_demos}, demos, trained.state, loss,
+                                               [(i, gpoints[i]) for i in rows[v]], train_s)
                         for how in config.how:
                             progress.update(task, description=f"{gname}: evaluating ({how})",
                                             total=len(gpoints) * config.episodes, completed=0)

@@ -90,9 +90,22 @@ def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_dem
     for v in ("ac_lstm_mdn", "lstm_mdn"):
         tcfg = scenes.train_config(v, "reach", cfg.hyper())
         direct = jax.jit(train.make_train(tcfg))(jax.random.key(1), train.data_from_demos(demos, tcfg.model), 0.5)
-        saved, saved_cfg = checkpoint.restore_checkpoint(run_dir / "checkpoints" / f"reach_{v}_random_n4_3")
+        cell_run = run_dir / "runs" / f"reach_{v}_random_n4_lrx0.5"
+        saved, saved_cfg = checkpoint.restore_checkpoint(cell_run / "checkpoints" / "seed_1")
         assert saved_cfg == tcfg
         assert_trees_close(saved.params, direct.state.params, rtol=1e-4, atol=1e-6)
+        # the cell's folder reads as a `train` run: both seeds, its settings, the data it was trained on
+        restored_cfg, states = evaluate.restore_seeds(cell_run)
+        assert restored_cfg == tcfg and np.asarray(states.step).tolist() == [4, 4]
+        assert_trees_close(scenes.seed_state(states, 1).params, direct.state.params, rtol=1e-4, atol=1e-6)
+        settings = json.loads((cell_run / "config.json").read_text())
+        assert (settings["scene"], settings["variant"], settings["n_demos"], settings["seeds"]) == ("reach", v, 4, 2)
+        assert settings["learning_rate"] == pytest.approx(0.5 * cfg.learning_rate)
+        assert settings["demos"] == str(reach_demos / "reach.npz")
+        metrics = json.loads((cell_run / "metrics.json").read_text())
+        assert metrics["dataset_hash"] == scenes.dataset_hash(demos)
+        (cell,) = [c for c in saved_cells if (c["variant"], c["lr_scale"], c["eval_how"]) == (v, 0.5, "mean")]
+        assert metrics["loss_last"] == pytest.approx(cell["loss_last"])
     plots = plot.run(plot.Config(run=str(run_dir)))["plots"]
     assert any(p.endswith("success.png") for p in plots) and any("adaptation_reach" in p for p in plots)
 

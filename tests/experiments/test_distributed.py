@@ -93,8 +93,9 @@ def test_two_process_sweep_equals_one_process_sweep_and_writes_once(reach_demos,
         np.testing.assert_allclose(a["final_dist_cm_median"], b["final_dist_cm_median"], rtol=1e-3)
         assert a["success"]["n_episodes"] == 6
     assert two["device"].startswith("2 x ")  # the mesh spans both processes' devices
-    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == [
-        "reach_ac_lstm_mdn_random_n4_0", "reach_ac_lstm_mdn_random_n4_1"]
+    assert [p.name for p in (run_dir / "runs").iterdir()] == ["reach_ac_lstm_mdn_random_n4"]
+    assert sorted(p.name for p in (run_dir / "runs" / "reach_ac_lstm_mdn_random_n4" / "checkpoints").iterdir()) == [
+        "seed_0", "seed_1"]
     assert {"config.json", "results.json", "results.md", "success.png"} <= {p.name for p in run_dir.iterdir()}
     assert "run folder" in out0 and quiet(out1)
 

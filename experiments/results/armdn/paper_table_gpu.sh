@@ -12,7 +12,8 @@
 # the next four default to HIDDEN, STEPS, BATCH, LR; options: more sweep flags as
 # name=value,name=value, e.g. phi-input=fed,feedback=sample; several values joined by +, e.g.
 # how=mean+mode); LR, SCHEDULE (constant / cosine), SEEDS,
-# EPISODES and LRS set the rest; DEMOS names a
+# EPISODES and LRS set the rest; SIDE=<episodes> adds a side-by-side of every manipulation cell
+# with the hsmm plan (SIDE_HOW: armdn's prediction); DEMOS names a
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
 # summaries and the logs. Deterministic GPU ops (XLA_FLAGS) so a rerun gives the same table.
@@ -63,11 +64,24 @@ for c in $CELLS; do
   } &
 done
 wait
+# SIDE=<episodes>: each manipulation cell's trained models and the hsmm plan on the same episodes
+# (`python -m experiments side-by-side`, prediction SIDE_HOW), in the time left
+if [ "${SIDE:-0}" -gt 0 ]; then
+  for run in "$R"/*/sweep-*/runs/*; do
+    case $(basename "$run") in reach_*) continue ;; esac
+    left=$(( LIMIT - ($(date +%s) - start) - 20 ))
+    [ "$left" -gt 30 ] || { echo "side-by-side $run: no time left"; break; }
+    tag=$(basename "$(dirname "$(dirname "$(dirname "$run")")")")
+    timeout "$left" python3 -m experiments side-by-side --run "$run" --episodes "$SIDE" --batch "$SIDE" \
+      --how "${SIDE_HOW:-mean}" --out "$(dirname "$(dirname "$run")")" > "$L/side_by_side_$tag.log" 2>&1
+    echo "side-by-side $tag rc $?"; grep -E "success" "$L/side_by_side_$tag.log" | tail -3
+  done
+fi
 for d in "$R"/*/sweep-*; do
   [ -f "$d/results.json" ] || continue
   tag=$(basename "$(dirname "$d")")
   mkdir -p "/tmp/pack/$tag"
-  cp "$d"/results.json "$d"/results.md "$d"/config.json "$d"/examples_*.npz "/tmp/pack/$tag/" 2>/dev/null
+  cp "$d"/results.json "$d"/results.md "$d"/config.json "$d"/examples_*.npz "$d"/side_by_side_* "/tmp/pack/$tag/" 2>/dev/null
 done
 mkdir -p /tmp/pack && cp -r "$L" /tmp/pack/
 tar czf "$OUT/table.tar.gz" -C /tmp/pack .
