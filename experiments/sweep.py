@@ -38,7 +38,7 @@ from armdn import evaluation, scenes
 from armdn.scenes import VARIANTS, Hyper
 from armdn.checkpoint import save_checkpoint
 from envs import stages
-from experiments.runs import make_run_dir
+from experiments.runs import make_run_dir, train_metrics
 from lfd_common import stats
 from lfd_common.io import write_json_atomic
 from lfd_common.sharding import is_main_process, maybe_initialize, sweep_mesh
@@ -170,11 +170,8 @@ def save_cell_runs(run_dir: Path, config: Config, cell: dict[str, Any], demos, s
                     "seeds": len(rows), **hyper, "learning_rate": hyper["learning_rate"] * lr,
                     "backend": config.backend, "sweep": str(run_dir), "lr_scale": lr}
         write_json_atomic(folder / "config.json", settings)
-        sel = np.array([i for i, _ in rows])
-        write_json_atomic(folder / "metrics.json", {
-            **cell, "dataset_hash": scenes.dataset_hash(demos), "hyper": {**hyper, "learning_rate": settings["learning_rate"]},
-            "longest_demo": int(np.asarray(demos.lengths).max()), "train_s": train_s,
-            "loss_first": loss[sel, :50].mean(axis=1).tolist(), "loss_last": loss[sel, -50:].mean(axis=1).tolist()})
+        write_json_atomic(folder / "metrics.json", train_metrics(
+            cell, demos, {**hyper, "learning_rate": settings["learning_rate"]}, train_s, loss[[i for i, _ in rows]]))
         folders.append(folder)
     return folders
 

@@ -21,7 +21,7 @@ from rich.console import Console
 import envs
 from armdn import scenes
 from armdn.checkpoint import save_checkpoint
-from experiments.runs import make_run_dir
+from experiments.runs import make_run_dir, train_metrics
 from lfd_common.io import write_json_atomic
 
 
@@ -112,10 +112,8 @@ def run(config: Config) -> dict[str, Any]:
     for i in range(config.seeds):
         save_checkpoint(run_dir / "checkpoints" / f"seed_{i}", scenes.seed_state(result.state, i), tcfg)
     loss = np.asarray(result.metrics["loss"])
-    metrics = {"scene": config.scene, "protocol": config.protocol, "variant": config.variant, "n_demos": n,
-               "dataset_hash": scenes.dataset_hash(demos), "hyper": dataclasses.asdict(config.hyper()),
-               "longest_demo": int(np.asarray(demos.lengths).max()), "train_s": wall,
-               "loss_first": loss[:, :50].mean(axis=1).tolist(), "loss_last": loss[:, -50:].mean(axis=1).tolist()}
+    metrics = train_metrics({"scene": config.scene, "protocol": config.protocol, "variant": config.variant,
+                             "n_demos": n}, demos, dataclasses.asdict(config.hyper()), wall, loss)
     write_json_atomic(run_dir / "metrics.json", metrics)
     png = plot_loss(loss, run_dir / "loss.png", f"{config.variant} on {config.scene} ({n} demos)")
     console.print(f"trained {config.seeds} seeds in {wall:.0f} s; final loss {np.round(metrics['loss_last'], 3).tolist()}")

@@ -71,17 +71,18 @@ if [ "${SIDE:-0}" -gt 0 ]; then
     case $(basename "$run") in reach_*) continue ;; esac
     left=$(( LIMIT - ($(date +%s) - start) - 20 ))
     [ "$left" -gt 30 ] || { echo "side-by-side $run: no time left"; break; }
-    tag=$(basename "$(dirname "$(dirname "$(dirname "$run")")")")
+    name=$(basename "$(dirname "$(dirname "$(dirname "$run")")")")_$(basename "$run")  # <cell tag>_<sweep cell>
     timeout "$left" python3 -m experiments side-by-side --run "$run" --episodes "$SIDE" --batch "$SIDE" \
-      --how "${SIDE_HOW:-mean}" --out "$(dirname "$(dirname "$run")")" > "$L/side_by_side_$tag.log" 2>&1
-    echo "side-by-side $tag rc $?"; grep -E "success" "$L/side_by_side_$tag.log" | tail -3
+      --how "${SIDE_HOW:-mean}" --out "$run" > "$L/side_by_side_$name.log" 2>&1
+    echo "side-by-side $name rc $?"; grep -E "success" "$L/side_by_side_$name.log" | tail -3
   done
 fi
 for d in "$R"/*/sweep-*; do
   [ -f "$d/results.json" ] || continue
   tag=$(basename "$(dirname "$d")")
   mkdir -p "/tmp/pack/$tag"
-  cp "$d"/results.json "$d"/results.md "$d"/config.json "$d"/examples_*.npz "$d"/side_by_side_* "/tmp/pack/$tag/" 2>/dev/null
+  cp "$d"/results.json "$d"/results.md "$d"/config.json "$d"/examples_*.npz "/tmp/pack/$tag/" 2>/dev/null
+  for f in "$d"/runs/*/side_by_side_*; do [ -f "$f" ] && cp "$f" "/tmp/pack/$tag/$(basename "$(dirname "$f")")_$(basename "$f")"; done
 done
 mkdir -p /tmp/pack && cp -r "$L" /tmp/pack/
 tar czf "$OUT/table.tar.gz" -C /tmp/pack .
