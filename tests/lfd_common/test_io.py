@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import zipfile
 
 import numpy as np
 import pytest
@@ -25,10 +26,14 @@ def test_write_json_atomic_round_trip(tmp_path):
     assert oct(path.stat().st_mode & 0o777) == oct(0o644)
 
 
-def test_savez_atomic_round_trip(tmp_path):
-    path = savez_atomic(tmp_path / "d.npz", {"a": np.arange(4)})
+def test_savez_atomic_round_trip_compressed(tmp_path):
+    a = np.tile(np.arange(4.0), 1000)
+    path = savez_atomic(tmp_path / "d.npz", {"a": a})
     with np.load(path) as f:
-        np.testing.assert_array_equal(f["a"], np.arange(4))
+        np.testing.assert_array_equal(f["a"], a)
+    with zipfile.ZipFile(path) as z:
+        assert all(i.compress_type == zipfile.ZIP_DEFLATED for i in z.infolist())
+    assert path.stat().st_size < a.nbytes / 10
 
 
 def test_a_failed_write_leaves_the_old_file_intact(tmp_path):
