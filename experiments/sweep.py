@@ -9,8 +9,8 @@ demonstrations; for each head (`armdn.scenes.head_groups`: the variants of
 (`armdn.scenes.train_group`), sharded over all devices by `lfd_common.sharding.run_sweep` (a
 Mesh over the sweep axis), then evaluates each trained model closed loop on the same
 `--episodes` randomised episodes (goal / target changes, horizons longer than every
-demonstration). Writes to a new run folder: config.json, results.json (after every cell, so an
-interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
+demonstration). Writes to a new run folder: config.json, results.json (after every cell and
+reading, so an interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
 for the manipulation scenes how far the episodes got, `envs.stages.task_stages`, and success by
 grasp mode and target move, `envs.stages.success_by`),
 success.png (bars with intervals), examples_<cell>[_<how>].npz (a few trajectories of every
@@ -347,12 +347,12 @@ def run(config: Config) -> dict[str, Any]:
                                         console.print(f"  stages: {stages.stage_line(cell['stages'])}")
                                     if by := stages.success_by_line(cell["success_by"]):
                                         console.print(f"  success by {by}")
+                            results["wall_s"] = time.perf_counter() - t_start
+                            if main:  # after every reading: a sweep stopped later keeps what it finished
+                                write_json_atomic(run_dir / "results.json", results)
+                                (run_dir / "results.md").write_text(markdown(results))
+                                plot_success(results, run_dir / "success.png")
                         progress.remove_task(task)
-                        results["wall_s"] = time.perf_counter() - t_start
-                        if main:
-                            write_json_atomic(run_dir / "results.json", results)
-                            (run_dir / "results.md").write_text(markdown(results))
-                            plot_success(results, run_dir / "success.png")
     if not main:
         return results
     console.print(markdown(results))

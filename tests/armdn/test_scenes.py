@@ -111,6 +111,29 @@ def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_dem
 
 
 @pytest.mark.slow
+def test_a_sweep_stopped_between_readings_keeps_the_first(reach_demos, tmp_path, monkeypatch):
+    calls = []
+    real_evaluate = sweep.evaluation.evaluate
+
+    def evaluate_then_stop(*args, **kwargs):
+        calls.append(kwargs["how"])
+        if len(calls) > 1:
+            raise KeyboardInterrupt  # as a time limit would stop it
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(sweep.evaluation, "evaluate", evaluate_then_stop)
+    cfg = sweep.Config(scenes=("reach",), variants=("ac_lstm_mdn",), seeds=1, demos_dir=str(reach_demos), n_demos=(4,),
+                       hidden=8, n_components=2, n_steps=2, episodes=2, eval_batch=2, how=("mean", "mode"),
+                       out=str(tmp_path))
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run(cfg)
+    (run_dir,) = tmp_path.glob("sweep-*")
+    saved = json.loads((run_dir / "results.json").read_text())["cells"]
+    assert calls == ["mean", "mode"] and [c["eval_how"] for c in saved] == ["mean"]
+    assert saved[0]["success"]["n_episodes"] == 2 and (run_dir / "results.md").exists()
+
+
+@pytest.mark.slow
 def test_train_then_eval_commands(reach_demos, tmp_path):
     m = experiments.train.run(experiments.train.Config(scene="reach", variant="lstm", demos=str(reach_demos / "reach.npz"), n_demos=3, seeds=2,
                                                        hidden=8, n_steps=3, out=str(tmp_path)))
