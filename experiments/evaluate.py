@@ -29,7 +29,7 @@ from armdn.checkpoint import restore_checkpoint
 from envs import stages
 from experiments.plot import plot_adaptation
 from lfd_common import stats
-from lfd_common.io import write_json_atomic
+from lfd_common.io import savez_atomic, write_json_atomic
 from lfd_common.sharding import is_main_process, maybe_initialize
 
 
@@ -92,7 +92,7 @@ def run(config: Config) -> dict[str, Any]:
     if not main:
         return summary
     write_json_atomic(run_dir / "eval.json", summary)
-    np.savez_compressed(run_dir / "examples.npz", horizon=ev.horizon, **kept)
+    savez_atomic(run_dir / "examples.npz", {"horizon": ev.horizon, **kept})
     png = plot_adaptation(kept["ee_pos"], kept["goal"], run_dir / "adaptation.png",
                           title=f"{scene} {train_cfg['variant']}: gripper path, goal changed mid-episode",
                           longest_demo=summary["longest_demo"], gripper=kept["gripper"])

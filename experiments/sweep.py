@@ -40,7 +40,7 @@ from armdn.checkpoint import save_checkpoint
 from envs import stages
 from experiments.runs import make_run_dir, train_metrics
 from lfd_common import stats
-from lfd_common.io import write_json_atomic
+from lfd_common.io import savez_atomic, write_json_atomic
 from lfd_common.sharding import is_main_process, maybe_initialize, sweep_mesh
 
 
@@ -315,10 +315,10 @@ def run(config: Config) -> dict[str, Any]:
                                 label = examples_name({"scene": scene, "variant": variant, "protocol": protocol,
                                                        "n_demos": n_demos, "eval_how": how})
                                 if main:
-                                    np.savez_compressed(run_dir / f"examples_{label}.npz", horizon=ev.horizon,
-                                                        **{k: v[vrows] for k, v in kept.items()},
-                                                        seed=np.array([gpoints[i].seed for i in vrows]),
-                                                        lr_scale=np.array([gpoints[i].lr_scale for i in vrows]))
+                                    savez_atomic(run_dir / f"examples_{label}.npz",
+                                                 {"horizon": ev.horizon, **{k: v[vrows] for k, v in kept.items()},
+                                                  "seed": np.array([gpoints[i].seed for i in vrows]),
+                                                  "lr_scale": np.array([gpoints[i].lr_scale for i in vrows])})
                                 for lr in config.lr_scales:
                                     sel = [i for i in vrows if gpoints[i].lr_scale == lr]
                                     cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
