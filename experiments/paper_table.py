@@ -9,7 +9,7 @@ mixes two runs of one configuration silently. Writes paper_table.json (every cel
 hyperparameters, protocol, demonstration count and dataset hash, per-seed rates, the pooled
 Wilson interval, the bootstrap interval over seeds and episodes, the task stages, the device),
 paper_table.md (the table as the paper lays it out: variants x scenes, one block per protocol
-and demonstration count), success_vs_demos.png where a cell was run at several demonstration
+and demonstration count; then the seconds of every training program and reading), success_vs_demos.png where a cell was run at several demonstration
 counts, and adaptation_<scene>_<protocol>.png (Fig. 3 style) for the auto-conditioned LSTM-MDN.
 """
 
@@ -163,6 +163,44 @@ def markdown(cells: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def programs(cells: list[dict[str, Any]], where: dict[tuple, Path]) -> list[dict[str, Any]]:
+    """The training programs behind `cells`, each with its seconds: one per run folder, protocol,
+    scene, demonstration count and set of variants trained together (`trained_with`; its seeds and
+    learning-rate scales train in the same program), with `train_s` once and `eval_s` per reading
+    (each reading evaluates the program's variants in one call)."""
+    progs: dict[tuple, dict[str, Any]] = {}
+    for c in sorted(cells, key=cell_id):
+        variants = tuple(c.get("trained_with") or [c["variant"]])
+        key = (str(where[cell_id(c)]), c.get("protocol", "random"), c["scene"], c["n_demos"], variants)
+        p = progs.setdefault(key, {"protocol": key[1], "scene": key[2], "n_demos": key[3], "variants": list(variants),
+                                   "setting": "", "device": c.get("device"), "train_s": c.get("train_s"),
+                                   "eval_s": {}})
+        p["setting"] = max(p["setting"], setting(dict(c, eval_how="mean")), key=len)  # the auto-conditioned options
+        p["eval_s"].setdefault(c.get("eval_how", "mean"), c.get("eval_s"))
+    return list(progs.values())
+
+
+def time_markdown(progs: list[dict[str, Any]]) -> str:
+    """Seconds per training program and reading, and the sum per device. Programs that one GPU
+    call ran side by side overlap in time, so a call's wall time is below the sum of its programs'."""
+    def sec(x):
+        return "–" if x is None else f"{x:.0f}"
+    lines = ["Time (seconds) of each training program and of each reading of its variants (`train_s`, `eval_s`):", "",
+             "| protocol | scene | variants (one program) | demos | training | device | train | evaluation per reading |",
+             "|---|---|---|---|---|---|---|---|"]
+    for p in sorted(progs, key=lambda p: (p["protocol"], p["scene"], str(p["device"]), p["n_demos"], p["setting"])):
+        reads = ", ".join(f"{how} {sec(s)}" for how, s in p["eval_s"].items())
+        lines.append(f"| {p['protocol']} | {p['scene']} | {', '.join(p['variants'])} | {p['n_demos']} | {p['setting']} "
+                     f"| {p['device']} | {sec(p['train_s'])} | {reads} |")
+    lines += ["", "| device | programs | train | evaluation | total |", "|---|---|---|---|---|"]
+    for device in sorted({str(p["device"]) for p in progs}):
+        mine = [p for p in progs if str(p["device"]) == device]
+        train = sum(p["train_s"] or 0.0 for p in mine)
+        ev = sum(s or 0.0 for p in mine for s in p["eval_s"].values())
+        lines.append(f"| {device} | {len(mine)} | {train:.0f} | {ev:.0f} | {train + ev:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     """Success against the number of demonstrations, one line per (protocol, scene, variant,
     training setting, device); the lines are set a little apart along x so that equal rates
@@ -210,10 +248,11 @@ def run(config: Config) -> dict[str, Any]:
     cells, where = gather(config.runs)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
+    progs = programs(cells, where)
     table = {"paper_reference": {"source": "Zhang et al. 2019, real Sawyer; reach / pick_place / stack (%)",
-                                 "rates": PAPER}, "cells": sorted(cells, key=key_of)}
+                                 "rates": PAPER}, "cells": sorted(cells, key=key_of), "programs": progs}
     write_json_atomic(out / "paper_table.json", table)
-    (out / "paper_table.md").write_text(markdown(cells))
+    (out / "paper_table.md").write_text(markdown(cells) + "\n" + time_markdown(progs))
     written = [out / "paper_table.json", out / "paper_table.md"]
     curve = plot_vs_demos(cells, out / "success_vs_demos.png")
     if curve is not None:

@@ -89,3 +89,21 @@ def test_setting_tags_name_size_length_and_device_apart():
     assert paper_table.setting_tag(dict(base, device=None)).endswith("feedbacksample_none")
     floor = dict(base, hyper=dict(base["hyper"], min_scale=0.3))  # file-name characters only
     assert paper_table.setting_tag(floor) == "w64_2000steps_lr0.001_cosine_heldto360steps_sigma_min0.3_feedbacksample_cpu"
+
+
+def test_time_counts_each_training_program_once_and_each_reading_apart(tmp_path):
+    pair = {"trained_with": ["ac_lstm", "lstm"], "train_s": 100.0}
+    _write(tmp_path / "a" / "sweep-1", [
+        dict(_cell("random", "stack", "ac_lstm", 200, [0.5]), **pair, eval_s=10.0),
+        dict(_cell("random", "stack", "lstm", 200, [0.4]), **pair, eval_s=10.0),
+        dict(_cell("random", "stack", "ac_lstm", 200, [0.6]), **pair, eval_s=12.0, eval_how="mode"),
+        dict(_cell("random", "stack", "lstm", 200, [0.3]), **pair, eval_s=12.0, eval_how="mode")])
+    _write(tmp_path / "b" / "sweep-2", [dict(_cell("random", "stack", "lstm_mdn", 200, [0.2]), train_s=50.0, eval_s=7.0)])
+    out = tmp_path / "out"
+    paper_table.run(paper_table.Config(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))
+    progs = json.loads((out / "paper_table.json").read_text())["programs"]
+    assert sorted((p["variants"], p["train_s"], p["eval_s"]) for p in progs) == [
+        (["ac_lstm", "lstm"], 100.0, {"mean": 10.0, "mode": 12.0}), (["lstm_mdn"], 50.0, {"mean": 7.0})]
+    md = (out / "paper_table.md").read_text()
+    assert "| 1 x test | 2 | 150 | 29 | 179 |" in md  # 100 + 50 trained, 10 + 12 + 7 evaluated
+    assert "| random | stack | ac_lstm, lstm | 200 |" in md and "mean 10, mode 12 |" in md
