@@ -17,6 +17,9 @@
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
 # summaries and the logs. Deterministic GPU ops (XLA_FLAGS) so a rerun gives the same table.
+# Time on an H200, to size LIMIT: a 3x256 cell of 200 pick_place demonstrations trains its 3 seeds
+# in about 220 s, each reading of 3 x 1000 episodes takes 40-65 s, a SIDE=500 side-by-side about
+# 135 s; making 500 demonstrations here takes about 60 s (paper_table.md, the time section).
 set -u
 OUT=${OUT:-/tmp/out}
 LIMIT=${LIMIT:-540}            # seconds for the whole script (cells still running are stopped)
