@@ -9,8 +9,9 @@ mixes two runs of one configuration silently. Writes paper_table.json (every cel
 hyperparameters, protocol, demonstration count and dataset hash, per-seed rates, the pooled
 Wilson interval, the bootstrap interval over seeds and episodes, the task stages, the device),
 paper_table.md (the table as the paper lays it out: variants x scenes, one block per protocol
-and demonstration count; then the seconds of every training program and reading), success_vs_demos.png where a cell was run at several demonstration
-counts, and adaptation_<scene>_<protocol>.png (Fig. 3 style) for the auto-conditioned LSTM-MDN.
+and demonstration count; then the seconds of every training program and reading),
+success_vs_demos.png where a cell was run at several demonstration counts, and
+adaptation_<scene>_<protocol>.png (Fig. 3 style) for the auto-conditioned LSTM-MDN.
 """
 
 from __future__ import annotations
