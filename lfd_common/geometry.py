@@ -19,10 +19,14 @@ def _xp(*xs) -> ModuleType:
 
 
 def min_jerk(tau):
-    """s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 on tau clipped to [0, 1]."""
+    """s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 on tau clipped to [0, 1], itself clipped to [0, 1].
+
+    Near tau = 1 float32 rounding puts the polynomial up to 8e-7 above 1; the second clip keeps
+    a profile (and a gripper command interpolated by it) inside [0, 1].
+    """
     xp = _xp(tau)
     tau = xp.clip(tau, 0.0, 1.0)
-    return tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+    return xp.clip(tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau * tau), 0.0, 1.0)
 
 
 def rotation_2d(theta):

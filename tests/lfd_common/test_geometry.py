@@ -22,6 +22,14 @@ def test_min_jerk_profile_and_clipping():
     assert float(geometry.min_jerk(jnp.array(0.5))) == pytest.approx(0.5)
 
 
+def test_min_jerk_stays_in_unit_interval_in_float32():
+    """Every float32 tau near the ends: the rounded polynomial exceeds 1 there unless clipped."""
+    tau = jnp.asarray(np.concatenate([np.linspace(0.99, 1.0, 200001), np.linspace(0.0, 0.01, 20001)]), jnp.float32)
+    s = np.asarray(jax.jit(geometry.min_jerk)(tau))
+    assert s.dtype == np.float32 and s.min() >= 0.0 and s.max() <= 1.0
+    assert np.asarray(jax.jit(geometry.min_jerk)(jnp.float32(1.0))) == 1.0
+
+
 def test_numpy_in_numpy_out_jax_in_jax_out():
     assert isinstance(geometry.yaw_rotation(0.3), np.ndarray)
     assert geometry.yaw_rotation(0.3).dtype == np.float64
