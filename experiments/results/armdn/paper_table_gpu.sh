@@ -57,7 +57,7 @@ if [ "$left" -lt 1 ]; then echo "no time left for the cells (LIMIT=$LIMIT s, dat
 for c in $CELLS; do
   IFS=: read -r p s v n h w k b r o <<< "$c"
   h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}; r=${r:-$LR}
-  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r${o:+-${o//[=,+]/-}}"
+  tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r${o:+-${o//[=,+]/-}}$([ "$LRS" = 1 ] || echo "-lrx${LRS// /-}")"
   extra=""; for kv in ${o//,/ }; do val=${kv#*=}; extra="$extra --${kv%%=*} ${val//+/ }"; done
   { timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
       --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$r" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
