@@ -2,8 +2,9 @@
 # The scale studies on one GPU, as run on the lent machine: the HSMM forward formulations
 # (`experiments.studies.hsmm_forward_variants`), the HSMM kernels' GPU suite
 # (`experiments.bench_hsmm --suite gpu`), then the physics budget of the contact scenes
-# (`experiments.studies.physics_budget --speed true`) for the candidates in CANDIDATES until
-# LIMIT seconds have passed. Each study writes its JSON after every case, so a run stopped at the
+# (`experiments.studies.physics_budget --speed true`) for the candidates in CANDIDATES, and the
+# armdn training program's time against the models it trains (`experiments.studies.program_batching`,
+# STUDIES=programs), until LIMIT seconds have passed. Each study writes its JSON after every case, so a run stopped at the
 # limit keeps what it finished; the JSONs and logs go to $OUT (default /tmp/out).
 #
 #   CANDIDATES="reference|solver limits" SCENES="pick_place" bash experiments/studies/scale_gpu.sh
@@ -34,6 +35,8 @@ for s in $STUDIES; do
         --episodes "$EPISODES" --batch "$EPISODES" --hsmm-episodes "$HSMM_EPISODES" --speed true --out "$OUT" \
         > "$OUT/physics_budget.log" 2>&1
       echo "physics_budget rc $?"; grep -v "^ *$" "$OUT/physics_budget.log" | tail -8 ;;
+    programs) timeout "$(left)" python3 -m experiments.studies.program_batching --hidden ${PROGRAM_HIDDEN:-256} \
+        --out "$OUT" 2>&1 | tee "$OUT/program_batching.log" ;;
     *) echo "unknown study $s" ;;
   esac
 done
