@@ -6,6 +6,8 @@
 #
 #   CELLS="paper:pick_place:ac_lstm_mdn:200 paper:stack:ac_lstm_mdn:200:124" \
 #     bash experiments/results/armdn/paper_table_gpu.sh
+#   CELLS_FILE=experiments/results/armdn/table_cells.txt LIMIT=0 JOBS=4 \
+#     bash experiments/results/armdn/paper_table_gpu.sh     # the whole table, one command
 #
 # Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch[:lr[:options]]]]
 # (variants comma-separated: those of one head train as one program; `--hold-steps`, default 0;
@@ -16,7 +18,11 @@
 # with the hsmm plan (SIDE_HOW: armdn's prediction); DEMOS names a
 # folder of datasets made beforehand (<scene>[_paper].npz; the missing ones are made here). Writes under $OUT (default /tmp/out):
 # table.tar.gz with every cell's results.json / results.md / examples npz, the demonstration
-# summaries and the logs. Deterministic GPU ops (XLA_FLAGS) so a rerun gives the same table.
+# summaries and the logs, and the table itself (`python -m experiments paper-table` of these cells,
+# in table/). CELLS_FILE: the cells one per line (# comments), when CELLS is not set. JOBS: at most
+# this many cells at once (default all). LIMIT=0: no time limit (the lent machine stops a command
+# at 10 minutes; a user's machine need not). Deterministic GPU ops (XLA_FLAGS) so a rerun gives the
+# same table.
 # Time on an H200, to size LIMIT: a 3x256 cell of 200 pick_place demonstrations trains its 3 seeds
 # in about 220 s, each reading of 3 x 1000 episodes takes 40-65 s, a SIDE=500 side-by-side about
 # 135 s; making 500 demonstrations here takes about 60 s (paper_table.md, the time section).
@@ -32,7 +38,12 @@ SCHEDULE=${SCHEDULE:-constant}
 BATCH=${BATCH:-16}
 LRS=${LRS:-1}                  # learning-rate multipliers trained together (--lr-scales), space-separated
 NMAX=${NMAX:-200}
+CELLS=${CELLS:-$( [ -n "${CELLS_FILE:-}" ] && sed 's/#.*//' "$CELLS_FILE" | tr -s ' \n' ' ')}
+[ -n "$CELLS" ] || { echo "no cells: set CELLS or CELLS_FILE"; exit 1; }
+JOBS=${JOBS:-0}                # cells at once; 0: all
 start=$(date +%s)
+# seconds left before LIMIT (less a margin); 0 means no limit (timeout 0 runs without one)
+left() { [ "$LIMIT" -eq 0 ] && echo 0 || echo $(( LIMIT - ($(date +%s) - start) - 20 )); }
 . experiments/gpu_env.sh || exit 1
 D=${DEMOS:-/tmp/demos}; R=/tmp/runs; L=$OUT/logs
 rm -rf "$R" /tmp/pack  # a warm machine keeps /tmp between calls: pack only this call's cells
@@ -52,9 +63,11 @@ done
 wait
 cp "$D"/*.summary.json "$L"/ 2>/dev/null
 
-left=$(( LIMIT - ($(date +%s) - start) - 20 ))
-if [ "$left" -lt 1 ]; then echo "no time left for the cells (LIMIT=$LIMIT s, datasets took $(( $(date +%s) - start )) s)"; exit 1; fi
+if [ "$LIMIT" -gt 0 ] && [ "$(left)" -lt 1 ]; then echo "no time left for the cells (LIMIT=$LIMIT s, datasets took $(( $(date +%s) - start )) s)"; exit 1; fi
 for c in $CELLS; do
+  while [ "$JOBS" -gt 0 ] && [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
+  left=$(left)
+  if [ "$LIMIT" -gt 0 ] && [ "$left" -lt 1 ]; then echo "cell $c: not started, no time left"; continue; fi
   IFS=: read -r p s v n h w k b r o <<< "$c"
   h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}; r=${r:-$LR}
   tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r${o:+-${o//[=,+]/-}}$([ "$LRS" = 1 ] || echo "-lrx${LRS// /-}")"
@@ -72,8 +85,8 @@ wait
 if [ "${SIDE:-0}" -gt 0 ]; then
   for run in "$R"/*/sweep-*/runs/*; do
     case $(basename "$run") in reach_*) continue ;; esac
-    left=$(( LIMIT - ($(date +%s) - start) - 20 ))
-    [ "$left" -gt 30 ] || { echo "side-by-side $run: no time left"; break; }
+    left=$(left)
+    [ "$LIMIT" -eq 0 ] || [ "$left" -gt 30 ] || { echo "side-by-side $run: no time left"; break; }
     name=$(basename "$(dirname "$(dirname "$(dirname "$run")")")")_$(basename "$run")  # <cell tag>_<sweep cell>
     timeout "$left" python3 -m experiments side-by-side --run "$run" --episodes "$SIDE" --batch "$SIDE" \
       --how "${SIDE_HOW:-mean}" --out "$run" > "$L/side_by_side_$name.log" 2>&1
@@ -88,6 +101,8 @@ for d in "$R"/*/sweep-*; do
   for f in "$d"/runs/*/side_by_side_*; do [ -f "$f" ] && cp "$f" "/tmp/pack/$tag/$(basename "$(dirname "$f")")_$(basename "$f")"; done
 done
 mkdir -p /tmp/pack && cp -r "$L" /tmp/pack/
+ls /tmp/pack/*/results.json > /dev/null 2>&1 && python3 -m experiments paper-table --runs /tmp/pack --out /tmp/pack/table \
+  > "/tmp/pack/logs/paper_table.log" 2>&1
 tar czf "$OUT/table.tar.gz" -C /tmp/pack .
 rm -rf "$L"
 grep -h "success" /tmp/pack/logs/sweep_*.log | grep -v "^ *stages" | tail -20
