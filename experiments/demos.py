@@ -10,6 +10,7 @@ envs/data.py's. A summary (success rate, grasp modes, timing) is written beside 
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 from pathlib import Path
 
 from rich.console import Console
@@ -50,6 +51,20 @@ class Config:
             raise ValueError(f"out: expected a .npz path, got {self.out!r}")
 
 
+PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "warp-lang", "numpy")
+
+
+def package_versions() -> dict[str, str | None]:
+    """The installed versions of the packages that compute a dataset (None where absent)."""
+    out: dict[str, str | None] = {}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def generate(config: Config, progress=None):
     """Run the expert as `config` asks (`envs.data.generate`); return (Demos, summary dict)."""
     return data.generate(config.task, config.n, protocol=config.protocol, seed=config.seed, backend=config.backend,
@@ -84,6 +99,7 @@ def run(config: Config) -> dict:
                 console.print(f"[yellow]no mp4: {e}")
         else:
             console.print(f"[yellow]not rendering: {why}")
+    summary["packages"] = package_versions()  # a dataset's floats (and hash) depend on them
     write_json_atomic(Path(config.out).with_suffix(".summary.json"), {"config": dataclasses.asdict(config), **summary})
     console.print(f"wrote {path}: {config.n} demonstrations of {config.task}, expert success "
                   f"{summary['success_rate']:.1%} over {summary['episodes_run']} episodes "

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -43,3 +45,4 @@ def test_tiny_run_writes_a_valid_dataset(tmp_path):
     assert np.all(d.grasp_mode == -1) and d.phi.shape[-1] == 3
     s = json.loads(out.with_suffix(".summary.json").read_text())
     assert s["episodes_run"] == 4 and s["n"] == 3 and 0.0 <= summary["success_rate"] <= 1.0
+    assert s["packages"]["jax"] == jax.__version__ and s["packages"]["mujoco"] == importlib.metadata.version("mujoco")
