@@ -12,8 +12,9 @@ seconds per optimiser step of `train_group` on random sequences of the table's s
 (200 sequences of `--time` steps, pick_place's 21-D state, minibatch `--batch`, the
 auto-conditioned LSTM-MDN with a sample fed back), as the median of `--runs` programs of
 `--steps` steps after a compile and a warm-up (compile apart). Each record has
-`s_per_step`, `s_per_step_per_model` and `vs_one_program` (P programs of the smallest P run one
-after another, divided by this program's time: the speed-up of training together).
+`s_per_step`, `s_per_step_per_model` and `vs_one_program`: the time of P / P0 programs of the
+smallest size P0 run one after another, over this program's time (the speed-up of training
+together).
 Writes experiments/results/studies/program_batching_<device>.json after every case.
 """
 
