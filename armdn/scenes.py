@@ -209,14 +209,21 @@ def group_config(group: Sequence[str], scene: str, hyper: Hyper = Hyper()) -> tr
     return train_config(ac[0] if ac else group[0], scene, hyper)
 
 
-def train_group(group: Sequence[str], scene: str, data: train.TrainData, seeds: Sequence[int],
-                lr_scales: Sequence[float] = (1.0,), hyper: Hyper = Hyper(), mesh=None) -> tuple[list[Point], train.TrainResult]:
-    """Train every (variant, lr scale, seed) point of a head group as one jit(vmap(train)),
-    sharded over the devices (`lfd_common.sharding.run_sweep`).
+class GroupProgram(NamedTuple):
+    """One head group's training as a program: `jax.vmap(fn, in_axes)(*args)` trains every point."""
 
-    Points run variant by variant, then lr scale, then seed; each trains as `train_config(variant)`
-    would alone (the same init and minibatches for a seed). Returns (points, TrainResult with a
-    leading point axis, numpy)."""
+    points: list[Point]
+    fn: Any
+    args: tuple
+    in_axes: tuple
+
+
+def group_program(group: Sequence[str], scene: str, data: train.TrainData, seeds: Sequence[int],
+                  lr_scales: Sequence[float] = (1.0,), hyper: Hyper = Hyper()) -> GroupProgram:
+    """Every (variant, lr scale, seed) point of a head group as one vmappable program: `fn` is
+    `make_train(group_config(...))`, swept over the points' keys, lr scales and auto-conditioning
+    switches, with `data` shared. Points run variant by variant, then lr scale, then seed; each
+    trains as `train_config(variant)` would alone (the same init and minibatches for a seed)."""
     if len(seeds) < 1 or len(lr_scales) < 1 or len(group) < 1:
         raise ValueError("group, seeds, lr_scales: expected at least one each")
     if len({VARIANTS[v][0] for v in group}) != 1:
@@ -225,9 +232,16 @@ def train_group(group: Sequence[str], scene: str, data: train.TrainData, seeds: 
     keys = seed_keys([p.seed for p in points])
     scales = np.array([p.lr_scale for p in points], np.float32)
     self_fed = np.array([VARIANTS[p.variant][1] for p in points])
-    res = run_sweep(train.make_train(group_config(group, scene, hyper)), keys, data, scales, self_fed,
-                    in_axes=(0, None, 0, 0), mesh=mesh)
-    return points, res
+    fn = train.make_train(group_config(group, scene, hyper))
+    return GroupProgram(points, fn, (keys, data, scales, self_fed), (0, None, 0, 0))
+
+
+def train_group(group: Sequence[str], scene: str, data: train.TrainData, seeds: Sequence[int],
+                lr_scales: Sequence[float] = (1.0,), hyper: Hyper = Hyper(), mesh=None) -> tuple[list[Point], train.TrainResult]:
+    """Train `group_program(...)` as one jit(vmap(train)), sharded over the devices
+    (`lfd_common.sharding.run_sweep`). Returns (points, TrainResult with a leading point axis, numpy)."""
+    prog = group_program(group, scene, data, seeds, lr_scales, hyper)
+    return prog.points, run_sweep(prog.fn, *prog.args, in_axes=prog.in_axes, mesh=mesh)
 
 
 def seed_state(states: train.TrainState, i: int) -> train.TrainState:

@@ -17,6 +17,7 @@ checkpoint at step k reproduces the uninterrupted run exactly.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -364,12 +365,14 @@ def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
     return k_init, k_loop
 
 
+@functools.lru_cache(maxsize=32)
 def make_train(config: TrainConfig):
     """train(key, data, lr_scale=1, self_fed=True) -> TrainResult: init and `config.n_steps`
     steps, all jittable, so `jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, data)` is a seed
     sweep, `in_axes=(0, None, 0)` sweeps seeds and learning rates (config.learning_rate *
     lr_scale) together, and `in_axes=(0, None, 0, 0)` also auto-conditioning on / off (v > 0):
-    a self_fed=False point trains as `dataclasses.replace(config, unroll=v=0)` does."""
+    a self_fed=False point trains as `dataclasses.replace(config, unroll=v=0)` does. One function
+    per config (cached), so that jitted sweeps of it compile once."""
     run = make_train_steps(config, config.n_steps)
 
     def train(key: jax.Array, data: TrainData, lr_scale=1.0, self_fed=True) -> TrainResult:

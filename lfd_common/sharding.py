@@ -15,6 +15,7 @@ sweep and the results are gathered to every process.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -113,6 +114,14 @@ def _put(x: Any, sharding: NamedSharding) -> jax.Array:
     return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
 
 
+@functools.lru_cache(maxsize=64)
+def _sweep_program(fn: Callable[..., Any], axes: tuple, out_shardings: NamedSharding | None):
+    """jit(vmap(fn)), one per (fn, in_axes, output sharding): a sweep run again with the same
+    function (e.g. the cached `armdn.train.make_train` of one config) compiles once."""
+    vmapped = jax.vmap(fn, in_axes=axes)
+    return jax.jit(vmapped) if out_shardings is None else jax.jit(vmapped, out_shardings=out_shardings)
+
+
 def run_sweep(
     fn: Callable[..., Any],
     *args: Any,
@@ -143,9 +152,8 @@ def run_sweep(
         raise ValueError("swept arguments: the sweep is empty")
     mesh = sweep_mesh() if mesh is None else mesh
     n_dev = mesh.shape[SWEEP_AXIS]
-    vmapped = jax.vmap(fn, in_axes=axes)
     if n_dev == 1 and jax.process_count() == 1:
-        return jax.tree_util.tree_map(np.asarray, jax.jit(vmapped)(*args))
+        return jax.tree_util.tree_map(np.asarray, _sweep_program(fn, axes, None)(*args))
     padded_n = -(-n // n_dev) * n_dev
     sharded, replicated = NamedSharding(mesh, P(SWEEP_AXIS)), NamedSharding(mesh, P())
     placed = [
@@ -153,7 +161,7 @@ def run_sweep(
         else jax.tree_util.tree_map(lambda x: _put(x, replicated), a)
         for a, ax in zip(args, axes)
     ]
-    out = jax.jit(vmapped, out_shardings=sharded)(*placed)
+    out = _sweep_program(fn, axes, sharded)(*placed)
     if jax.process_count() > 1:
         out = multihost_utils.process_allgather(out, tiled=True)
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], out)

@@ -47,12 +47,9 @@ def random_data(n: int, t: int, scene: str = "pick_place", seed: int = 0) -> tra
 
 def train_program(hyper: scenes.Hyper, points: int, data: train.TrainData):
     """(fn, args): `fn(*args)` trains `points` seeds of the auto-conditioned LSTM-MDN of `hyper`
-    on `data`, the program `armdn.scenes.train_group` runs (jit(vmap(make_train)) over keys, lr
-    scales and the auto-conditioning switch), built once so that only its first call compiles."""
-    config = scenes.group_config(("ac_lstm_mdn",), "pick_place", hyper)
-    program = jax.jit(jax.vmap(train.make_train(config), in_axes=(0, None, 0, 0)))
-    args = (scenes.seed_keys(range(points)), data, jnp.ones(points, jnp.float32), jnp.ones(points, bool))
-    return program, args
+    on `data`: `armdn.scenes.group_program`, jitted once so that only its first call compiles."""
+    prog = scenes.group_program(("ac_lstm_mdn",), "pick_place", data, range(points), (1.0,), hyper)
+    return jax.jit(jax.vmap(prog.fn, in_axes=prog.in_axes)), prog.args
 
 
 def time_program(hidden: int, points: int, steps: int, batch: int, data: train.TrainData, runs: int) -> dict[str, Any]:

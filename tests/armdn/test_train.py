@@ -428,3 +428,10 @@ def test_phi_from_feedback_trains_on_the_data_jacobian():
     np.testing.assert_allclose(run(fed, zero), run(data_cfg, base), rtol=1e-6)
     moved = run(fed, train.prepare_data(base.states, base.lengths, fed, phi_jacobian=jac))
     assert np.all(np.isfinite(moved)) and not np.allclose(moved, run(data_cfg, base))
+
+
+def test_make_train_is_one_function_per_config():
+    """Equal configs give the same function (so a jitted sweep of it compiles once); others do not."""
+    base = _config(n_steps=5)
+    assert train.make_train(base) is train.make_train(dataclasses.replace(base))
+    assert train.make_train(base) is not train.make_train(dataclasses.replace(base, n_steps=6))

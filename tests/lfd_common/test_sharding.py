@@ -70,6 +70,22 @@ def test_single_device_sweep_and_bad_axes():
         run_sweep(lambda a, b: a + b, np.zeros(3), np.zeros(4), in_axes=(0, 0))
 
 
+def test_a_sweep_run_again_with_the_same_function_compiles_once():
+    traces = []
+
+    def f(k, s):
+        traces.append(1)  # runs only while jax traces f
+        return jax.random.normal(k, (3,)) * s
+
+    keys = jax.random.split(jax.random.key(0), 4)
+    first = run_sweep(f, keys, 2.0, in_axes=(0, None))
+    again = run_sweep(f, jax.random.split(jax.random.key(1), 4), 3.0, in_axes=(0, None))
+    assert len(traces) == 1
+    np.testing.assert_allclose(again, np.asarray(jax.vmap(f, in_axes=(0, None))(jax.random.split(jax.random.key(1), 4), 3.0)),
+                               rtol=1e-6)
+    assert not np.allclose(first, again)
+
+
 EXPLICIT = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3"}
 SLURM = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "node[1-2]", "SLURM_NTASKS": "2", "SLURM_PROCID": "1",
          "SLURM_LOCALID": "0"}
