@@ -11,7 +11,8 @@ training schedule:
 
 `train_seeds` trains one variant on one scene's demonstrations for several seeds as one
 `jax.jit(jax.vmap(train))`, sharded over the local devices (`lfd_common.sharding.run_sweep`);
-`train_group` trains the variants of one head together; `train_data` builds a scene's training
+`train_group` trains the variants of one head together, and `train_programs` several such
+programs of one config and data shape (another scene, protocol) as one; `train_data` builds a scene's training
 data for a config (with the Jacobian of phi, `phi_jacobian`, where the config feeds phi back).
 Closed-loop evaluation in the scenes: `armdn.evaluation`.
 """
@@ -210,20 +211,37 @@ def group_config(group: Sequence[str], scene: str, hyper: Hyper = Hyper()) -> tr
 
 
 class GroupProgram(NamedTuple):
-    """One head group's training as a program: `jax.vmap(fn, in_axes)(*args)` trains every point."""
+    """One head group's training: `jax.vmap(make_train(config), in_axes)(*args)` trains every point."""
 
     points: list[Point]
-    fn: Any
+    config: train.TrainConfig
     args: tuple
     in_axes: tuple
 
 
+def held_data(data: train.TrainData, config: train.TrainConfig) -> tuple[train.TrainData, train.TrainConfig]:
+    """(data, config) that train as the given ones do, with the horizon in the config: with
+    hold steps k, `hold_to` = the longest length L + k and the arrays padded or cut to it
+    (`train.hold_to_horizon`); without, the arrays cut to L. Programs of one config then share
+    data of one shape [N, horizon, S] whatever their demonstrations' lengths and hold steps."""
+    lengths = np.asarray(data.lengths)
+    if config.hold_to and config.hold_to < lengths.max():
+        raise ValueError(f"hold_to: expected at least the longest demonstration ({lengths.max()} steps), got {config.hold_to}")
+    horizon = config.hold_to or int(lengths.max()) + config.hold_steps
+    if config.hold_steps:
+        config = dataclasses.replace(config, hold_steps=0, hold_to=horizon)
+    fit = lambda x: None if x is None else np.concatenate(
+        [np.asarray(x), np.zeros((x.shape[0], max(horizon - x.shape[1], 0)) + x.shape[2:], x.dtype)], axis=1)[:, :horizon]
+    return train.TrainData(fit(data.states), lengths.astype(np.int32), fit(data.phi_jacobian)), config
+
+
 def group_program(group: Sequence[str], scene: str, data: train.TrainData, seeds: Sequence[int],
                   lr_scales: Sequence[float] = (1.0,), hyper: Hyper = Hyper()) -> GroupProgram:
-    """Every (variant, lr scale, seed) point of a head group as one vmappable program: `fn` is
-    `make_train(group_config(...))`, swept over the points' keys, lr scales and auto-conditioning
-    switches, with `data` shared. Points run variant by variant, then lr scale, then seed; each
-    trains as `train_config(variant)` would alone (the same init and minibatches for a seed)."""
+    """Every (variant, lr scale, seed) point of a head group as one vmappable program: the
+    training of `group_config(...)` on `held_data(data)`, swept over the points' keys, lr scales
+    and auto-conditioning switches, with the data shared. Points run variant by variant, then lr
+    scale, then seed; each trains as `train_config(variant)` would alone (the same init and
+    minibatches for a seed)."""
     if len(seeds) < 1 or len(lr_scales) < 1 or len(group) < 1:
         raise ValueError("group, seeds, lr_scales: expected at least one each")
     if len({VARIANTS[v][0] for v in group}) != 1:
@@ -232,8 +250,47 @@ def group_program(group: Sequence[str], scene: str, data: train.TrainData, seeds
     keys = seed_keys([p.seed for p in points])
     scales = np.array([p.lr_scale for p in points], np.float32)
     self_fed = np.array([VARIANTS[p.variant][1] for p in points])
-    fn = train.make_train(group_config(group, scene, hyper))
-    return GroupProgram(points, fn, (keys, data, scales, self_fed), (0, None, 0, 0))
+    data, config = held_data(data, group_config(group, scene, hyper))
+    return GroupProgram(points, config, (keys, data, scales, self_fed), (0, None, 0, 0))
+
+
+def program_key(prog: GroupProgram) -> tuple:
+    """Programs of equal keys (one config, data of one shape) train as one (`train_programs`)."""
+    data = prog.args[1]
+    return prog.config, tuple(None if x is None else (tuple(x.shape), str(x.dtype)) for x in data)
+
+
+def merge_programs(progs: Sequence[GroupProgram]) -> list[list[int]]:
+    """The indices of `progs` grouped by `program_key`, in order of first appearance: e.g. one
+    head group on pick_place and on stacking, or on both protocols, of one width, demonstration
+    count and horizon."""
+    groups: dict[tuple, list[int]] = {}
+    for i, p in enumerate(progs):
+        groups.setdefault(program_key(p), []).append(i)
+    return list(groups.values())
+
+
+def train_programs(progs: Sequence[GroupProgram], mesh=None) -> list[train.TrainResult]:
+    """Train programs of one `program_key` as one jit(vmap(train)) sharded over the devices
+    (`lfd_common.sharding.run_sweep`), each point on its own program's data (one program alone:
+    the data shared). Returns each program's TrainResult (leading point axis, numpy); each equals
+    the program trained alone."""
+    if not progs:
+        raise ValueError("progs: expected at least one program")
+    if len({program_key(p) for p in progs}) != 1:
+        raise ValueError("progs: expected programs of one config and data shape (`merge_programs` groups them)")
+    fn = train.make_train(progs[0].config)
+    if len(progs) == 1:
+        return [run_sweep(fn, *progs[0].args, in_axes=progs[0].in_axes, mesh=mesh)]
+    sizes = [len(p.points) for p in progs]
+    per_point = [train.TrainData(*(None if x is None else np.broadcast_to(np.asarray(x), (n,) + x.shape)
+                                   for x in p.args[1])) for p, n in zip(progs, sizes)]
+    data = jax.tree.map(lambda *xs: np.concatenate(xs), *per_point)
+    keys = jnp.concatenate([p.args[0] for p in progs])
+    scales, self_fed = (np.concatenate([p.args[i] for p in progs]) for i in (2, 3))
+    res = run_sweep(fn, keys, data, scales, self_fed, in_axes=(0, 0, 0, 0), mesh=mesh)
+    bounds = np.cumsum([0] + sizes)
+    return [jax.tree.map(lambda x: x[a:b], res) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 def train_group(group: Sequence[str], scene: str, data: train.TrainData, seeds: Sequence[int],
@@ -241,7 +298,7 @@ def train_group(group: Sequence[str], scene: str, data: train.TrainData, seeds: 
     """Train `group_program(...)` as one jit(vmap(train)), sharded over the devices
     (`lfd_common.sharding.run_sweep`). Returns (points, TrainResult with a leading point axis, numpy)."""
     prog = group_program(group, scene, data, seeds, lr_scales, hyper)
-    return prog.points, run_sweep(prog.fn, *prog.args, in_axes=prog.in_axes, mesh=mesh)
+    return prog.points, train_programs([prog], mesh)[0]
 
 
 def seed_state(states: train.TrainState, i: int) -> train.TrainState:

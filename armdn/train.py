@@ -55,6 +55,10 @@ class TrainConfig:
     hold_steps: int = dataclasses.field(default=0, metadata={
         "help": "training sequences go on to the longest demonstration's length + hold_steps, each with its final "
                 "state held still (`hold_at_end`), so the model learns to stay at rest once the task is done"})
+    hold_to: int = dataclasses.field(default=0, metadata={
+        "help": "if > 0, training sequences go on to this many steps instead (at least the longest demonstration), "
+                "each held still (`hold_to_horizon`): the same training as hold_steps = hold_to - the longest "
+                "length, with data of one shape whatever the demonstrations' lengths"})
 
     def __post_init__(self):
         if self.unroll.phi_input == "fed" and self.model.predict != "control":
@@ -62,6 +66,10 @@ class TrainConfig:
                              "not predicted)")
         check_int("TrainConfig.batch_size", self.batch_size, low=1)
         check_int("TrainConfig.hold_steps", self.hold_steps, low=0)
+        check_int("TrainConfig.hold_to", self.hold_to, low=0)
+        if self.hold_steps and self.hold_to:
+            raise ValueError(f"TrainConfig: hold_steps ({self.hold_steps}) and hold_to ({self.hold_to}) are two ways "
+                             "to set one horizon: set one of them")
         check_int("TrainConfig.n_steps", self.n_steps, low=0)
         if not 0.0 <= self.nll_beta <= 1.0:
             raise ValueError(f"TrainConfig.nll_beta: expected in [0, 1], got {self.nll_beta!r}")
@@ -231,6 +239,21 @@ def hold_at_end(data: TrainData, n_steps: int, n_dq: int) -> TrainData:
     return TrainData(jnp.where(held, last[:, None, :], states), jnp.full_like(data.lengths, horizon), jac)
 
 
+def hold_to_horizon(data: TrainData, horizon: int, n_dq: int) -> TrainData:
+    """Every demonstration held at rest to `horizon` steps (static, >= every length): rows
+    length .. horizon - 1 are its last state with delta q = 0, as in `hold_at_end`; the arrays are
+    cut or padded to `horizon` steps and every length becomes it (jittable). Equals the first
+    `horizon` rows of `hold_at_end(data, horizon - max(lengths))`."""
+    N, T, S = data.states.shape
+    pad = lambda x: jnp.concatenate([x, jnp.zeros((N, max(horizon - T, 0)) + x.shape[2:], x.dtype)], axis=1)[:, :horizon]
+    held = ~valid_mask(data.lengths, horizon)[..., None]
+    last = data.states[jnp.arange(N), data.lengths - 1].at[:, :n_dq].set(0.0)
+    jac = data.phi_jacobian
+    if jac is not None:
+        jac = jnp.where(held[..., None], jac[jnp.arange(N), data.lengths - 1][:, None], pad(jac))
+    return TrainData(jnp.where(held, last[:, None, :], pad(data.states)), jnp.full_like(data.lengths, horizon), jac)
+
+
 def fit_normalizer(data: TrainData, min_std: float | jax.Array = 1e-3) -> model.Normalizer:
     """Mean and std of each state entry over the valid steps; std floored at `min_std` (a
     scalar, or [S] per entry), and set to 1 where an entry is (nearly) constant, so one-hot task
@@ -338,7 +361,8 @@ def make_train_step(config: TrainConfig):
 
 def make_train_steps(config: TrainConfig, n_steps: int):
     """run(state, data, loop_key) -> TrainResult: `n_steps` steps in one `lax.scan`, from
-    `state.step` on, on `data` held at rest to its longest length + `config.hold_steps` (`hold_at_end`);
+    `state.step` on, on `data` held at rest to its longest length + `config.hold_steps` (`hold_at_end`)
+    or to `config.hold_to` steps (`hold_to_horizon`); the normaliser of `init_state` is fit before;
     step k draws its minibatch and feedback noise from fold_in(loop_key, k)."""
     train_step = make_train_step(config)
     n_steps = check_int("n_steps", n_steps, low=0)
@@ -351,7 +375,10 @@ def make_train_steps(config: TrainConfig, n_steps: int):
         return train_step(state, data.states[idx], data.lengths[idx], k_step, lr_scale, self_fed, jac)
 
     def run(state: TrainState, data: TrainData, loop_key: jax.Array, lr_scale=1.0, self_fed=True) -> TrainResult:
-        data = hold_at_end(data, config.hold_steps, config.model.n_dq)
+        if config.hold_to:
+            data = hold_to_horizon(data, config.hold_to, config.model.n_dq)
+        else:
+            data = hold_at_end(data, config.hold_steps, config.model.n_dq)
         state, metrics = jax.lax.scan(lambda s, _: one(s, data, loop_key, lr_scale, self_fed), state, None,
                                       length=n_steps)
         return TrainResult(state, metrics)

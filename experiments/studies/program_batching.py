@@ -49,7 +49,7 @@ def train_program(hyper: scenes.Hyper, points: int, data: train.TrainData):
     """(fn, args): `fn(*args)` trains `points` seeds of the auto-conditioned LSTM-MDN of `hyper`
     on `data`: `armdn.scenes.group_program`, jitted once so that only its first call compiles."""
     prog = scenes.group_program(("ac_lstm_mdn",), "pick_place", data, range(points), (1.0,), hyper)
-    return jax.jit(jax.vmap(prog.fn, in_axes=prog.in_axes)), prog.args
+    return jax.jit(jax.vmap(train.make_train(prog.config), in_axes=prog.in_axes)), prog.args
 
 
 def time_program(hidden: int, points: int, steps: int, batch: int, data: train.TrainData, runs: int) -> dict[str, Any]:

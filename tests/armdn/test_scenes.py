@@ -67,6 +67,42 @@ def test_a_group_trains_each_point_as_its_variant_alone(reach_demos):
         assert_trees_close(scenes.seed_state(res.state, i).params, alone.state.params, rtol=1e-4, atol=1e-6)
 
 
+def _sequences(n, t, lengths, seed):
+    """n random pick_place-sized sequences padded to t steps, with the given lengths."""
+    dims = scenes.envs.state_dims("pick_place")
+    s = 7 + 1 + dims["n_phi"] + dims["n_psi"]
+    states = np.random.default_rng(seed).normal(size=(n, t, s)).astype(np.float32)
+    return train.TrainData(states, np.asarray(lengths, np.int32))
+
+
+def test_programs_of_two_scenes_train_as_one_and_each_as_alone():
+    """pick_place held 5 steps and stacking held 3 steps past longer demonstrations reach one
+    horizon (14): their programs merge into one, and each point equals its variant trained alone
+    on its own data with its own hold steps (hold_at_end inside the program, the padding kept)."""
+    a = _sequences(4, 12, [9, 7, 9, 8], 0)     # longest 9 + 5 = 14
+    b = _sequences(4, 11, [11, 10, 6, 11], 1)  # longest 11 + 3 = 14
+    hyp_a = scenes.Hyper(hidden=8, n_components=2, n_steps=3, batch_size=2, hold_steps=5, feedback="sample")
+    hyp_b = scenes.Hyper(hidden=8, n_components=2, n_steps=3, batch_size=2, hold_steps=3, feedback="sample")
+    group = ("lstm_mdn", "ac_lstm_mdn")
+    progs = [scenes.group_program(group, "pick_place", a, [0, 1], (1.0,), hyp_a),
+             scenes.group_program(group, "stack", b, [2], (1.0, 0.5), hyp_b),
+             scenes.group_program(group, "stack", b, [0], (1.0,), scenes.Hyper(hidden=8, n_components=2, n_steps=3))]
+    assert scenes.merge_programs(progs) == [[0, 1], [2]]
+    assert progs[0].args[1].states.shape == (4, 14, 21)
+    merged = scenes.train_programs(progs[:2])
+    for prog, res, data, hyper, scene in zip(progs, merged, (a, b), (hyp_a, hyp_b), ("pick_place", "stack")):
+        assert np.asarray(res.metrics["loss"]).shape == (len(prog.points), 3)
+        for i, (v, lr, seed) in enumerate(prog.points):
+            alone = jax.jit(train.make_train(scenes.train_config(v, scene, hyper)))(jax.random.key(seed), data, lr)
+            np.testing.assert_allclose(np.asarray(res.metrics["loss"])[i], np.asarray(alone.metrics["loss"]),
+                                       rtol=1e-4, atol=1e-5)
+            assert_trees_close(scenes.seed_state(res.state, i).params, alone.state.params, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="one config"):
+        scenes.train_programs([progs[0], progs[2]])
+    with pytest.raises(ValueError, match="at least one"):
+        scenes.train_programs([])
+
+
 @pytest.mark.slow
 def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_demos, tmp_path):
     cfg = sweep.Config(scenes=("reach",), variants=("ac_lstm_mdn", "lstm_mdn"), seeds=2, lr_scales=(1.0, 0.5),

@@ -353,6 +353,25 @@ def test_hold_at_end_holds_every_demonstration_at_rest_to_the_longest_plus_n():
         _config(hold_steps=-1)
 
 
+def test_hold_to_horizon_is_hold_at_end_cut_at_the_horizon():
+    full = _data(n=3, t_max=12)
+    data = train.TrainData(full.states, jnp.asarray([9, 11, 7], full.lengths.dtype))  # longest 11 < T = 12
+    for horizon in (11, 14, 20):  # cut, padded, padded past hold_at_end's array
+        got = train.hold_to_horizon(data, horizon, 7)
+        want = train.hold_at_end(data, horizon - 11, 7) if horizon > 11 else data
+        assert got.states.shape == (3, horizon, full.states.shape[-1]) and np.asarray(got.lengths).tolist() == [horizon] * 3
+        rows = min(horizon, want.states.shape[1])
+        np.testing.assert_array_equal(np.asarray(got.states)[:, :rows], np.asarray(want.states)[:, :rows])
+        np.testing.assert_array_equal(np.asarray(got.states)[:, rows:], np.asarray(got.states)[:, rows - 1:rows].repeat(
+            horizon - rows, axis=1))
+    # the config's hold_to trains as the equal hold_steps does (the normaliser fitted on the demonstrations)
+    a = jax.jit(train.make_train(_config(n_steps=3, hold_steps=5)))(jax.random.key(0), data)
+    b = jax.jit(train.make_train(_config(n_steps=3, hold_to=16)))(jax.random.key(0), data)
+    np.testing.assert_allclose(np.asarray(a.metrics["loss"]), np.asarray(b.metrics["loss"]), rtol=1e-5)
+    with pytest.raises(ValueError, match="two ways"):
+        _config(hold_steps=2, hold_to=16)
+
+
 def test_cosine_schedule_scales_adam_steps_by_the_closed_form():
     """With a constant gradient Adam's bias-corrected step is lr_k exactly: lr_k = lr (1 + cos(pi k / n)) / 2."""
     n = 10
