@@ -74,6 +74,9 @@ class Hyper:
     hold_steps: int = dataclasses.field(default=0, metadata={
         "help": "training sequences held at their final state for this many steps past the demonstration's end "
                 "(armdn.train.hold_at_end)"})
+    hold_to: int = dataclasses.field(default=0, metadata={
+        "help": "if > 0, training sequences held at their final state to this many steps instead, whatever the "
+                "demonstrations' lengths (armdn.train.hold_to_horizon): scenes held to one horizon train as one program"})
 
 
 def hyper_of(config: Any) -> Hyper:
@@ -94,7 +97,7 @@ def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> train.Trai
                           phi_input=hyper.phi_input)
     return train.TrainConfig(model=model_config, unroll=unroll,
                              batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
-                             nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps,
+                             nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps, hold_to=hyper.hold_to,
                              lr_schedule=hyper.lr_schedule)
 
 

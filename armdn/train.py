@@ -257,10 +257,14 @@ def hold_to_horizon(data: TrainData, horizon: int, n_dq: int) -> TrainData:
 def fit_normalizer(data: TrainData, min_std: float | jax.Array = 1e-3) -> model.Normalizer:
     """Mean and std of each state entry over the valid steps; std floored at `min_std` (a
     scalar, or [S] per entry), and set to 1 where an entry is (nearly) constant, so one-hot task
-    descriptions stay as they are."""
+    descriptions stay as they are. An entry equal at every valid step gets that value as its mean,
+    so that it normalises to exactly 0 (the rounding of a mean's sum would leave noise that Adam,
+    which divides by the gradient's size, turns into steps of the learning rate's size)."""
     w = valid_mask(data.lengths, data.states.shape[1]).astype(data.states.dtype)[..., None]
     n = jnp.sum(w)
-    mean = jnp.sum(w * data.states, axis=(0, 1)) / n
+    first = data.states[0, 0]  # a valid step: lengths >= 2
+    constant = jnp.all((w == 0) | (data.states == first), axis=(0, 1))
+    mean = jnp.where(constant, first, jnp.sum(w * data.states, axis=(0, 1)) / n)
     var = jnp.sum(w * (data.states - mean) ** 2, axis=(0, 1)) / n
     std = jnp.sqrt(var)
     min_std = jnp.asarray(min_std, std.dtype)

@@ -72,7 +72,7 @@ def setting(cell: dict[str, Any]) -> str:
     h = cell.get("hyper") or {}
     lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
     how = cell.get("eval_how", "mean")
-    hold = h.get("hold_steps", 0)
+    hold = h.get("hold_steps", 0) or h.get("hold_to", 0)
     held = "" if not hold else f", held to {cell['held_to']} steps" if cell.get("held_to") else f", held +{hold} steps"
     cos = ", cosine" if h.get("lr_schedule", "constant") == "cosine" else ""
     batch = "" if h.get("batch_size", 16) == 16 else f", batch {h['batch_size']}"
@@ -168,16 +168,22 @@ def programs(cells: list[dict[str, Any]], where: dict[tuple, Path]) -> list[dict
     """The training programs behind `cells`, each with its seconds: one per run folder, protocol,
     scene, demonstration count and set of variants trained together (`trained_with`; its seeds and
     learning-rate scales train in the same program), with `train_s` once and `eval_s` per reading
-    (each reading evaluates the program's variants in one call)."""
+    (each reading evaluates the program's variants in one call). Cells whose `program` names
+    others (one program on several scenes or protocols) count as one program, its readings by cell."""
     progs: dict[tuple, dict[str, Any]] = {}
     for c in sorted(cells, key=cell_id):
         variants = tuple(c.get("trained_with") or [c["variant"]])
-        key = (str(where[cell_id(c)]), c.get("protocol", "random"), c["scene"], c["n_demos"], variants)
-        p = progs.setdefault(key, {"protocol": key[1], "scene": key[2], "n_demos": key[3], "variants": list(variants),
-                                   "setting": "", "device": c.get("device"), "train_s": c.get("train_s"),
-                                   "eval_s": {}})
+        protocol, how = c.get("protocol", "random"), c.get("eval_how", "mean")
+        merged = len(c.get("program") or []) > 1  # trained in one program with other scenes / protocols
+        key = (str(where[cell_id(c)]),) + ((tuple(c["program"]),) if merged else (protocol, c["scene"], c["n_demos"], variants))
+        p = progs.setdefault(key, {"protocol": protocol, "scene": c["scene"], "n_demos": c["n_demos"],
+                                   "variants": list(variants), "setting": "", "device": c.get("device"),
+                                   "train_s": c.get("train_s"), "eval_s": {}})
+        for field, value in (("protocol", protocol), ("scene", c["scene"])):
+            if value not in p[field].split(" + "):
+                p[field] += f" + {value}"
         p["setting"] = max(p["setting"], setting(dict(c, eval_how="mean")), key=len)  # the auto-conditioned options
-        p["eval_s"].setdefault(c.get("eval_how", "mean"), c.get("eval_s"))
+        p["eval_s"].setdefault(f"{protocol} {c['scene']} {how}" if merged else how, c.get("eval_s"))
     return list(progs.values())
 
 

@@ -6,8 +6,11 @@ For each scene it loads (or generates with the scripted expert) the first --n-de
 demonstrations; for each head (`armdn.scenes.head_groups`: the variants of
 `armdn.scenes.VARIANTS` with that head, auto-conditioned or not) it trains every
 (variant, learning-rate scale, seed) point as one `jax.jit(jax.vmap(train))`
-(`armdn.scenes.train_group`), sharded over all devices by `lfd_common.sharding.run_sweep` (a
-Mesh over the sweep axis), then evaluates each trained model closed loop on the same
+(`armdn.scenes.group_program`), sharded over all devices by `lfd_common.sharding.run_sweep` (a
+Mesh over the sweep axis); the programs of one config and data shape, e.g. one head on
+pick_place and on stacking with their sequences held to one horizon by `--hold-steps`, or on
+both protocols, train as one (`armdn.scenes.train_programs`; a cell's `program` names the cells
+trained together, its `train_s` is that program's). Then it evaluates each trained model closed loop on the same
 `--episodes` randomised episodes (goal / target changes, horizons longer than every
 demonstration). Writes to a new run folder: config.json, results.json (after every cell and
 reading, so an interrupted sweep keeps what it finished), results.md (the table with 95% Wilson intervals, and
@@ -79,6 +82,9 @@ class Config:
         "choices": ("data", "fed")})
     hold_steps: int = dataclasses.field(default=Hyper.hold_steps, metadata={
         "help": "training sequences held at their final state for this many steps past the demonstration's end"})
+    hold_to: int = dataclasses.field(default=Hyper.hold_to, metadata={
+        "help": "if > 0, training sequences held at their final state to this many steps instead (at least the "
+                "longest demonstration); one horizon for every scene, so that their programs merge"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
     eval_batch: int = dataclasses.field(default=334, metadata={"help": "episodes simulated together"})
     eval_seed: int = dataclasses.field(default=1000, metadata={"help": "seed of the evaluation episodes"})
@@ -112,6 +118,9 @@ class Config:
             raise ValueError(f"how: expected some of 'mean', 'sample', 'mode', got {self.how!r}")
         if any(not s > 0 for s in self.lr_scales):
             raise ValueError(f"lr_scales: expected > 0, got {self.lr_scales}")
+        if self.hold_steps < 0 or self.hold_to < 0 or (self.hold_steps and self.hold_to):
+            raise ValueError(f"hold_steps, hold_to: expected one of them >= 0 and the other 0, got {self.hold_steps}, "
+                             f"{self.hold_to}")
 
     def hyper(self) -> scenes.Hyper:
         return scenes.hyper_of(self)
@@ -275,84 +284,95 @@ def run(config: Config) -> dict[str, Any]:
     results: dict[str, Any] = {"device": f"{len(devices)} x {devices[0].device_kind}", "hyper": dataclasses.asdict(
         config.hyper()), "eval_seed": config.eval_seed, "cells": []}
     seeds = list(range(config.seeds))
-    points = [(s, lr) for lr in config.lr_scales for s in seeds]  # per variant
     t_start = time.perf_counter()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as progress:
+        jobs = []  # one per (protocol, scene, demonstrations, head group): its training program and its data
         for protocol in config.protocols:
             for scene in config.scenes:
                 all_demos, _ = load_sweep_demos(scene, protocol, max(config.n_demos), config, console)
                 for n_demos in config.n_demos:
                     demos = scenes.first_demos(all_demos, n_demos)
-                    max_len = int(np.asarray(demos.lengths).max())
                     for group in scenes.head_groups(config.variants):
-                        gname = cell_name({"scene": scene, "variant": "+".join(group), "protocol": protocol,
-                                           "n_demos": n_demos})
                         gcfg = scenes.group_config(group, scene, config.hyper())
-                        data = scenes.train_data(demos, gcfg)
-                        task = progress.add_task(f"{gname}: training {len(group) * len(points)} models", total=None)
-                        t0 = time.perf_counter()
-                        gpoints, trained = scenes.train_group(group, scene, data, seeds, config.lr_scales, config.hyper(),
-                                                              mesh=sweep_mesh())
-                        train_s = time.perf_counter() - t0
-                        rows = {v: [i for i, p in enumerate(gpoints) if p.variant == v] for v in group}
-                        loss = np.asarray(trained.metrics["loss"])
+                        jobs.append({"protocol": protocol, "scene": scene, "n_demos": n_demos, "demos": demos,
+                                     "group": group, "gcfg": gcfg,
+                                     "name": cell_name({"scene": scene, "variant": "+".join(group), "protocol": protocol,
+                                                        "n_demos": n_demos}),
+                                     "program": scenes.group_program(group, scene, scenes.train_data(demos, gcfg), seeds,
+                                                                     config.lr_scales, config.hyper())})
+        # programs of one config and data shape (e.g. one head on two scenes held to one horizon) train as one
+        for merged in scenes.merge_programs([j["program"] for j in jobs]):
+            mine = [jobs[i] for i in merged]
+            names = [j["name"] for j in mine]
+            task = progress.add_task(f"{' + '.join(names)}: training {sum(len(j['program'].points) for j in mine)} models",
+                                     total=None)
+            t0 = time.perf_counter()
+            trained_all = scenes.train_programs([j["program"] for j in mine], mesh=sweep_mesh())
+            train_s = time.perf_counter() - t0
+            for job, trained in zip(mine, trained_all):
+                protocol, scene, n_demos, demos, group, gcfg, gname = (job[k] for k in (
+                    "protocol", "scene", "n_demos", "demos", "group", "gcfg", "name"))
+                gpoints = job["program"].points
+                max_len = int(np.asarray(demos.lengths).max())
+                rows = {v: [i for i, p in enumerate(gpoints) if p.variant == v] for v in group}
+                loss = np.asarray(trained.metrics["loss"])
+                if main:
+                    for v in group:
+                        save_cell_runs(run_dir, config, {"scene": scene, "variant": v, "protocol": protocol,
+                                                         "n_demos": n_demos}, demos, trained.state, loss,
+                                       [(i, gpoints[i]) for i in rows[v]], train_s)
+                for how in config.how:
+                    progress.update(task, description=f"{gname}: evaluating ({how})",
+                                    total=len(gpoints) * config.episodes, completed=0)
+                    t0 = time.perf_counter()
+                    ev, kept = evaluation.evaluate(gcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
+                                                   protocol=protocol, backend=config.backend, batch=config.eval_batch,
+                                                   how=how, keep=4, progress=lambda k: progress.advance(task, k))
+                    eval_s = time.perf_counter() - t0
+                    for variant in group:
+                        vrows = rows[variant]
+                        label = examples_name({"scene": scene, "variant": variant, "protocol": protocol,
+                                               "n_demos": n_demos, "eval_how": how})
                         if main:
-                            for v in group:
-                                save_cell_runs(run_dir, config, {"scene": scene, "variant": v, "protocol": protocol,
-                                                                 "n_demos": n_demos}, demos, trained.state, loss,
-                                               [(i, gpoints[i]) for i in rows[v]], train_s)
-                        for how in config.how:
-                            progress.update(task, description=f"{gname}: evaluating ({how})",
-                                            total=len(gpoints) * config.episodes, completed=0)
-                            t0 = time.perf_counter()
-                            ev, kept = evaluation.evaluate(gcfg, trained.state, scene, config.episodes, seed=config.eval_seed,
-                                                  protocol=protocol, backend=config.backend, batch=config.eval_batch,
-                                                  how=how, keep=4, progress=lambda k: progress.advance(task, k))
-                            eval_s = time.perf_counter() - t0
-                            for variant in group:
-                                vrows = rows[variant]
-                                label = examples_name({"scene": scene, "variant": variant, "protocol": protocol,
-                                                       "n_demos": n_demos, "eval_how": how})
-                                if main:
-                                    savez_atomic(run_dir / f"examples_{label}.npz",
-                                                 {"horizon": ev.horizon, **{k: v[vrows] for k, v in kept.items()},
-                                                  "seed": np.array([gpoints[i].seed for i in vrows]),
-                                                  "lr_scale": np.array([gpoints[i].lr_scale for i in vrows])})
-                                for lr in config.lr_scales:
-                                    sel = [i for i in vrows if gpoints[i].lr_scale == lr]
-                                    cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
-                                            "seeds": seeds, "n_demos": n_demos,
-                                            "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
-                                                      "hash": scenes.dataset_hash(demos)},
-                                            "longest_demo": max_len, "horizon": ev.horizon, "eval_how": how,
-                                            "held_to": max_len + config.hold_steps if config.hold_steps else None,
-                                            "trained_with": list(group),
-                                            "success": stats.success_summary(ev.success[sel]),
-                                            "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
-                                            "stages": stages.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
-                                            "success_by": stages.success_by(ev.success[sel], {k: v[sel] for k, v in ev.conditions.items()}),
-                                            "loss_last": [float(loss[i, -50:].mean()) for i in sel],
-                                            "train_s": train_s, "eval_s": eval_s}
-                                    results["cells"].append(cell)
-                                    sr = cell["success"]
-                                    console.print(f"{label} lr x{lr:g}: success {100 * sr['rate']:.1f}% "
-                                                  f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over "
-                                                  f"{sr['n_episodes']} episodes, per seed "
-                                                  f"{np.round(100 * np.array(sr['per_seed']), 1).tolist()}, median "
-                                                  f"final distance {cell['final_dist_cm_median']:.1f} cm "
-                                                  f"(train {train_s:.0f} s, eval {eval_s:.0f} s; trained with "
-                                                  f"{'+'.join(group)})")
-                                    if cell["stages"]:
-                                        console.print(f"  stages: {stages.stage_line(cell['stages'])}")
-                                    if by := stages.success_by_line(cell["success_by"]):
-                                        console.print(f"  success by {by}")
-                            results["wall_s"] = time.perf_counter() - t_start
-                            if main:  # after every reading: a sweep stopped later keeps what it finished
-                                write_json_atomic(run_dir / "results.json", results)
-                                (run_dir / "results.md").write_text(markdown(results))
-                                plot_success(results, run_dir / "success.png")
-                        progress.remove_task(task)
+                            savez_atomic(run_dir / f"examples_{label}.npz",
+                                         {"horizon": ev.horizon, **{k: v[vrows] for k, v in kept.items()},
+                                          "seed": np.array([gpoints[i].seed for i in vrows]),
+                                          "lr_scale": np.array([gpoints[i].lr_scale for i in vrows])})
+                        for lr in config.lr_scales:
+                            sel = [i for i in vrows if gpoints[i].lr_scale == lr]
+                            cell = {"protocol": protocol, "scene": scene, "variant": variant, "lr_scale": lr,
+                                    "seeds": seeds, "n_demos": n_demos,
+                                    "demos": {"path": demos_path(config.demos_dir, scene, protocol) or "generated",
+                                              "hash": scenes.dataset_hash(demos)},
+                                    "longest_demo": max_len, "horizon": ev.horizon, "eval_how": how,
+                                    "held_to": config.hold_to or (max_len + config.hold_steps if config.hold_steps else None),
+                                    "trained_with": list(group), "program": names,
+                                    "success": stats.success_summary(ev.success[sel]),
+                                    "final_dist_cm_median": float(100 * np.median(ev.final_dist[sel])),
+                                    "stages": stages.stage_summary({k: v[sel] for k, v in ev.stages.items()}),
+                                    "success_by": stages.success_by(ev.success[sel], {k: v[sel] for k, v in ev.conditions.items()}),
+                                    "loss_last": [float(loss[i, -50:].mean()) for i in sel],
+                                    "train_s": train_s, "eval_s": eval_s}
+                            results["cells"].append(cell)
+                            sr = cell["success"]
+                            console.print(f"{label} lr x{lr:g}: success {100 * sr['rate']:.1f}% "
+                                          f"[{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] over "
+                                          f"{sr['n_episodes']} episodes, per seed "
+                                          f"{np.round(100 * np.array(sr['per_seed']), 1).tolist()}, median "
+                                          f"final distance {cell['final_dist_cm_median']:.1f} cm "
+                                          f"(train {train_s:.0f} s, eval {eval_s:.0f} s; trained with "
+                                          f"{'+'.join(group)}{' in one program with ' + ', '.join(n for n in names if n != gname) if len(names) > 1 else ''})")
+                            if cell["stages"]:
+                                console.print(f"  stages: {stages.stage_line(cell['stages'])}")
+                            if by := stages.success_by_line(cell["success_by"]):
+                                console.print(f"  success by {by}")
+                    results["wall_s"] = time.perf_counter() - t_start
+                    if main:  # after every reading: a sweep stopped later keeps what it finished
+                        write_json_atomic(run_dir / "results.json", results)
+                        (run_dir / "results.md").write_text(markdown(results))
+                        plot_success(results, run_dir / "success.png")
+            progress.remove_task(task)
     if not main:
         return results
     console.print(markdown(results))

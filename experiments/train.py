@@ -56,6 +56,9 @@ class Config:
         "choices": ("data", "fed")})
     hold_steps: int = dataclasses.field(default=scenes.Hyper.hold_steps, metadata={
         "help": "training sequences held at their final state for this many steps past the demonstration's end"})
+    hold_to: int = dataclasses.field(default=scenes.Hyper.hold_to, metadata={
+        "help": "if > 0, training sequences held at their final state to this many steps instead (at least the "
+                "longest demonstration); one horizon for every scene, so that their programs merge"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend for generated demos", "choices": ("auto", "jax", "warp")})
     out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})

@@ -147,6 +147,40 @@ def test_sweep_trains_every_point_as_the_direct_run_and_writes_results(reach_dem
 
 
 @pytest.mark.slow
+def test_a_sweep_trains_both_protocols_held_to_one_horizon_as_one_program(reach_demos, tmp_path):
+    """Two datasets of one shape (the paper protocol's here: the random one's demonstrations in
+    reverse order) held to one horizon: one program, and each cell's models as trained alone."""
+    import shutil
+
+    from envs import data as envs_data
+    demos_dir = tmp_path / "demos"
+    shutil.copytree(reach_demos, demos_dir)
+    rand = envs_data.load(demos_dir / "reach.npz")
+    n = len(rand.lengths)  # the fields of one entry per demonstration, reversed
+    envs_data.save(demos_dir / "reach_paper.npz",
+                   type(rand)(*(x[::-1] if np.ndim(x) and len(x) == n and k != "frame_names" else x
+                                for k, x in rand._asdict().items()))._replace(protocol=np.asarray("paper")))
+    horizon = int(np.asarray(rand.lengths).max()) + 5
+    cfg = sweep.Config(scenes=("reach",), protocols=("random", "paper"), variants=("ac_lstm_mdn",), seeds=1,
+                       demos_dir=str(demos_dir), n_demos=(4,), hidden=8, n_components=2, n_steps=3, hold_to=horizon,
+                       episodes=2, eval_batch=2, out=str(tmp_path / "out"))
+    res = sweep.run(cfg)
+    names = ["reach_ac_lstm_mdn_random_n4", "reach_ac_lstm_mdn_paper_n4"]
+    assert [c["protocol"] for c in res["cells"]] == ["random", "paper"]
+    assert all(c["program"] == names and c["held_to"] == horizon for c in res["cells"])
+    assert res["cells"][0]["train_s"] == res["cells"][1]["train_s"]
+    (run_dir,) = (tmp_path / "out").glob("sweep-*")
+    for protocol in ("random", "paper"):
+        demos, _ = scenes.load_demos("reach", sweep.demos_path(str(demos_dir), "reach", protocol), 4, protocol=protocol)
+        tcfg = scenes.train_config("ac_lstm_mdn", "reach", cfg.hyper())
+        alone = jax.jit(train.make_train(tcfg))(jax.random.key(0), train.data_from_demos(demos, tcfg.model))
+        saved, _ = checkpoint.restore_checkpoint(run_dir / "runs" / f"reach_ac_lstm_mdn_{protocol}_n4" / "checkpoints" / "seed_0")
+        assert_trees_close(saved.params, alone.state.params, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="hold_steps, hold_to"):
+        sweep.Config(hold_steps=3, hold_to=horizon)
+
+
+@pytest.mark.slow
 def test_a_sweep_stopped_between_readings_keeps_the_first(reach_demos, tmp_path, monkeypatch):
     calls = []
     real_evaluate = sweep.evaluation.evaluate

@@ -44,6 +44,21 @@ def test_normalizer_ignores_padding():
     assert float(norm.std[5]) == 1.0  # constant entry: left unscaled
 
 
+def test_an_entry_constant_over_the_valid_steps_normalises_to_exactly_zero():
+    """0.1 summed 7 times and divided by 7 is not 0.1 in float32; the constant's own value is the mean."""
+    states = np.random.default_rng(0).normal(size=(3, 4, 14)).astype(np.float32)
+    states[:, :, 9] = np.float32(0.1)
+    states[2, 3, 9] = 7.0  # padding (length 3), must not count
+    data = train.prepare_data(states, np.array([2, 2, 3], np.int32))
+    assert np.sum(np.full(7, 0.1, np.float32)) / np.float32(7) != np.float32(0.1)
+    norm = train.fit_normalizer(data)
+    x = np.asarray(model.normalize(norm, data.states))
+    assert float(norm.mean[9]) == np.float32(0.1) and float(norm.std[9]) == 1.0
+    assert np.all(x[:, :2, 9] == 0.0) and x[2, 2, 9] == 0.0
+    assert float(norm.mean[0]) == pytest.approx(float(np.mean(np.concatenate([states[0, :2, 0], states[1, :2, 0],
+                                                                              states[2, :3, 0]]))), rel=1e-5)
+
+
 def test_padding_is_masked_in_loss():
     data = _data()
     cfg = _config()
