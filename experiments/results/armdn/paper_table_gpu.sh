@@ -10,7 +10,9 @@
 #     bash experiments/results/armdn/paper_table_gpu.sh     # the whole table, one command
 #
 # Each cell is protocol:scene:variants:demonstrations[:hold steps[:hidden:steps:batch[:lr[:options]]]]
-# (variants comma-separated: those of one head train as one program; `--hold-steps`, default 0;
+# (protocols and scenes +-separated: one sweep; with `hold-to=<steps>` in the options, a head's
+# programs on every scene and protocol of the cell train as one; variants comma-separated: those
+# of one head train as one program; `--hold-steps`, default 0;
 # the next four default to HIDDEN, STEPS, BATCH, LR; options: more sweep flags as
 # name=value,name=value, e.g. phi-input=fed,feedback=sample; several values joined by +, e.g.
 # how=mean+mode); LR, SCHEDULE (constant / cosine), SEEDS,
@@ -51,7 +53,8 @@ mkdir -p "$D" "$R" "$L"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$L/device.txt" 2>&1
 
 # the datasets the cells need, made in parallel
-needed=$(for c in $CELLS; do IFS=: read -r p s v n h <<< "$c"; echo "$s:$p"; done | sort -u)
+needed=$(for c in $CELLS; do IFS=: read -r p s v n h <<< "$c"; for pp in ${p//+/ }; do for ss in ${s//+/ }; do
+  echo "$ss:$pp"; done; done; done | sort -u)
 for sp in $needed; do
   IFS=: read -r s p <<< "$sp"
   f="$D/$s$([ "$p" = random ] || echo "_$p").npz"
@@ -72,7 +75,7 @@ for c in $CELLS; do
   h=${h:-0}; w=${w:-$HIDDEN}; k=${k:-$STEPS}; b=${b:-$BATCH}; r=${r:-$LR}
   tag="$p-$s-$v-n$n-h$h-w$w-k$k-b$b-lr$r${o:+-${o//[=,+]/-}}$([ "$LRS" = 1 ] || echo "-lrx${LRS// /-}")"
   extra=""; for kv in ${o//,/ }; do val=${kv#*=}; extra="$extra --${kv%%=*} ${val//+/ }"; done
-  { timeout "$left" python3 -m experiments sweep --protocols "$p" --scenes "$s" --variants ${v//,/ } --seeds "$SEEDS" \
+  { timeout "$left" python3 -m experiments sweep --protocols ${p//+/ } --scenes ${s//+/ } --variants ${v//,/ } --seeds "$SEEDS" \
       --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$r" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
       --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
       --demos-dir "$D" --out "$R/$tag" $extra > "$L/sweep_$tag.log" 2>&1
