@@ -8,7 +8,7 @@ demonstrations; for each head (`armdn.scenes.head_groups`: the variants of
 (variant, learning-rate scale, seed) point as one `jax.jit(jax.vmap(train))`
 (`armdn.scenes.group_program`), sharded over all devices by `lfd_common.sharding.run_sweep` (a
 Mesh over the sweep axis); the programs of one config and data shape, e.g. one head on
-pick_place and on stacking with their sequences held to one horizon by `--hold-steps`, or on
+pick_place and on stacking with their sequences held to one horizon by `--hold-to`, or on
 both protocols, train as one (`armdn.scenes.train_programs`; a cell's `program` names the cells
 trained together, its `train_s` is that program's). Then it evaluates each trained model closed loop on the same
 `--episodes` randomised episodes (goal / target changes, horizons longer than every
