@@ -11,13 +11,16 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
+import textwrap
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from experiments import sweep
+from lfd_common.io import write_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,11 +96,26 @@ def plot_adaptation(ee_pos: np.ndarray, goal: np.ndarray, path: str | Path, *, t
                 ax.set_ylabel("gripper command (1: closed)")
     axes[0, 0].legend(fontsize=6, loc="best")
     extra = f" (longest demonstration: {longest_demo} steps)" if longest_demo else ""
-    fig.suptitle((title or "adaptation after a goal change") + extra, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100 if S > 1 else 120)
+    # about 12 characters of 9 pt text to an inch; the axes leave room for the title's lines
+    suptitle = textwrap.fill((title or "adaptation after a goal change") + extra, width=int(12 * fig.get_figwidth()))
+    fig.suptitle(suptitle, fontsize=9)
+    title_height = (suptitle.count("\n") + 1.6) * 9 * 1.25 / 72 / fig.get_figheight()
+    fig.tight_layout(rect=(0, 0, 1, 1 - title_height))
+    save_palette_png(fig, path, dpi=100 if S > 1 else 120)
     plt.close(fig)
     return Path(path)
+
+
+def save_palette_png(fig, path: str | Path, *, dpi: int) -> Path:
+    """Write `fig` as a PNG of at most 256 colours (Pillow's median-cut palette), written
+    atomically: line plots keep their look at about 40% of matplotlib's RGBA file size."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    buf.seek(0)
+    image = Image.open(buf).convert("RGB").quantize(colors=256)
+    return write_atomic(path, lambda f: image.save(f, format="png", optimize=True))
 
 
 def run(config: Config) -> dict[str, Any]:
