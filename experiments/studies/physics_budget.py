@@ -50,6 +50,7 @@ from experiments.studies.solver_iterations import ctrl_of
 from hsmm import scene_planner
 from hsmm import scenes as hsmm_scenes
 from lfd_common import stats
+from lfd_common.io import write_atomic
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
@@ -204,17 +205,30 @@ def study(argv=None) -> dict[str, Any]:
     path = out / f"physics_budget_{tag}.json"
     res: dict[str, Any] = {"device": dev, "args": vars(a), "candidates": previous_candidates(path, dev)}
     skills = {scene: reference_skills(scene) for scene in a.scenes} if a.hsmm_episodes else {}
+    clock = time.perf_counter()
+
+    def saved(stage: str) -> None:
+        """Write the file after every stage, so a run stopped at a time limit keeps what it finished."""
+        write_atomic(path, lambda f: f.write((json.dumps(res, indent=1) + "\n").encode()))
+        print(f"  {stage}: done at {time.perf_counter() - clock:.0f} s", flush=True)
+
     for name in a.candidates:
         ov = CANDIDATES[name]
         res["candidates"][name] = row = {"overrides": ov, "args": vars(a), "scenes": {}}
         for scene in a.scenes:
             row["scenes"][scene] = r = fidelity(scene, ov, a.episodes, a.replay, a.batch, a.seed)
+            saved(f"{name}, {scene}, fidelity")
             if skills:
                 r["hsmm_plan_success"] = hsmm_success(scene, ov, skills[scene], a.hsmm_episodes,
                                                       min(a.batch, a.hsmm_episodes), a.seed)
+                saved(f"{name}, {scene}, hsmm plan")
             if a.speed:
-                r["speed"] = {str(b): {"sweep": bench_mjx(scene, "jax", b, 100, 5, **ov)["env_steps_per_s"],
-                                       "expert": expert_speed(scene, ov, b)["env_steps_per_s"]} for b in (1024, 8192)}
+                r["speed"] = {}
+                for b in (1024, 8192):
+                    r["speed"][str(b)] = {"sweep": bench_mjx(scene, "jax", b, 100, 5, **ov)["env_steps_per_s"]}
+                    saved(f"{name}, {scene}, sweep at batch {b}")
+                    r["speed"][str(b)]["expert"] = expert_speed(scene, ov, b)["env_steps_per_s"]
+                    saved(f"{name}, {scene}, expert at batch {b}")
             e, g, it = r["expert_success"], r["gap_to_c_mujoco"], r["c_solver_iterations"]
             print(f"{name:34s} {scene:10s} expert {100 * e['rate']:5.1f}% [{100 * e['ci95'][0]:.1f}, "
                   f"{100 * e['ci95'][1]:.1f}]  gap to C MuJoCo: block {1e3 * g['block_m_median']:.2f} mm median "
@@ -222,7 +236,6 @@ def study(argv=None) -> dict[str, Any]:
                   f"{it['mean_per_step']:.2f} mean, {it['batch_max_per_step']:.2f} batch max"
                   + (f"  hsmm plan {100 * r['hsmm_plan_success']['rate']:.1f}%" if skills else "")
                   + (f"  speed {r['speed']}" if a.speed else ""), flush=True)
-            path.write_text(json.dumps(res, indent=1) + "\n")
     print(f"wrote {path}")
     return res
 
