@@ -330,6 +330,8 @@ def run(config: Config) -> dict[str, Any]:
                                                    protocol=protocol, backend=config.backend, batch=config.eval_batch,
                                                    how=how, keep=4, progress=lambda k: progress.advance(task, k))
                     eval_s = time.perf_counter() - t0
+                    others = [n for n in names if n != gname]
+                    with_others = f" in one program with {', '.join(others)}" if others else ""
                     for variant in group:
                         vrows = rows[variant]
                         label = examples_name({"scene": scene, "variant": variant, "protocol": protocol,
@@ -362,7 +364,7 @@ def run(config: Config) -> dict[str, Any]:
                                           f"{np.round(100 * np.array(sr['per_seed']), 1).tolist()}, median "
                                           f"final distance {cell['final_dist_cm_median']:.1f} cm "
                                           f"(train {train_s:.0f} s, eval {eval_s:.0f} s; trained with "
-                                          f"{'+'.join(group)}{' in one program with ' + ', '.join(n for n in names if n != gname) if len(names) > 1 else ''})")
+                                          f"{'+'.join(group)}{with_others})")
                             if cell["stages"]:
                                 console.print(f"  stages: {stages.stage_line(cell['stages'])}")
                             if by := stages.success_by_line(cell["success_by"]):
