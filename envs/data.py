@@ -202,6 +202,22 @@ def generate(task: str, n: int, *, protocol: str = "random", seed: int = 0, back
     return demos, summary
 
 
+_SHARED_FIELDS = ("schema_version", "task", "protocol", "phase_names", "frame_names")
+
+
+def select(demos: Demos, index) -> Demos:
+    """The demonstrations `index` picks (a slice or integer indices) of `demos`, the dataset's
+    shared fields (schema, task, protocol, phase and frame names) kept as they are.
+
+    Raises:
+      ValueError: the selection is empty.
+    """
+    picked = Demos(*(x if k in _SHARED_FIELDS else np.asarray(x)[index] for k, x in demos._asdict().items()))
+    if len(picked.lengths) == 0:
+        raise ValueError(f"index: selects no demonstration of the {len(demos.lengths)}")
+    return picked
+
+
 def save(path: str | os.PathLike, demos: Demos) -> Path:
     """Validate and write `demos` to `path` (.npz) atomically (temporary file + rename)."""
     demos = validate(demos)

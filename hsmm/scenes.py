@@ -83,8 +83,7 @@ def load_demos(scene: str, path: str | Path, n: int = MAX_DEMOS) -> data.Demos:
         raise ValueError(f"{path}: expected a {scene} dataset, got task {str(demos.task)!r}")
     if len(demos.lengths) < n:
         raise ValueError(f"{path}: expected at least {n} demonstrations, got {len(demos.lengths)}")
-    return data.Demos(*(x[:n] if np.ndim(x) and x.shape[0] == len(demos.lengths) and k not in
-                        ("phase_names", "frame_names") else x for k, x in demos._asdict().items()))
+    return data.select(demos, slice(0, n))
 
 
 def task_space(demos: data.Demos) -> np.ndarray:
@@ -229,10 +228,15 @@ def learn_skills(scene: str, demos: data.Demos, n_states=(10, 3, 6, 3, 6), *, n_
     return SceneModel(scene, tuple(skills), tuple(side), tuple(lls), names, grasp_rotations(demos))
 
 
-def _side_fraction(skill, xs, ls, frames, modes) -> np.ndarray:
+def _hard_states(skill, xs, frames) -> np.ndarray:
+    """[N, T] the state whose emission explains each step best (hard assignment)."""
     x_local = tpgmm.local_data(jnp.asarray(xs), frames)
     ll = jax.vmap(lambda x: learn.demo_log_lik(skill.emissions, x))(x_local)  # [N, T, K]
-    k = np.asarray(jnp.argmax(ll, -1))
+    return np.asarray(jnp.argmax(ll, -1))
+
+
+def _side_fraction(skill, xs, ls, frames, modes) -> np.ndarray:
+    k = _hard_states(skill, xs, frames)
     valid = np.arange(xs.shape[1])[None] < ls[:, None]
     K = skill.n_states
     side = np.zeros(K)
@@ -240,6 +244,28 @@ def _side_fraction(skill, xs, ls, frames, modes) -> np.ndarray:
     np.add.at(tot, k[valid], 1.0)
     np.add.at(side, k[valid], np.broadcast_to((modes == SIDE)[:, None], k.shape)[valid].astype(float))
     return np.where(tot > 0, side / np.maximum(tot, 1), 0.5)
+
+
+def mode_visits(model: SceneModel, demos: data.Demos) -> tuple[np.ndarray, ...]:
+    """Per skill, [2, K_j]: the fraction of each grasp mode's (ABOVE, SIDE) demonstrations whose
+    phase segment enters state k under the hard assignment that `side_fraction` counts (NaN for a
+    mode without demonstrations). A state every demonstration of both modes passes through (the
+    home pose) has 1 in both rows, however long each mode stays in it."""
+    x = task_space(demos)
+    lengths, phase, modes = np.asarray(demos.lengths), np.asarray(demos.phase), np.asarray(demos.grasp_mode)
+    names = tuple(str(n) for n in demos.frame_names)
+    frames = skill_frames(model.scene)
+    out = []
+    for j, (name, skill) in enumerate(zip(PHASE_NAMES, model.skills)):
+        xs, ls = segment(x, phase, lengths, j)
+        idx = [names.index(f) for f in frames[name]]
+        k = _hard_states(skill, xs, frames5(np.asarray(demos.frames_A)[:, idx], np.asarray(demos.frames_b)[:, idx]))
+        entered = np.zeros((len(ls), skill.n_states), bool)
+        for n, length in enumerate(ls):
+            entered[n, k[n, :length]] = True
+        out.append(np.stack([entered[modes == m].mean(0) if np.any(modes == m) else np.full(skill.n_states, np.nan)
+                             for m in (ABOVE, SIDE)]))
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- skill files

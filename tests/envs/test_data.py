@@ -45,6 +45,19 @@ def test_round_trip(tmp_path):
         assert all(f[k].dtype != object for k in f.files)
 
 
+def test_select_takes_whole_demonstrations_and_keeps_the_shared_fields(tmp_path):
+    demos, _ = _synthetic(n=5, seed=3)
+    picked = data.select(demos, np.array([4, 1]))
+    for k in ("lengths", "qpos", "action", "phi", "psi", "phase", "grasp_mode", "frames_A", "success"):
+        np.testing.assert_array_equal(getattr(picked, k), getattr(demos, k)[[4, 1]], err_msg=k)
+    for k in ("schema_version", "task", "protocol", "phase_names", "frame_names"):
+        np.testing.assert_array_equal(getattr(picked, k), getattr(demos, k), err_msg=k)
+    assert len(data.load(data.save(tmp_path / "p.npz", picked)).lengths) == 2  # still a valid dataset
+    assert len(data.select(demos, slice(3, 9)).lengths) == 2
+    with pytest.raises(ValueError, match="no demonstration"):
+        data.select(demos, slice(5, 9))
+
+
 def _write_fields(path, fields):
     with open(path, "wb") as fh:
         np.savez(fh, **fields)

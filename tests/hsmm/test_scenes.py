@@ -117,3 +117,22 @@ def test_a_corrupt_or_foreign_skills_file_is_a_value_error(tmp_path, tiny, examp
     with pytest.raises(ValueError, match=".npz"):
         scenes.save_model(tmp_path / "skills.pkl", tiny["model"])
     assert scenes.load_model(good).scene == "pick_place"  # the failed save left the good file as it was
+
+
+def test_mode_visits_agree_with_the_side_fractions_and_count_every_demonstration(tiny):
+    """Against the same hard assignment counted by steps (`side_fraction`): a state only one
+    mode's steps fall in is entered by none of the other mode's demonstrations, a state no step
+    falls in (fraction 0.5 by convention) by none at all; every demonstration enters a state of
+    every skill, and the fractions are multiples of 1 / (the mode's demonstrations)."""
+    demos, model = tiny["demos"], tiny["model"]
+    counts = np.bincount(np.asarray(demos.grasp_mode), minlength=2)  # 3 above, 1 side
+    visits = scenes.mode_visits(model, demos)
+    assert len(visits) == len(model.skills)
+    for v, frac, skill in zip(visits, model.side_fraction, model.skills):
+        frac = np.asarray(frac)
+        assert v.shape == (2, skill.n_states) and np.all((0 <= v) & (v <= 1))
+        assert np.all(v[scenes.SIDE][frac == 0] == 0) and np.all(v[scenes.ABOVE][frac == 1] == 0)
+        assert np.all(v[:, (frac > 0) & (frac < 1) & (frac != 0.5)] > 0)  # steps of both modes: both enter
+        used = v.max(axis=0) > 0
+        assert np.all(frac[~used] == 0.5) and np.all(v.sum(axis=1) >= 1 - 1e-9)
+        np.testing.assert_allclose(v * counts[:, None], np.round(v * counts[:, None]), atol=1e-9)

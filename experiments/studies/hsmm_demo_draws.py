@@ -1,0 +1,111 @@
+"""Study: how the sequenced TP-HSMM plan depends on which demonstrations its skills learn from.
+
+    python -m experiments demos --task stack --protocol random --n 500 --batch 500 --out stack500.npz
+    python -m experiments.studies.hsmm_demo_draws --demos stack500.npz --starts 0 50 100 150 200 250
+
+Learns the skills (`hsmm.scenes.learn_skills`, the defaults) from each draw of 50 consecutive
+demonstrations `demos[s:s+50]`, runs the plan (`hsmm.scene_planner.evaluate`) in the same
+episodes for every draw, and reports success overall and per grasp mode. Beside it, per draw,
+the reach skill's states as the planner sees them: the share of each state's steps that come
+from side grasps (`side_fraction`; the planner lets a mode use a state when that share is at
+least `MODE_SHARE` for side, at most 1 - `MODE_SHARE` for top) and the share of each mode's
+demonstrations that enter the state (`hsmm.scenes.mode_visits`), and the states that most of a
+mode's demonstrations enter but its restriction excludes. Writes `hsmm_demo_draws_<scene>.json`
+after every draw (experiments/results/studies/ by default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from armdn.scenes import dataset_hash
+from envs import data
+from experiments import logs
+from experiments.bench_harness import device_info
+from hsmm import scene_planner, scenes
+from lfd_common import stats
+from lfd_common.io import write_atomic
+
+OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
+
+
+def excluded_but_entered(side_fraction: np.ndarray, visits: np.ndarray, share: float = 0.5) -> dict[str, list[int]]:
+    """Per mode, the states that at least `share` of its demonstrations enter (`visits` [2, K])
+    but the planner's restriction (`side_fraction` [K] against MODE_SHARE) takes from it."""
+    allowed = {"top": side_fraction <= 1 - scenes.MODE_SHARE, "side": side_fraction >= scenes.MODE_SHARE}
+    return {mode: np.flatnonzero((visits[m] >= share) & ~allowed[mode]).tolist()
+            for m, mode in ((scenes.ABOVE, "top"), (scenes.SIDE, "side"))}
+
+
+def draw_result(scene: str, demos: data.Demos, env, keys, batch: int) -> dict:
+    """Success of the plan learned from `demos` in the episodes of `keys`, with the reach states' view."""
+    t0 = time.perf_counter()
+    model = scenes.learn_skills(scene, demos)
+    learn_s = time.perf_counter() - t0
+    ev = scene_planner.evaluate(env, model, keys, "plan", batch=batch)
+    success, mode = np.asarray(ev.success), np.asarray(ev.mode)
+    visits = scenes.mode_visits(model, demos)
+    frac = np.asarray(model.side_fraction[0])
+    return {"demos": {"n": len(demos.lengths), "hash": dataset_hash(demos),
+                      "side": int(np.sum(np.asarray(demos.grasp_mode) == scenes.SIDE))},
+            "success": stats.success_summary(success),
+            "by_mode": {name: stats.success_summary(success[mode == m]) if np.any(mode == m) else None
+                        for m, name in ((scenes.ABOVE, "top"), (scenes.SIDE, "side"))},
+            "reach": {"side_fraction": np.round(frac, 3).tolist(), "visits_top": np.round(visits[0][0], 3).tolist(),
+                      "visits_side": np.round(visits[0][1], 3).tolist(),
+                      "excluded_but_entered": excluded_but_entered(frac, visits[0])},
+            "excluded_but_entered": {name: excluded_but_entered(np.asarray(f), v)
+                                     for name, f, v in zip(scenes.PHASE_NAMES, model.side_fraction, visits)},
+            "seconds": {"learn": learn_s, "total": time.perf_counter() - t0}}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--demos", required=True, help="a dataset made by `python -m experiments demos`")
+    p.add_argument("--scene", default="stack", choices=["pick_place", "stack"])
+    p.add_argument("--starts", type=int, nargs="+", default=[0, 50, 100, 150, 200, 250],
+                   help="first demonstration of each draw of 50")
+    p.add_argument("--episodes", type=int, default=128)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--seed", type=int, default=1, help="the episodes are split(key(seed), 500)[:episodes]")
+    p.add_argument("--backend", default="auto", choices=["auto", "jax", "warp"])
+    p.add_argument("--out", default=str(OUT))
+    a = p.parse_args(argv)
+    full = data.load(a.demos)  # a ValueError naming the file when it is missing or invalid
+    if str(full.task) != a.scene:
+        p.error(f"--demos: expected a {a.scene} dataset, got task {str(full.task)!r} in {a.demos}")
+    n_all = len(full.lengths)
+    if not 1 <= a.episodes <= 500 or a.batch < 1:
+        p.error(f"--episodes, --batch: expected 1..500 and >= 1, got {a.episodes}, {a.batch}")
+    bad = [s for s in a.starts if not 0 <= s <= n_all - scenes.MAX_DEMOS]
+    if bad:
+        p.error(f"--starts: each draw needs {scenes.MAX_DEMOS} demonstrations of the {n_all} in {a.demos}; "
+                f"starts {bad} run past the end")
+    logs.quiet_third_party()
+    keys = jax.random.split(jax.random.key(a.seed), 500)[:a.episodes]
+    env = scene_planner.make_env(a.scene, a.batch, backend=a.backend)
+    path = Path(a.out) / f"hsmm_demo_draws_{a.scene}.json"
+    res = {"device": device_info(), "args": vars(a), "mode_share": scenes.MODE_SHARE,
+           "episodes": f"split(key({a.seed}), 500)[:{a.episodes}]", "draws": {}}
+    for s in a.starts:
+        with logs.filtering():
+            r = draw_result(a.scene, data.select(full, slice(s, s + scenes.MAX_DEMOS)), env, keys, a.batch)
+        res["draws"][str(s)] = r
+        write_atomic(path, lambda f: f.write((json.dumps(res, indent=1) + "\n").encode()))
+        by = r["by_mode"]
+        print(f"demos {s}:{s + scenes.MAX_DEMOS} ({r['demos']['side']} side)  plan {100 * r['success']['rate']:5.1f}%  "
+              f"top {100 * by['top']['rate']:5.1f}%  side {100 * by['side']['rate']:5.1f}%  reach states a mode's "
+              f"demonstrations enter but its restriction excludes: {r['reach']['excluded_but_entered']}  "
+              f"({r['seconds']['total']:.0f} s)", flush=True)
+    print(f"wrote {path}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
