@@ -4,14 +4,15 @@
     python -m experiments.studies.hsmm_demo_draws --demos stack500.npz --starts 0 50 100 150 200 250
 
 Learns the skills (`hsmm.scenes.learn_skills`, the defaults) from each draw of 50 consecutive
-demonstrations `demos[s:s+50]`, runs the plan (`hsmm.scene_planner.evaluate`) in the same
-episodes for every draw, and reports success overall and per grasp mode. Beside it, per draw,
-the reach skill's states as the planner sees them: the share of each state's steps that come
-from side grasps (`side_fraction`; the planner lets a mode use a state when that share is at
-least `MODE_SHARE` for side, at most 1 - `MODE_SHARE` for top) and the share of each mode's
-demonstrations that enter the state (`hsmm.scenes.mode_visits`), and the states that most of a
-mode's demonstrations enter but its restriction excludes. Writes `hsmm_demo_draws_<scene>.json`
-after every draw (experiments/results/studies/ by default).
+demonstrations `demos[s:s+50]` and runs the plan (`hsmm.scene_planner.evaluate`) in the same
+episodes for every draw, under two rules for the states a grasp mode may use:
+- "steps", the planner's: the share of the state's steps that come from side grasps
+  (`side_fraction`) is at least `MODE_SHARE` for side, at most 1 - `MODE_SHARE` for top;
+- "visits", the candidate: at least `MODE_SHARE` of the mode's demonstrations enter the state
+  (`hsmm.scenes.mode_visits`), however long each stays in it.
+Reports success overall and per mode, the reach skill's fractions, and per rule the states
+most of a mode's demonstrations enter but its restriction takes from it. Writes
+`hsmm_demo_draws_<scene>.json` after every draw (experiments/results/studies/ by default).
 """
 
 from __future__ import annotations
@@ -43,26 +44,46 @@ def excluded_but_entered(side_fraction: np.ndarray, visits: np.ndarray, share: f
             for m, mode in ((scenes.ABOVE, "top"), (scenes.SIDE, "side"))}
 
 
+def with_visit_rule(model: scenes.SceneModel, visits: tuple[np.ndarray, ...]) -> scenes.SceneModel:
+    """`model` planned under the candidate rule: a mode may use a state when at least MODE_SHARE
+    of its demonstrations enter it (`visits`, `hsmm.scenes.mode_visits`). The side fractions are
+    replaced by values the planner's threshold reads that way: 0.5 (both modes), 1 (side only),
+    0 (top only); a state neither mode enters stays open to both, as a state without steps is."""
+    def encoded(v):
+        top, side = v[scenes.ABOVE] >= scenes.MODE_SHARE, v[scenes.SIDE] >= scenes.MODE_SHARE
+        return np.where(top == side, 0.5, np.where(side, 1.0, 0.0))
+
+    return model._replace(side_fraction=tuple(encoded(v) for v in visits))
+
+
+def _success(ev) -> dict:
+    success, mode = np.asarray(ev.success), np.asarray(ev.mode)
+    return {"success": stats.success_summary(success),
+            "by_mode": {name: stats.success_summary(success[mode == m]) if np.any(mode == m) else None
+                        for m, name in ((scenes.ABOVE, "top"), (scenes.SIDE, "side"))}}
+
+
 def draw_result(scene: str, demos: data.Demos, env, keys, batch: int) -> dict:
-    """Success of the plan learned from `demos` in the episodes of `keys`, with the reach states' view."""
+    """The plan learned from `demos` in the episodes of `keys`, under the planner's rule (states a
+    mode may use: by the share of their steps, "steps") and the candidate one ("visits"), with
+    the states each rule's restriction takes from a mode that most of its demonstrations enter."""
     t0 = time.perf_counter()
     model = scenes.learn_skills(scene, demos)
     learn_s = time.perf_counter() - t0
-    ev = scene_planner.evaluate(env, model, keys, "plan", batch=batch)
-    success, mode = np.asarray(ev.success), np.asarray(ev.mode)
     visits = scenes.mode_visits(model, demos)
-    frac = np.asarray(model.side_fraction[0])
-    return {"demos": {"n": len(demos.lengths), "hash": dataset_hash(demos),
-                      "side": int(np.sum(np.asarray(demos.grasp_mode) == scenes.SIDE))},
-            "success": stats.success_summary(success),
-            "by_mode": {name: stats.success_summary(success[mode == m]) if np.any(mode == m) else None
-                        for m, name in ((scenes.ABOVE, "top"), (scenes.SIDE, "side"))},
-            "reach": {"side_fraction": np.round(frac, 3).tolist(), "visits_top": np.round(visits[0][0], 3).tolist(),
-                      "visits_side": np.round(visits[0][1], 3).tolist(),
-                      "excluded_but_entered": excluded_but_entered(frac, visits[0])},
-            "excluded_but_entered": {name: excluded_but_entered(np.asarray(f), v)
-                                     for name, f, v in zip(scenes.PHASE_NAMES, model.side_fraction, visits)},
-            "seconds": {"learn": learn_s, "total": time.perf_counter() - t0}}
+    rules = {"steps": model, "visits": with_visit_rule(model, visits)}
+    out = {"demos": {"n": len(demos.lengths), "hash": dataset_hash(demos),
+                     "side": int(np.sum(np.asarray(demos.grasp_mode) == scenes.SIDE))},
+           "reach": {"side_fraction": np.round(np.asarray(model.side_fraction[0]), 3).tolist(),
+                     "visits_top": np.round(visits[0][0], 3).tolist(), "visits_side": np.round(visits[0][1], 3).tolist()},
+           "rules": {}, "seconds": {"learn": learn_s}}
+    for name, m in rules.items():
+        t1 = time.perf_counter()
+        out["rules"][name] = {**_success(scene_planner.evaluate(env, m, keys, "plan", batch=batch)),
+                              "excluded_but_entered": {skill: excluded_but_entered(np.asarray(f), v)
+                                                       for skill, f, v in zip(scenes.PHASE_NAMES, m.side_fraction, visits)}}
+        out["seconds"][name] = time.perf_counter() - t1
+    return out
 
 
 def main(argv=None) -> dict:
@@ -98,11 +119,10 @@ def main(argv=None) -> dict:
             r = draw_result(a.scene, data.select(full, slice(s, s + scenes.MAX_DEMOS)), env, keys, a.batch)
         res["draws"][str(s)] = r
         write_atomic(path, lambda f: f.write((json.dumps(res, indent=1) + "\n").encode()))
-        by = r["by_mode"]
-        print(f"demos {s}:{s + scenes.MAX_DEMOS} ({r['demos']['side']} side)  plan {100 * r['success']['rate']:5.1f}%  "
-              f"top {100 * by['top']['rate']:5.1f}%  side {100 * by['side']['rate']:5.1f}%  reach states a mode's "
-              f"demonstrations enter but its restriction excludes: {r['reach']['excluded_but_entered']}  "
-              f"({r['seconds']['total']:.0f} s)", flush=True)
+        line = "  ".join(f"{name} rule: plan {100 * q['success']['rate']:5.1f}% (top {100 * q['by_mode']['top']['rate']:5.1f}%, "
+                         f"side {100 * q['by_mode']['side']['rate']:5.1f}%; reach states excluded though entered "
+                         f"{q['excluded_but_entered']['reach']})" for name, q in r["rules"].items())
+        print(f"demos {s}:{s + scenes.MAX_DEMOS} ({r['demos']['side']} side)  {line}", flush=True)
     print(f"wrote {path}")
     return res
 

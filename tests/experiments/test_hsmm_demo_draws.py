@@ -16,3 +16,23 @@ def test_excluded_but_entered_names_the_shared_states_a_mode_loses():
     assert excluded_but_entered(frac, visits) == {"top": [0], "side": []}
     assert excluded_but_entered(1 - frac, visits[::-1]) == {"top": [], "side": [0]}
     assert excluded_but_entered(frac, 0.4 * visits) == {"top": [], "side": []}  # entered by too few
+
+
+def test_the_visit_rule_reaches_the_planner_as_its_own_threshold_reads_it():
+    """Encoded as side fractions, the candidate rule gives the planner's mode restriction
+    (`_mode_states`) exactly the states that at least MODE_SHARE of each mode's demonstrations
+    enter, whatever the step shares were; a state neither enters is left to both, as the
+    planner's rule leaves a state without steps (fraction 0.5)."""
+    import jax.numpy as jnp
+
+    from experiments.studies.hsmm_demo_draws import with_visit_rule
+    from hsmm import scene_planner
+
+    rng = np.random.default_rng(0)
+    visits = (rng.uniform(size=(2, 7)), np.array([[1.0, 0.0, 0.3, 0.2, 0.1], [1.0, 1.0, 0.1, 0.25, 0.0]]))
+    model = scenes.SceneModel("stack", (None, None), (np.full(7, 0.9), np.full(5, 0.9)), (), (), None)
+    for frac, v in zip(with_visit_rule(model, visits).side_fraction, visits):
+        for m in (scenes.ABOVE, scenes.SIDE):
+            got = np.asarray(scene_planner._mode_states(jnp.asarray(frac), m))
+            neither = (v < scenes.MODE_SHARE).all(axis=0)
+            np.testing.assert_array_equal(got, (v[m] >= scenes.MODE_SHARE) | neither)
