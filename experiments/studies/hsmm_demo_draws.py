@@ -2,6 +2,7 @@
 
     python -m experiments demos --task stack --protocol random --n 500 --batch 500 --out stack500.npz
     python -m experiments.studies.hsmm_demo_draws --demos stack500.npz --starts 0 50 100 150 200 250
+    python -m experiments.studies.hsmm_demo_draws --demos stack500.npz --starts 0 150 --save-draws draws.npz
 
 Learns the skills (`hsmm.scenes.learn_skills`, the defaults) from each draw of 50 consecutive
 demonstrations `demos[s:s+50]` and runs the plan (`hsmm.scene_planner.evaluate`) in the same
@@ -97,6 +98,9 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=1, help="the episodes are split(key(seed), 500)[:episodes]")
     p.add_argument("--backend", default="auto", choices=["auto", "jax", "warp"])
     p.add_argument("--out", default=str(OUT))
+    p.add_argument("--save-draws", default="", metavar="PATH",
+                   help="write the draws' demonstrations as one dataset (draw i from demonstration 50 i, so "
+                        "`--demos PATH --starts 0 50 ..` replays them elsewhere) and stop")
     a = p.parse_args(argv)
     full = data.load(a.demos)  # a ValueError naming the file when it is missing or invalid
     if str(full.task) != a.scene:
@@ -108,6 +112,10 @@ def main(argv=None) -> dict:
     if bad:
         p.error(f"--starts: each draw needs {scenes.MAX_DEMOS} demonstrations of the {n_all} in {a.demos}; "
                 f"starts {bad} run past the end")
+    if a.save_draws:
+        index = np.concatenate([np.arange(s, s + scenes.MAX_DEMOS) for s in a.starts])
+        print(f"wrote {data.save(a.save_draws, data.select(full, index))} ({len(a.starts)} draws of {scenes.MAX_DEMOS})")
+        return {"saved": a.save_draws, "starts": a.starts}
     logs.quiet_third_party()
     keys = jax.random.split(jax.random.key(a.seed), 500)[:a.episodes]
     env = scene_planner.make_env(a.scene, a.batch, backend=a.backend)

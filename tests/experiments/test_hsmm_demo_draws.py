@@ -36,3 +36,26 @@ def test_the_visit_rule_reaches_the_planner_as_its_own_threshold_reads_it():
             got = np.asarray(scene_planner._mode_states(jnp.asarray(frac), m))
             neither = (v < scenes.MODE_SHARE).all(axis=0)
             np.testing.assert_array_equal(got, (v[m] >= scenes.MODE_SHARE) | neither)
+
+
+def test_saved_draws_replay_as_the_same_demonstrations(tmp_path):
+    """--save-draws writes the chosen draws as one dataset, draw i at demonstration 50 i; draws
+    past the end of the file are refused before anything is written."""
+    from pathlib import Path
+
+    import pytest
+
+    from armdn.scenes import dataset_hash
+    from envs import data
+    from experiments.studies import hsmm_demo_draws
+
+    committed = Path(hsmm_demo_draws.OUT) / "hsmm_demo_draws_stack_0_150.npz"  # draws 0 and 150 of the study
+    out = tmp_path / "d.npz"
+    hsmm_demo_draws.main(["--demos", str(committed), "--starts", "50", "--save-draws", str(out)])
+    saved, full = data.load(out), data.load(committed)
+    assert len(saved.lengths) == 50
+    np.testing.assert_array_equal(saved.action, full.action[50:])
+    assert dataset_hash(saved) == "0443c02ec8f73ec3"  # the study's draw 150 (its JSON)
+    with pytest.raises(SystemExit):
+        hsmm_demo_draws.main(["--demos", str(committed), "--starts", "60", "--save-draws", str(tmp_path / "e.npz")])
+    assert not (tmp_path / "e.npz").exists()
