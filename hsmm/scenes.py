@@ -204,22 +204,30 @@ class SceneModel(NamedTuple):
     grasp_rotation: np.ndarray
 
 
+def _phase_data(scene: str, demos: data.Demos) -> list[tuple[np.ndarray, np.ndarray, gaussian.Frames]]:
+    """Per skill (PHASE_NAMES order): its phase's segments in task space ([N, T_j, 5], lengths [N],
+    `segment`) and their task frames (`skill_frames`)."""
+    x = task_space(demos)
+    lengths, phase = np.asarray(demos.lengths), np.asarray(demos.phase)
+    names = tuple(str(n) for n in demos.frame_names)
+    out = []
+    for j, name in enumerate(PHASE_NAMES):
+        idx = [names.index(f) for f in skill_frames(scene)[name]]
+        out.append((*segment(x, phase, lengths, j),
+                    frames5(np.asarray(demos.frames_A)[:, idx], np.asarray(demos.frames_b)[:, idx])))
+    return out
+
+
 def learn_skills(scene: str, demos: data.Demos, n_states=(10, 3, 6, 3, 6), *, n_iter: int = 30, n_init: int = 4,
                  reg: float = 1e-5, key: jax.Array | None = None) -> SceneModel:
     """Learn the 5 skills separately (each from its phase's segments only) with `hsmm.learn.fit`."""
     check_scene(scene)
     key = jax.random.key(0) if key is None else key
-    x = task_space(demos)
-    lengths = np.asarray(demos.lengths)
-    phase = np.asarray(demos.phase)
     modes = np.asarray(demos.grasp_mode)
     names = tuple(str(n) for n in demos.frame_names)
     frames = skill_frames(scene)
     skills, side, lls = [], [], []
-    for j, name in enumerate(PHASE_NAMES):
-        xs, ls = segment(x, phase, lengths, j)
-        idx = [names.index(f) for f in frames[name]]
-        fr = frames5(np.asarray(demos.frames_A)[:, idx], np.asarray(demos.frames_b)[:, idx])
+    for j, (name, (xs, ls, fr)) in enumerate(zip(PHASE_NAMES, _phase_data(scene, demos))):
         fit = learn.fit(xs, ls, fr, int(n_states[j]), frames[name], init="kmeans", n_iter=n_iter, n_init=n_init,
                         reg=reg, key=jax.random.fold_in(key, j), time_weight=1.0)
         skills.append(fit.skill)
@@ -251,15 +259,10 @@ def mode_visits(model: SceneModel, demos: data.Demos) -> tuple[np.ndarray, ...]:
     phase segment enters state k under the hard assignment that `side_fraction` counts (NaN for a
     mode without demonstrations). A state every demonstration of both modes passes through (the
     home pose) has 1 in both rows, however long each mode stays in it."""
-    x = task_space(demos)
-    lengths, phase, modes = np.asarray(demos.lengths), np.asarray(demos.phase), np.asarray(demos.grasp_mode)
-    names = tuple(str(n) for n in demos.frame_names)
-    frames = skill_frames(model.scene)
+    modes = np.asarray(demos.grasp_mode)
     out = []
-    for j, (name, skill) in enumerate(zip(PHASE_NAMES, model.skills)):
-        xs, ls = segment(x, phase, lengths, j)
-        idx = [names.index(f) for f in frames[name]]
-        k = _hard_states(skill, xs, frames5(np.asarray(demos.frames_A)[:, idx], np.asarray(demos.frames_b)[:, idx]))
+    for skill, (xs, ls, fr) in zip(model.skills, _phase_data(model.scene, demos)):
+        k = _hard_states(skill, xs, fr)
         entered = np.zeros((len(ls), skill.n_states), bool)
         for n, length in enumerate(ls):
             entered[n, k[n, :length]] = True

@@ -19,7 +19,6 @@ most of a mode's demonstrations enter but its restriction takes from it. Writes
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ from experiments import logs
 from experiments.bench_harness import device_info
 from hsmm import scene_planner, scenes
 from lfd_common import stats
-from lfd_common.io import write_atomic
+from lfd_common.io import write_json_atomic
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
@@ -126,7 +125,7 @@ def main(argv=None) -> dict:
         with logs.filtering():
             r = draw_result(a.scene, data.select(full, slice(s, s + scenes.MAX_DEMOS)), env, keys, a.batch)
         res["draws"][str(s)] = r
-        write_atomic(path, lambda f: f.write((json.dumps(res, indent=1) + "\n").encode()))
+        write_json_atomic(path, res)
         line = "  ".join(f"{name} rule: plan {100 * q['success']['rate']:5.1f}% (top {100 * q['by_mode']['top']['rate']:5.1f}%, "
                          f"side {100 * q['by_mode']['side']['rate']:5.1f}%; reach states excluded though entered "
                          f"{q['excluded_but_entered']['reach']})" for name, q in r["rules"].items())

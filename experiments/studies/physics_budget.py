@@ -50,7 +50,7 @@ from experiments.studies.solver_iterations import ctrl_of
 from hsmm import scene_planner
 from hsmm import scenes as hsmm_scenes
 from lfd_common import stats
-from lfd_common.io import write_atomic
+from lfd_common.io import write_json_atomic
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
@@ -209,7 +209,7 @@ def study(argv=None) -> dict[str, Any]:
 
     def saved(stage: str) -> None:
         """Write the file after every stage, so a run stopped at a time limit keeps what it finished."""
-        write_atomic(path, lambda f: f.write((json.dumps(res, indent=1) + "\n").encode()))
+        write_json_atomic(path, res)
         print(f"  {stage}: done at {time.perf_counter() - clock:.0f} s", flush=True)
 
     for name in a.candidates:
