@@ -16,7 +16,8 @@ et al.) in the Sawyer scenes, with `experiments/hsmm_skills.py`'s structure:
    The grasp has two modes (from above, from the side): one reach and one release skill hold
    both modes (their paths differ: descent from above or from the side, retreat up or back),
    the grasp skill itself is one skill whose two modes lie 6 mm apart in position; each state
-   is labelled by the fraction of side-grasp data it explains (`hsmm.scenes.learn_skills`). The
+   is labelled by the share of each mode's demonstrations that enter it (`hsmm.scenes.mode_visits`),
+   and a plan uses the states of its task's mode (`hsmm.scenes.mode_states`). The
    grasp orientation of each mode is learned in the object's frame, R_rel = A_obj^T R_g (a robust
    mean over that mode's demonstrations, `hsmm.scenes.grasp_rotations`).
 3. Sequencing: `hsmm.cascade` (KL transitions, pair normalisation), the modified Viterbi
@@ -273,7 +274,8 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
                   "seconds": t_demos},
         "skills": {name: {"frames": list(s.frame_names), "n_states": s.n_states, "start_states": list(s.start_states),
                           "end_states": list(s.end_states), "mean_length": float(s.mean_length),
-                          "side_fraction": np.round(model.side_fraction[j], 3).tolist(),
+                          "mode_visits": {m: [None if np.isnan(v) else round(float(v), 3) for v in model.mode_visits[j][i]]
+                                          for i, m in ((ABOVE, "top"), (SIDE, "side"))},
                           "em_log_likelihood_first_last": [float(model.log_likelihood[j][0]),
                                                            float(model.log_likelihood[j][-1])]}
                    for j, (name, s) in enumerate(zip(PHASE_NAMES, model.skills))},

@@ -10,8 +10,8 @@ Guo et al.) in the scenes of `envs`, batched over episodes:
    transitions, pair normalisation), the modified Viterbi (`hsmm.plan`) from the robot's start
    xi_0 = (p_home, 0, 0) to a goal with the gripper open and the wrist turned (g = 0, s = 1, last
    state an end state of release) at the episode's object / target poses, over the states of the
-   task's grasp mode only (`allowed`: the states whose data is at least 25% that mode, from
-   `SceneModel.side_fraction`). "independent" (the baseline): each skill's forward-variable
+   task's grasp mode only (`allowed`: `hsmm.scenes.mode_states` of `SceneModel.mode_visits`,
+   the states the mode's demonstrations often enter or the other mode's seldom do). "independent" (the baseline): each skill's forward-variable
    reproduction from where the previous one ended (`hsmm.independent`), each skill restricted
    to the same states (pi_k and a_jk of the others set to 0). Then LQT (`hsmm.lqt.track`, a
    double integrator) for a smooth path, the learned grasp orientation of the task's mode at
@@ -42,10 +42,10 @@ import numpy as np
 
 import envs
 from envs import expert, sawyer
-from envs.core import MANIPULATION, SIDE, replay_policy
+from envs.core import MANIPULATION, replay_policy
 from envs.run import Trajectory, run_episodes
 from hsmm import lqt, sequence
-from hsmm.scenes import D_DATA, MODE_SHARE, SceneModel, check_scene, frames5
+from hsmm.scenes import D_DATA, SceneModel, check_scene, frames5, mode_states
 from lfd_common import geometry
 
 
@@ -97,20 +97,15 @@ def _task_frames(frame_names, frames_A, frames_b):
     return {n: (fr.A[p], fr.b[p]) for p, n in enumerate(frame_names)}
 
 
-def _mode_states(frac, mode):
-    """[K] bool: the states of grasp mode `mode`, those with at least MODE_SHARE of their data from it."""
-    return jnp.where(mode == SIDE, frac >= MODE_SHARE, frac <= 1 - MODE_SHARE)
-
-
 def _restricted(skill, ok):
     """The skill with pi_k and a_jk of the states outside `ok` set to 0 (rows not renormalised)."""
     return skill.replace(log_init=jnp.where(ok, skill.log_init, -jnp.inf),
                          log_trans=jnp.where(ok[None, :], skill.log_trans, -jnp.inf))
 
 
-def _sequence(method, casc, frac, tf, start, mode, *, horizon, horizons, log_init=None):
+def _sequence(method, casc, allowed, tf, start, mode, *, horizon, horizons, log_init=None):
     """The state sequence of `method` over `casc`'s skills from `start`, in the states of grasp mode `mode`."""
-    ok = _mode_states(frac, mode)
+    ok = allowed[mode]
     if method == "plan":
         if log_init is not None:
             casc = casc.replace(params=casc.params._replace(log_init=log_init))
@@ -139,13 +134,13 @@ def grasp_orientation(grasp_rot, frames_A, mode):
     return frames_A[1] @ grasp_rot[mode]
 
 
-def _plan_one(casc, frac, grasp_rot, frames_A, frames_b, q0, mode, *, method, horizon, horizons, frame_names,
+def _plan_one(casc, allowed, grasp_rot, frames_A, frames_b, q0, mode, *, method, horizon, horizons, frame_names,
               **track):
     kin = sawyer.default_kinematics()
     ee0, rot0 = sawyer.fk(kin, q0)
     start = jnp.concatenate([ee0, jnp.zeros(2, ee0.dtype)])
     tf = _task_frames(frame_names, frames_A, frames_b)
-    pl = _sequence(method, casc, frac, tf, start, mode, horizon=horizon, horizons=horizons)
+    pl = _sequence(method, casc, allowed, tf, start, mode, horizon=horizon, horizons=horizons)
     x0 = jnp.concatenate([start, jnp.zeros(D_DATA, start.dtype)])
     rg = grasp_orientation(grasp_rot, frames_A, mode)
     y, actions, ik_pos = _track(pl, x0, rot0, rg, q0, first_row=0, **track)
@@ -156,23 +151,25 @@ _STATIC = ("method", "horizon", "horizons", "frame_names", "env_horizon", "lqt_r
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
-def _plan_kernel(casc, frac, grasp_rot, *per_episode, **static):
-    return jax.vmap(functools.partial(_plan_one, casc, frac, grasp_rot, **static))(*per_episode)
+def _plan_kernel(casc, allowed, grasp_rot, *per_episode, **static):
+    return jax.vmap(functools.partial(_plan_one, casc, allowed, grasp_rot, **static))(*per_episode)
 
 
 def _planner_args(model: SceneModel, env: envs.Env, method: str, alpha: float, lqt_r: float, first: int):
-    """(cascade of the skills from index `first` on, their side fractions with the failure state's, the
+    """(cascade of the skills from index `first` on, [2, K] the states each grasp mode may use
+    (`mode_states`, the failure state open to both), the
     grasp rotations, static args)."""
     if method not in ("plan", "independent"):
         raise ValueError(f"method: expected 'plan' or 'independent', got {method!r}")
     skills = model.skills[first:]
     casc = sequence.cascade(skills, alpha)
-    frac = np.concatenate([*map(np.asarray, model.side_fraction[first:]), [0.5]])[:casc.params.log_init.shape[0]]
+    allowed = np.concatenate([*map(mode_states, model.mode_visits[first:]), np.ones((2, 1), bool)],
+                             axis=1)[:, :casc.params.log_init.shape[0]]
     static = dict(method=method, horizon=plan_horizon(model, first),
                   horizons=tuple(int(round(float(s.mean_length))) for s in skills),
                   frame_names=tuple(model.frame_names), env_horizon=int(env.config.horizon), lqt_r=float(lqt_r),
                   dt=float(env.config.ctrl_dt))
-    return casc, jnp.asarray(frac, jnp.float32), jnp.asarray(model.grasp_rotation, jnp.float32), static
+    return casc, jnp.asarray(allowed), jnp.asarray(model.grasp_rotation, jnp.float32), static
 
 
 def plan_batch(model: SceneModel, env: envs.Env, init: dict, method: str = "plan", *, alpha: float = 1.0,
@@ -183,8 +180,8 @@ def plan_batch(model: SceneModel, env: envs.Env, init: dict, method: str = "plan
     method "plan": cascade (KL transitions, `alpha`) + modified Viterbi to the goal;
     "independent": each skill's forward-variable reproduction, skill after skill.
     """
-    casc, frac, rot, static = _planner_args(model, env, method, alpha, lqt_r, 0)
-    return _plan_kernel(casc, frac, rot, init["frames_A"], init["frames_b"], init["qpos"],
+    casc, allowed, rot, static = _planner_args(model, env, method, alpha, lqt_r, 0)
+    return _plan_kernel(casc, allowed, rot, init["frames_A"], init["frames_b"], init["qpos"],
                         jnp.asarray(init["grasp_mode"], jnp.int32), **static)
 
 

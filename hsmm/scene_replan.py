@@ -63,7 +63,7 @@ from lfd_common import geometry
 POST_GRASP = PHASE_NAMES.index("transport")  # the first skill after the grasp, the first that sees the target
 
 
-def _replan_one(casc, frac, grasp_rot, frames_A, frames_b, q_cmd, g_cmd, qpos, qvel, q_home, mode, skill_now, *,
+def _replan_one(casc, allowed, grasp_rot, frames_A, frames_b, q_cmd, g_cmd, qpos, qvel, q_home, mode, skill_now, *,
                 method, horizon, horizons, frame_names, **track):
     kin = sawyer.default_kinematics()
     _, rot0 = sawyer.fk(kin, q_home)
@@ -75,14 +75,14 @@ def _replan_one(casc, frac, grasp_rot, frames_A, frames_b, q_cmd, g_cmd, qpos, q
     x0 = jnp.concatenate([start, vel.astype(start.dtype), jnp.zeros(2, start.dtype)])
     tf = _task_frames(frame_names, frames_A, frames_b)
     log_init = jnp.where(casc.skill_of_state == skill_now, 0.0, -jnp.inf).astype(casc.params.log_init.dtype)
-    pl = _sequence(method, casc, frac, tf, start, mode, horizon=horizon, horizons=horizons, log_init=log_init)
+    pl = _sequence(method, casc, allowed, tf, start, mode, horizon=horizon, horizons=horizons, log_init=log_init)
     y, actions, ik_pos = _track(pl, x0, rot0, rg, q_cmd, first_row=1, **track)
     return ScenePlan(y, pl.states, pl.skill, mode.astype(jnp.int32), actions, ik_pos, start)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
-def _replan_kernel(casc, frac, grasp_rot, *per_episode, **static):
-    return jax.vmap(functools.partial(_replan_one, casc, frac, grasp_rot, **static))(*per_episode)
+def _replan_kernel(casc, allowed, grasp_rot, *per_episode, **static):
+    return jax.vmap(functools.partial(_replan_one, casc, allowed, grasp_rot, **static))(*per_episode)
 
 
 def replan_batch(model: SceneModel, env: envs.Env, state: envs.State, init: dict, skill_now, method: str = "plan", *,
@@ -98,9 +98,9 @@ def replan_batch(model: SceneModel, env: envs.Env, state: envs.State, init: dict
       ScenePlan with start = (FK(q_r), g_r, s_r), path row 0 = start, actions [B, H, 8]: row j
       the action of step t_r + j; states / skill in the five-skill cascade's indices.
     """
-    casc, frac, rot, static = _planner_args(model, env, method, alpha, lqt_r, POST_GRASP)
+    casc, allowed, rot, static = _planner_args(model, env, method, alpha, lqt_r, POST_GRASP)
     info = state.info
-    pl = _replan_kernel(casc, frac, rot, info["frames_A"], info["frames_b"], state.data.ctrl[:, :7],
+    pl = _replan_kernel(casc, allowed, rot, info["frames_A"], info["frames_b"], state.data.ctrl[:, :7],
                         info["gripper_cmd"], state.obs["qpos"], state.obs["qvel"], init["qpos"],
                         jnp.asarray(info["grasp_mode"], jnp.int32),
                         jnp.asarray(skill_now, jnp.int32) - POST_GRASP, **static)

@@ -20,9 +20,9 @@ The skill learning of "Fast Learning and Sequencing of Object-centric Manipulati
   initialisation with restarts); `learn_skills` returns a `SceneModel`. The grasp has two modes
   (from above, from the side): one reach and one release skill hold both modes (their paths
   differ: descent from above or from the side, retreat up or back), and the grasp skill's two
-  modes lie 6 mm apart in position; each state is labelled by the fraction of side-grasp data it
-  explains (`SceneModel.side_fraction`), which the planner (`hsmm.scene_planner`) uses to keep a
-  plan in the mode the task asks for.
+  modes lie 6 mm apart in position; each state is labelled by the share of each mode's
+  demonstrations that enter it (`SceneModel.mode_visits`), from which `mode_states` gives the
+  states the planner (`hsmm.scene_planner`) may use to keep a plan in the mode the task asks for.
 * Skill files. `save_model` / `load_model`: one .npz of arrays (no pickles) with a JSON `meta`.
 
 Planning, execution and evaluation of the learned skills in scene episodes:
@@ -47,7 +47,7 @@ from lfd_common import geometry
 from lfd_common.io import savez_atomic
 
 D_DATA = 5  # (x, y, z, gripper, rotation progress)
-MODE_SHARE = 0.25  # a state belongs to a grasp mode when at least this share of its data has that mode
+MODE_SHARE = 0.25  # a grasp mode often enters a state when at least this share of its demonstrations do
 MAX_DEMOS = 50  # demonstrations per scene the skills are learned from, at most
 INLIER_ANGLE = 0.25  # rad: demonstrations' grasp rotations this close to their medoid enter its mean
 
@@ -188,8 +188,9 @@ class SceneModel(NamedTuple):
     Fields:
       scene: "pick_place" or "stack".
       skills: the 5 Skills in PHASE_NAMES order (frames `skill_frames(scene)`).
-      side_fraction: per skill, [K_j] the fraction of the data that state k explains (hard
-        assignment by emission likelihood) coming from side-grasp demonstrations.
+      mode_visits: per skill, [2, K_j] the fraction of each grasp mode's (ABOVE, SIDE)
+        demonstrations that enter state k (`mode_visits`); the planner's states per mode are
+        `mode_states` of it.
       log_likelihood: per skill, the EM log-likelihood trace [n_iter + 1].
       frame_names: the scene's frame names (world, object, target).
       grasp_rotation: [2, 3, 3] the grasp orientation of each mode in the object's frame
@@ -198,7 +199,7 @@ class SceneModel(NamedTuple):
 
     scene: str
     skills: tuple
-    side_fraction: tuple
+    mode_visits: tuple
     log_likelihood: tuple
     frame_names: tuple
     grasp_rotation: np.ndarray
@@ -223,17 +224,16 @@ def learn_skills(scene: str, demos: data.Demos, n_states=(10, 3, 6, 3, 6), *, n_
     """Learn the 5 skills separately (each from its phase's segments only) with `hsmm.learn.fit`."""
     check_scene(scene)
     key = jax.random.key(0) if key is None else key
-    modes = np.asarray(demos.grasp_mode)
     names = tuple(str(n) for n in demos.frame_names)
     frames = skill_frames(scene)
-    skills, side, lls = [], [], []
+    skills, lls = [], []
     for j, (name, (xs, ls, fr)) in enumerate(zip(PHASE_NAMES, _phase_data(scene, demos))):
         fit = learn.fit(xs, ls, fr, int(n_states[j]), frames[name], init="kmeans", n_iter=n_iter, n_init=n_init,
                         reg=reg, key=jax.random.fold_in(key, j), time_weight=1.0)
         skills.append(fit.skill)
         lls.append(np.asarray(fit.log_likelihood))
-        side.append(_side_fraction(fit.skill, xs, ls, fr, modes))
-    return SceneModel(scene, tuple(skills), tuple(side), tuple(lls), names, grasp_rotations(demos))
+    model = SceneModel(scene, tuple(skills), (), tuple(lls), names, grasp_rotations(demos))
+    return model._replace(mode_visits=mode_visits(model, demos))
 
 
 def _hard_states(skill, xs, frames) -> np.ndarray:
@@ -243,26 +243,20 @@ def _hard_states(skill, xs, frames) -> np.ndarray:
     return np.asarray(jnp.argmax(ll, -1))
 
 
-def _side_fraction(skill, xs, ls, frames, modes) -> np.ndarray:
-    k = _hard_states(skill, xs, frames)
-    valid = np.arange(xs.shape[1])[None] < ls[:, None]
-    K = skill.n_states
-    side = np.zeros(K)
-    tot = np.zeros(K)
-    np.add.at(tot, k[valid], 1.0)
-    np.add.at(side, k[valid], np.broadcast_to((modes == SIDE)[:, None], k.shape)[valid].astype(float))
-    return np.where(tot > 0, side / np.maximum(tot, 1), 0.5)
+def _assigned_states(model: SceneModel, demos: data.Demos):
+    """Per skill: (its phase segments' hard states [N, T_j], their lengths [N])."""
+    for skill, (xs, ls, fr) in zip(model.skills, _phase_data(model.scene, demos)):
+        yield _hard_states(skill, xs, fr), ls
 
 
 def mode_visits(model: SceneModel, demos: data.Demos) -> tuple[np.ndarray, ...]:
     """Per skill, [2, K_j]: the fraction of each grasp mode's (ABOVE, SIDE) demonstrations whose
-    phase segment enters state k under the hard assignment that `side_fraction` counts (NaN for a
+    phase segment enters state k under the hard assignment by emission likelihood (NaN for a
     mode without demonstrations). A state every demonstration of both modes passes through (the
     home pose) has 1 in both rows, however long each mode stays in it."""
     modes = np.asarray(demos.grasp_mode)
     out = []
-    for skill, (xs, ls, fr) in zip(model.skills, _phase_data(model.scene, demos)):
-        k = _hard_states(skill, xs, fr)
+    for skill, (k, ls) in zip(model.skills, _assigned_states(model, demos)):
         entered = np.zeros((len(ls), skill.n_states), bool)
         for n, length in enumerate(ls):
             entered[n, k[n, :length]] = True
@@ -271,16 +265,40 @@ def mode_visits(model: SceneModel, demos: data.Demos) -> tuple[np.ndarray, ...]:
     return tuple(out)
 
 
+def side_step_share(model: SceneModel, demos: data.Demos) -> tuple[np.ndarray, ...]:
+    """Per skill, [K_j]: the share of the steps assigned to state k (the hard assignment of
+    `mode_visits`) that come from side-grasp demonstrations (0.5 for a state no step falls in).
+    A diagnostic: a mode that lingers in a state both modes enter holds most of its steps."""
+    side_demo = np.asarray(demos.grasp_mode) == SIDE
+    out = []
+    for skill, (k, ls) in zip(model.skills, _assigned_states(model, demos)):
+        valid = np.arange(k.shape[1])[None] < ls[:, None]
+        tot = np.bincount(k[valid], minlength=skill.n_states).astype(float)
+        side = np.bincount(k[valid], weights=np.broadcast_to(side_demo[:, None], k.shape)[valid].astype(float),
+                           minlength=skill.n_states)
+        out.append(np.where(tot > 0, side / np.maximum(tot, 1), 0.5))
+    return tuple(out)
+
+
+def mode_states(visits: np.ndarray) -> np.ndarray:
+    """[2, K] bool from `visits` [2, K] (`mode_visits`): grasp mode m may use state k unless its
+    demonstrations seldom enter it (visits[m, k] < MODE_SHARE) while the other mode's often do.
+    A state neither mode often enters stays open to both, and a mode alone in the demonstrations
+    (the other's row NaN) may use every state."""
+    often = np.nan_to_num(np.asarray(visits, float), nan=0.0) >= MODE_SHARE
+    return often | ~often[::-1]
+
+
 # --------------------------------------------------------------------------- skill files
 
 
 _SKILL_ARRAYS = ("log_init", "log_trans", "dur_mean", "dur_std", "log_start", "log_end", "log_exit", "mean_length")
-MODEL_FORMAT = 2  # the skill-file layout save_model writes (the grasp rotations included); load_model reads only it
+MODEL_FORMAT = 3  # the skill-file layout save_model writes (grasp rotations and mode visits included); load_model reads only it
 
 
 def save_model(path: str | Path, model: SceneModel) -> Path:
     """Write the learned skills to `path` (.npz, no pickles) atomically (temporary file + rename):
-    per skill j the arrays `j/<field>` (emissions, HSMM, side fraction, EM trace), the grasp
+    per skill j the arrays `j/<field>` (emissions, HSMM, mode visits, EM trace), the grasp
     rotations `grasp_rotation` and one JSON `meta` (scene, frame names, each skill's static fields)."""
     path = Path(path)
     if path.suffix != ".npz":
@@ -290,7 +308,7 @@ def save_model(path: str | Path, model: SceneModel) -> Path:
     for j, sk in enumerate(model.skills):
         arrays |= {f"{j}/{f}": np.asarray(getattr(sk, f)) for f in _SKILL_ARRAYS}
         arrays |= {f"{j}/emissions.{f}": np.asarray(getattr(sk.emissions, f)) for f in sk.emissions._fields}
-        arrays |= {f"{j}/side_fraction": np.asarray(model.side_fraction[j]),
+        arrays |= {f"{j}/mode_visits": np.asarray(model.mode_visits[j], float),
                    f"{j}/log_likelihood": np.asarray(model.log_likelihood[j])}
         statics.append({"frame_names": list(sk.frame_names), "start_states": list(sk.start_states),
                         "end_states": list(sk.end_states), "max_duration": int(sk.max_duration)})
@@ -312,27 +330,27 @@ def load_model(path: str | Path) -> SceneModel:
         if meta.get("format") != MODEL_FORMAT:
             raise ValueError(f"format {meta.get('format')!r}, expected {MODEL_FORMAT}")
         check_scene(meta["scene"])
-        skills, side, lls = [], [], []
+        skills, visits, lls = [], [], []
         for j, st in enumerate(meta["skills"]):
             em = tpgmm.TPGMMParams(*(jnp.asarray(arrays[f"{j}/emissions.{f}"]) for f in tpgmm.TPGMMParams._fields))
             sk = learn.Skill(em, *(jnp.asarray(arrays[f"{j}/{f}"]) for f in _SKILL_ARRAYS),
                              frame_names=tuple(st["frame_names"]), start_states=tuple(st["start_states"]),
                              end_states=tuple(st["end_states"]), max_duration=int(st["max_duration"]))
             k, p = sk.n_states, len(sk.frame_names)
-            want = {"log_trans": (k, k), "emissions.means": (k, p), "emissions.covs": (k, p), "side_fraction": (k,)}
+            want = {"log_trans": (k, k), "emissions.means": (k, p), "emissions.covs": (k, p), "mode_visits": (2, k)}
             got = {"log_trans": sk.log_trans.shape, "emissions.means": em.means.shape[:2],
-                   "emissions.covs": em.covs.shape[:2], "side_fraction": arrays[f"{j}/side_fraction"].shape}
+                   "emissions.covs": em.covs.shape[:2], "mode_visits": arrays[f"{j}/mode_visits"].shape}
             bad = [f"{n} {got[n]} (expected {w})" for n, w in want.items() if tuple(got[n]) != w]
             if bad or not all(bool(jnp.all(jnp.isfinite(a))) for a in (em.means, em.covs)):
                 raise ValueError(f"skill {j}: " + (", ".join(bad) or "non-finite emission means or covariances"))
             skills.append(sk)
-            side.append(arrays[f"{j}/side_fraction"])
+            visits.append(arrays[f"{j}/mode_visits"])
             lls.append(arrays[f"{j}/log_likelihood"])
         if len(skills) != len(PHASE_NAMES):
             raise ValueError(f"{len(skills)} skills, expected {len(PHASE_NAMES)} ({PHASE_NAMES})")
         rot = np.asarray(arrays["grasp_rotation"])
         if rot.shape != (2, 3, 3) or not np.all(np.isfinite(rot)):
             raise ValueError(f"grasp_rotation: expected finite [2, 3, 3], got shape {rot.shape}")
-        return SceneModel(meta["scene"], tuple(skills), tuple(side), tuple(lls), tuple(meta["frame_names"]), rot)
+        return SceneModel(meta["scene"], tuple(skills), tuple(visits), tuple(lls), tuple(meta["frame_names"]), rot)
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: not a readable skills file ({type(e).__name__}: {e})") from None

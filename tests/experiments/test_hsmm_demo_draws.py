@@ -2,40 +2,35 @@
 
 import numpy as np
 
-from experiments.studies.hsmm_demo_draws import excluded_but_entered
+from experiments.studies.hsmm_demo_draws import excluded_but_entered, step_rule_states, with_step_rule
 from hsmm import scenes
 
 
 def test_excluded_but_entered_names_the_shared_states_a_mode_loses():
     # state 0: the home pose every demonstration enters, its steps mostly side (the side reach is
     # longer); state 1: top only; state 2: side only; state 3: shared and balanced
-    frac = np.array([0.8, 0.0, 1.0, 0.5])
+    share = np.array([0.8, 0.0, 1.0, 0.5])
     visits = np.array([[1.0, 1.0, 0.0, 0.9],    # top
                        [1.0, 0.0, 1.0, 0.9]])   # side
-    assert 1 - scenes.MODE_SHARE < 0.8  # the top restriction takes state 0
-    assert excluded_but_entered(frac, visits) == {"top": [0], "side": []}
-    assert excluded_but_entered(1 - frac, visits[::-1]) == {"top": [], "side": [0]}
-    assert excluded_but_entered(frac, 0.4 * visits) == {"top": [], "side": []}  # entered by too few
+    assert 1 - scenes.MODE_SHARE < 0.8  # the step rule takes state 0 from top
+    steps = step_rule_states(share)
+    np.testing.assert_array_equal(steps, [[False, True, False, True], [True, False, True, True]])
+    assert excluded_but_entered(steps, visits) == {"top": [0], "side": []}
+    assert excluded_but_entered(step_rule_states(1 - share), visits[::-1]) == {"top": [], "side": [0]}
+    assert excluded_but_entered(steps, 0.4 * visits) == {"top": [], "side": []}  # entered by too few
+    assert excluded_but_entered(scenes.mode_states(visits), visits) == {"top": [], "side": []}
 
 
-def test_the_visit_rule_reaches_the_planner_as_its_own_threshold_reads_it():
-    """Encoded as side fractions, the candidate rule gives the planner's mode restriction
-    (`_mode_states`) exactly the states that at least MODE_SHARE of each mode's demonstrations
-    enter, whatever the step shares were; a state neither enters is left to both, as the
-    planner's rule leaves a state without steps (fraction 0.5)."""
-    import jax.numpy as jnp
-
-    from experiments.studies.hsmm_demo_draws import with_visit_rule
-    from hsmm import scene_planner
-
+def test_the_step_rule_reaches_the_planner_as_its_own_states():
+    """Encoded as mode visits, the earlier rule's states come back unchanged through the planner's
+    reading of them (`mode_states`), for random step shares and the edge values 0, 0.5, 1 and
+    the thresholds themselves."""
     rng = np.random.default_rng(0)
-    visits = (rng.uniform(size=(2, 7)), np.array([[1.0, 0.0, 0.3, 0.2, 0.1], [1.0, 1.0, 0.1, 0.25, 0.0]]))
-    model = scenes.SceneModel("stack", (None, None), (np.full(7, 0.9), np.full(5, 0.9)), (), (), None)
-    for frac, v in zip(with_visit_rule(model, visits).side_fraction, visits):
-        for m in (scenes.ABOVE, scenes.SIDE):
-            got = np.asarray(scene_planner._mode_states(jnp.asarray(frac), m))
-            neither = (v < scenes.MODE_SHARE).all(axis=0)
-            np.testing.assert_array_equal(got, (v[m] >= scenes.MODE_SHARE) | neither)
+    shares = (rng.uniform(size=9), np.array([0.0, 0.5, 1.0, scenes.MODE_SHARE, 1 - scenes.MODE_SHARE]))
+    model = scenes.SceneModel("stack", (None, None), (np.full((2, 9), np.nan), np.full((2, 5), np.nan)), (), (), None)
+    for f, v in zip(shares, with_step_rule(model, shares).mode_visits):
+        np.testing.assert_array_equal(scenes.mode_states(v), step_rule_states(f))
+        assert step_rule_states(f).any(axis=0).all()  # every state is open to at least one mode
 
 
 def test_saved_draws_replay_as_the_same_demonstrations(tmp_path):

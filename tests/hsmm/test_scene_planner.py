@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from envs import core, expert, sawyer
-from envs.core import SIDE, replay_policy
+from envs.core import replay_policy
 from hsmm import scene_planner, scene_replan, scenes
 
 
@@ -38,12 +38,12 @@ def test_plan_grasps_at_the_block_and_releases_at_the_target(tiny, c_mujoco_ee):
         assert np.arccos(np.clip(cos, -1, 1)) < 0.05, np.asarray(rot)
 
 
-def _assert_in_mode(model, plan):
-    frac = np.concatenate([*map(np.asarray, model.side_fraction), [0.5]])  # the failure state last
+def _assert_in_mode(model, demos, plan):
+    """Every state the plan visits is one its mode may use by the rule applied to visits counted
+    afresh from the demonstrations (`mode_visits`, `mode_states`); the failure state is open to both."""
+    allowed = np.concatenate([*map(scenes.mode_states, scenes.mode_visits(model, demos)), np.ones((2, 1), bool)], axis=1)
     for states, mode in zip(np.asarray(plan.states), np.asarray(plan.mode)):
-        share = frac[np.maximum(states, 0)]
-        share = share if mode == SIDE else 1 - share
-        assert np.all(share >= scenes.MODE_SHARE), (mode, share.min())
+        assert np.all(allowed[mode, np.maximum(states, 0)]), (mode, states)
 
 
 def test_plan_is_for_the_grasp_mode_the_task_asks_for(tiny):
@@ -51,12 +51,12 @@ def test_plan_is_for_the_grasp_mode_the_task_asks_for(tiny):
     mode (its data is >= 25% that mode); asked for the other mode, it plans that one."""
     model, env, init, plan = tiny["model"], tiny["env"], tiny["init"], tiny["plan"]
     np.testing.assert_array_equal(np.asarray(plan.mode), np.asarray(init["grasp_mode"]))
-    _assert_in_mode(model, plan)
+    _assert_in_mode(model, tiny["demos"], plan)
     other = dict(init, grasp_mode=1 - jnp.asarray(init["grasp_mode"]))
     for method in ("plan", "independent"):
         pl = scene_planner.plan_batch(model, env, other, method)
         np.testing.assert_array_equal(np.asarray(pl.mode), np.asarray(other["grasp_mode"]))
-        _assert_in_mode(model, pl)
+        _assert_in_mode(model, tiny["demos"], pl)
 
 
 def test_executed_plan_puts_the_block_near_the_target(tiny):
@@ -105,7 +105,7 @@ def test_a_replan_starts_from_the_command_the_state_holds(tiny, c_mujoco_ee):
     skill = np.asarray(rp.skill)
     assert np.all(skill >= scene_replan.POST_GRASP) and np.all(skill[:, 0] == 2) and np.all(skill[:, -1] == 4)
     np.testing.assert_array_equal(np.asarray(rp.mode), np.asarray(init["grasp_mode"]))
-    _assert_in_mode(model, rp)
+    _assert_in_mode(model, tiny["demos"], rp)
     target = np.asarray(init["phi"][:, 3:6])
     for i in range(2):
         t_open = int(np.argmax(np.asarray(rp.actions[i, :, 7]) < 0.5))

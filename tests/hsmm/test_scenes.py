@@ -119,20 +119,40 @@ def test_a_corrupt_or_foreign_skills_file_is_a_value_error(tmp_path, tiny, examp
     assert scenes.load_model(good).scene == "pick_place"  # the failed save left the good file as it was
 
 
-def test_mode_visits_agree_with_the_side_fractions_and_count_every_demonstration(tiny):
-    """Against the same hard assignment counted by steps (`side_fraction`): a state only one
+def test_mode_visits_agree_with_the_step_shares_and_count_every_demonstration(tiny):
+    """Against the same hard assignment counted by steps (`side_step_share`): a state only one
     mode's steps fall in is entered by none of the other mode's demonstrations, a state no step
-    falls in (fraction 0.5 by convention) by none at all; every demonstration enters a state of
-    every skill, and the fractions are multiples of 1 / (the mode's demonstrations)."""
+    falls in (share 0.5 by convention) by none at all; every demonstration enters a state of
+    every skill, the fractions are multiples of 1 / (the mode's demonstrations), and the learned
+    model carries the same visits."""
     demos, model = tiny["demos"], tiny["model"]
     counts = np.bincount(np.asarray(demos.grasp_mode), minlength=2)  # 3 above, 1 side
     visits = scenes.mode_visits(model, demos)
-    assert len(visits) == len(model.skills)
-    for v, frac, skill in zip(visits, model.side_fraction, model.skills):
-        frac = np.asarray(frac)
+    shares = scenes.side_step_share(model, demos)
+    assert len(visits) == len(shares) == len(model.skills)
+    for v, frac, skill, kept in zip(visits, shares, model.skills, model.mode_visits):
         assert v.shape == (2, skill.n_states) and np.all((0 <= v) & (v <= 1))
+        np.testing.assert_array_equal(v, kept)
         assert np.all(v[scenes.SIDE][frac == 0] == 0) and np.all(v[scenes.ABOVE][frac == 1] == 0)
         assert np.all(v[:, (frac > 0) & (frac < 1) & (frac != 0.5)] > 0)  # steps of both modes: both enter
         used = v.max(axis=0) > 0
         assert np.all(frac[~used] == 0.5) and np.all(v.sum(axis=1) >= 1 - 1e-9)
         np.testing.assert_allclose(v * counts[:, None], np.round(v * counts[:, None]), atol=1e-9)
+
+
+def test_mode_states_by_enumeration():
+    """Every pair of (often, seldom) entries per mode, checked against the rule in words: a mode
+    loses a state only when it seldom enters it and the other mode often does; with one mode
+    demonstrated (the other's row NaN) that mode keeps every state."""
+    lo, hi = scenes.MODE_SHARE / 2, scenes.MODE_SHARE  # seldom, often (the threshold itself counts as often)
+    visits = np.array([[lo, lo, hi, hi, 1.0, 0.0],
+                       [lo, hi, lo, hi, 1.0, 1.0]])
+    got = scenes.mode_states(visits)
+    for k in range(visits.shape[1]):
+        for m in (0, 1):
+            often = visits[:, k] >= scenes.MODE_SHARE
+            assert got[m, k] == (often[m] or not often[1 - m]), (m, k)
+    np.testing.assert_array_equal(got, [[True, False, True, True, True, False], [True, True, False, True, True, True]])
+    alone = np.stack([visits[0], np.full(6, np.nan)])
+    assert scenes.mode_states(alone)[0].all()
+    assert scenes.mode_states(alone[::-1])[1].all()
