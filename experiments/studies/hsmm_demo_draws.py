@@ -14,8 +14,9 @@ episodes for every draw, under two rules for the states a grasp mode may use:
 - "steps", the planner's earlier rule: the share of the state's steps that come from side grasps
   (`hsmm.scenes.side_step_share`) is at least `MODE_SHARE` for side, at most 1 - `MODE_SHARE`
   for top, so a mode that lingers in a shared state takes it from the other.
-Reports success overall and per mode, the reach skill's shares, and per rule the states most of
-a mode's demonstrations enter but its restriction takes from it. Writes
+Reports success overall and per mode, the reach skill's shares, per skill whether the two rules
+give every mode the same states (then their plans are the same), and per rule the states most
+of a mode's demonstrations enter but its restriction takes from it. Writes
 `hsmm_demo_draws_<scene>.json` after every draw (experiments/results/studies/ by default); key
 "<start>" for learn seed 0, "<start>/key<seed>" for the others. --save-skills DIR writes each
 learned model (`hsmm.scenes.save_model`) as DIR/<scene>_<start>_key<seed>.npz; --load-skills DIR
@@ -96,7 +97,9 @@ def draw_result(scene: str, demos: data.Demos, env, keys, batch: int, *, learn_s
            "learn_key": learn_seed, "skills_file": str(skills) if skills is not None else None,
            "reach": {"side_step_share": np.round(np.asarray(side_share[0]), 3).tolist(),
                      "visits_top": np.round(visits[0][0], 3).tolist(), "visits_side": np.round(visits[0][1], 3).tolist()},
-           "rules": {}, "seconds": {"learn": learn_s}}
+           "rules": {}, "seconds": {"learn": learn_s},
+           "rules_give_the_same_states": [bool(np.array_equal(scenes.mode_states(a), scenes.mode_states(b)))
+                                          for a, b in zip(rules["steps"].mode_visits, model.mode_visits)]}
     for name, m in rules.items():
         t1 = time.perf_counter()
         out["rules"][name] = {**_success(scene_planner.evaluate(env, m, keys, "plan", batch=batch)),
