@@ -3,6 +3,7 @@
     stages = task_stages("pick_place", phi, opening, success)   # {stage: [E] bool, "xy_err": [E] m}
     stage_line(stage_summary(stages))                          # 'grasped 90.0% > carried 62.0% > ...'
     by = success_by(success, episode_conditions("pick_place", phi, psi))  # {"grasp_mode": {"top": ...}, ...}
+    stages_by(stages, {"grasp_mode": labels})                  # {"grasp_mode": {"top": stage_summary, ...}}
 """
 
 from __future__ import annotations
@@ -143,6 +144,22 @@ def success_by(success: np.ndarray, conditions: dict[str, np.ndarray]) -> dict[s
         names = CONDITIONS[cond]
         out[cond] = {names[i]: {"rate": float(success[labels == i].mean()), "n": int((labels == i).sum())}
                      for i in range(len(names)) if (labels == i).any()}
+    return out
+
+
+def stages_by(stages: dict[str, np.ndarray], conditions: dict[str, np.ndarray]) -> dict[str, dict[str, dict[str, Any]]]:
+    """{condition: {label name: `stage_summary` of the episodes with that label}} over the labels
+    that occur; `stages` as `task_stages` gives them ([..., E] each), labels as for `success_by`."""
+    if not stages:
+        return {}
+    shape = np.shape(stages["success"])
+    out = {}
+    for cond, labels in conditions.items():
+        if cond not in CONDITIONS:
+            raise ValueError(f"conditions: expected keys among {tuple(CONDITIONS)}, got {cond!r}")
+        labels = np.broadcast_to(np.asarray(labels), shape)
+        out[cond] = {name: stage_summary({k: np.asarray(v)[labels == i] for k, v in stages.items()})
+                     for i, name in enumerate(CONDITIONS[cond]) if (labels == i).any()}
     return out
 
 

@@ -65,7 +65,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from envs import data
+from envs import data, stages
 from envs.core import ABOVE, MANIPULATION, SIDE
 from envs.expert import PHASE_NAMES
 from experiments import demos as demos_cmd
@@ -182,6 +182,8 @@ def summarize(ev: Evaluation) -> dict[str, Any]:
         out["side_grasp_fraction"] = float(np.mean(ev.mode == SIDE))
         out["success_by_mode"] = {m: (float(np.mean(ev.success[ev.mode == i])) if np.any(ev.mode == i) else None)
                                   for i, m in ((ABOVE, "above"), (SIDE, "side"))}
+        out["stages_by"] = stages.stages_by(ev.stages, {"grasp_mode": ev.mode}) if ev.stages else {}
+    out["stages"] = stages.stage_summary(ev.stages) if ev.stages else {}
     return out
 
 

@@ -181,13 +181,16 @@ def run_demos(run_dir: Path) -> tuple[dict[str, Any], Any, str]:
     return cfg, demos, cfg.get("demos", "")
 
 
-def method_summary(success, final_dist, grasp_mode) -> dict[str, Any]:
+def method_summary(success, final_dist, grasp_mode, task_stages) -> dict[str, Any]:
     """Success (`lfd_common.stats.success_summary`, [S, E] or [E]), the median final block
-    distance (mm) and success by the grasp mode asked for."""
+    distance (mm), success by the grasp mode asked for, and how far the episodes got
+    (`envs.stages.task_stages` of both methods' episodes, pooled and by grasp mode)."""
     success = np.atleast_2d(np.asarray(success, bool))
+    by_mode = {"grasp_mode": np.asarray(grasp_mode)}
     return {"success": stats.success_summary(success),
             "final_dist_mm_median": float(1e3 * np.median(final_dist)),
-            "success_by": stages.success_by(success, {"grasp_mode": np.asarray(grasp_mode)})}
+            "success_by": stages.success_by(success, by_mode),
+            "stages": stages.stage_summary(task_stages), "stages_by": stages.stages_by(task_stages, by_mode)}
 
 
 def plot_side_by_side(res: dict[str, Any], path: Path) -> Path:
@@ -276,14 +279,14 @@ def run(config: Config) -> dict[str, Any]:
                                     reset_keys=keys)
     res["seconds"]["armdn"] = time.perf_counter() - t0
     console.print(f"armdn: {n_seeds} seeds x {config.episodes} episodes ({res['seconds']['armdn']:.0f} s)")
-    res["armdn"] = method_summary(ev.success, ev.final_dist, ev.conditions["grasp_mode"][0])
+    res["armdn"] = method_summary(ev.success, ev.final_dist, ev.conditions["grasp_mode"][0], ev.stages)
     for method in ("plan", "independent") if config.independent else ("plan",):
         t0 = time.perf_counter()
         with console.status(f"hsmm {method}: {config.episodes} episodes ..."):
             h = scene_planner.evaluate(env, model, keys, method, batch=config.batch)
         res["seconds"][f"hsmm_{method}"] = time.perf_counter() - t0
         console.print(f"hsmm {method}: {config.episodes} episodes ({res['seconds'][f'hsmm_{method}']:.0f} s)")
-        res[f"hsmm_{method}"] = {**method_summary(h.success, h.final_dist, h.mode),
+        res[f"hsmm_{method}"] = {**method_summary(h.success, h.final_dist, h.mode, h.stages),
                                  "replanned": int(np.sum(h.replanned)) if h.replanned is not None else 0}
     out = Path(config.out)
     stem = f"side_by_side_{scene}_{protocol}"

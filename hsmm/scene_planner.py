@@ -44,6 +44,7 @@ import envs
 from envs import expert, sawyer
 from envs.core import MANIPULATION, replay_policy
 from envs.run import Trajectory, run_episodes
+from envs.stages import task_stages
 from hsmm import lqt, sequence
 from hsmm.scenes import D_DATA, SceneModel, check_scene, frames5, mode_states
 from lfd_common import geometry
@@ -214,18 +215,24 @@ class Episodes(NamedTuple):
         (pick_place) or the top of the base block, one block height above its centre (stack).
       action: [B, H, 8] the actions applied.
       ee_pos: [B, H, 3] the end-effector position after each step.
+      phi: [B, H + 1, F] the task input obs["phi"] at reset and after each step (block, target or
+        bottom block, block yaw: what `envs.stages.task_stages` reads).
+      opening: [B] the final finger opening (obs["gripper"]).
     """
 
     success: jax.Array
     final_dist: jax.Array
     action: jax.Array
     ee_pos: jax.Array
+    phi: jax.Array
+    opening: jax.Array
 
 
 def episodes_of(env: envs.Env, traj: Trajectory) -> Episodes:
     """The Episodes of a Trajectory [B, H] of `env` (ee_pos after step t: the observation before step t + 1)."""
     ee = jnp.concatenate([traj.obs["ee_pos"][:, 1:], traj.final_obs["ee_pos"][:, None]], axis=1)
-    return Episodes(traj.success[:, -1], traj.final_metrics["dist"], traj.action, ee)
+    phi = jnp.concatenate([traj.obs["phi"], traj.final_obs["phi"][:, None]], axis=1)
+    return Episodes(traj.success[:, -1], traj.final_metrics["dist"], traj.action, ee, phi, traj.final_obs["gripper"][:, 0])
 
 
 def replay(env: envs.Env, actions: jax.Array, reset_keys: jax.Array) -> Episodes:
@@ -269,7 +276,8 @@ class Evaluation(NamedTuple):
       (the task's; -1 for the expert).  ee_pos: [n_keep, H, 3] end-effector paths of the first
       episodes.  path: [n_keep, T, 5] their planned task-space paths (empty for the expert).
       replanned: [n] bool, the plan was replaced after the target moved.  replan_step: [n] the
-      first step of the new plan (-1 where none).
+      first step of the new plan (-1 where none).  stages: how far each episode got,
+      `envs.stages.task_stages` ({stage: [n] bool, "xy_err": [n] m, ...}).
     """
 
     success: np.ndarray
@@ -279,6 +287,7 @@ class Evaluation(NamedTuple):
     path: np.ndarray
     replanned: np.ndarray | None = None
     replan_step: np.ndarray | None = None
+    stages: dict | None = None
 
 
 def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, method: str = "plan", *,
@@ -313,7 +322,7 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
     if model is None and method != "expert":
         raise ValueError(f"model: method {method!r} needs the learned skills, got None")
     replan = env.config.goal_change_prob > 0 if replan is None else bool(replan)
-    succ, dist, modes, ees, paths, replanned, steps = [], [], [], [], [], [], []
+    succ, dist, modes, ees, paths, replanned, steps, stages = [], [], [], [], [], [], [], []
     for lo in range(0, n, batch):
         keys = reset_keys[lo:lo + batch]
         m = keys.shape[0]
@@ -338,6 +347,7 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
                 ep = replay(env, pl.actions, keys)
         ep = jax.block_until_ready(ep)
         succ.append(np.asarray(ep.success)[:m])
+        stages.append(task_stages(env.name, np.asarray(ep.phi)[:m], np.asarray(ep.opening)[:m], succ[-1]))
         dist.append(np.asarray(ep.final_dist)[:m])
         modes.append(mode[:m])
         replanned.append(rp[:m])
@@ -351,4 +361,4 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
     ee = np.concatenate(ees)[:n_keep]
     return Evaluation(np.concatenate(succ), np.concatenate(dist), np.concatenate(modes), ee,
                       np.concatenate(paths)[:n_keep] if paths else np.zeros((0,)), np.concatenate(replanned),
-                      np.concatenate(steps))
+                      np.concatenate(steps), {k: np.concatenate([st[k] for st in stages]) for k in stages[0]})

@@ -155,7 +155,7 @@ def _compiled_reset_states(env):
 @functools.lru_cache(maxsize=16)
 def _compiled_advance(env, stop_at_change: bool):
     """jit of: step a batch of episodes by their own step counters through actions [B, H, 8],
-    recording action and end-effector position per step, until every episode is done (or, with
+    recording action, end-effector position and phi (`Episodes`) per step, until every episode is done (or, with
     stop_at_change, frozen at its replan step: its target moved and t >= replan_from)."""
     H = int(env.config.horizon)
 
@@ -166,20 +166,21 @@ def _compiled_advance(env, stop_at_change: bool):
             live = live & ~(_moved(st.info) & (t >= replan_from))
         return live
 
-    def run(state, act, ee, actions, replan_from):
+    def run(state, act, ee, phi, actions, replan_from):
         rows = jnp.arange(actions.shape[0])
 
         def body(c):
-            st, act, ee = c
+            st, act, ee, phi = c
             live = live_of(st, replan_from)
             t = jnp.minimum(st.info["step"], H - 1)
             a = actions[rows, t]
             st = jax.vmap(_select)(live, jax.vmap(env.step)(st, a), st)
             act = act.at[rows, t].set(jnp.where(live[:, None], a, act[rows, t]))
             ee = ee.at[rows, t].set(jnp.where(live[:, None], st.obs["ee_pos"], ee[rows, t]))
-            return st, act, ee
+            phi = phi.at[rows, t + 1].set(jnp.where(live[:, None], st.obs["phi"], phi[rows, t + 1]))
+            return st, act, ee, phi
 
-        return jax.lax.while_loop(lambda c: jnp.any(live_of(c[0], replan_from)), body, (state, act, ee))
+        return jax.lax.while_loop(lambda c: jnp.any(live_of(c[0], replan_from)), body, (state, act, ee, phi))
 
     return jax.jit(run)
 
@@ -198,8 +199,10 @@ def run_replanned(env: envs.Env, model: SceneModel, plan: ScenePlan, init: dict,
     skill = np.asarray(plan.skill)
     replan_from = jnp.asarray(np.argmax(skill >= POST_GRASP, axis=1), jnp.int32)  # t_g
     state = _compiled_reset_states(env)(reset_keys)
-    empty = (jnp.zeros((n, H, 8), jnp.float32), jnp.zeros((n, H, 3), jnp.float32))
-    state, act, ee = _compiled_advance(env, True)(state, *empty, plan.actions, replan_from)
+    phi0 = state.obs["phi"]
+    empty = (jnp.zeros((n, H, 8), jnp.float32), jnp.zeros((n, H, 3), jnp.float32),
+             jnp.zeros((n, H + 1, phi0.shape[-1]), phi0.dtype).at[:, 0].set(phi0))
+    state, act, ee, phi = _compiled_advance(env, True)(state, *empty, plan.actions, replan_from)
     step = np.asarray(state.info["step"])
     need = (step < H) & np.asarray(_moved(state.info))
     new = None
@@ -210,8 +213,9 @@ def run_replanned(env: envs.Env, model: SceneModel, plan: ScenePlan, init: dict,
         t = np.arange(H)[None]
         rows = jnp.take_along_axis(new.actions, jnp.asarray(np.clip(t - t_r, 0, H - 1))[..., None], axis=1)
         actions = jnp.where(jnp.asarray(t >= t_r)[..., None], rows, plan.actions)
-        state, act, ee = _compiled_advance(env, False)(state, act, ee, actions, replan_from)
-    return Replanned(Episodes(state.metrics["success"], state.metrics["dist"], act, ee), jnp.asarray(need),
+        state, act, ee, phi = _compiled_advance(env, False)(state, act, ee, phi, actions, replan_from)
+    episodes = Episodes(state.metrics["success"], state.metrics["dist"], act, ee, phi, state.obs["gripper"][:, 0])
+    return Replanned(episodes, jnp.asarray(need),
                      jnp.asarray(np.where(need, step, -1), jnp.int32), state.info["change_step"], new)
 
 

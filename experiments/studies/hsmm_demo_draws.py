@@ -34,7 +34,7 @@ import jax
 import numpy as np
 
 from armdn.scenes import dataset_hash
-from envs import data
+from envs import data, stages
 from experiments import logs
 from experiments.bench_harness import device_info
 from hsmm import scene_planner, scenes
@@ -70,7 +70,8 @@ def _success(ev) -> dict:
     success, mode = np.asarray(ev.success), np.asarray(ev.mode)
     return {"success": stats.success_summary(success),
             "by_mode": {name: stats.success_summary(success[mode == m]) if np.any(mode == m) else None
-                        for m, name in ((scenes.ABOVE, "top"), (scenes.SIDE, "side"))}}
+                        for m, name in ((scenes.ABOVE, "top"), (scenes.SIDE, "side"))},
+            "stages_by": stages.stages_by(ev.stages, {"grasp_mode": mode})}
 
 
 def draw_result(scene: str, demos: data.Demos, env, keys, batch: int, *, learn_seed: int = 0,

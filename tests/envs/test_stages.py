@@ -99,3 +99,22 @@ def test_episode_conditions_and_success_by_count_hand_made_episodes():
         stages.episode_conditions("pick_place", phi, psi[:2])
     with pytest.raises(ValueError, match="scene"):
         stages.episode_conditions("reach", phi, psi)
+
+
+def test_stages_by_counts_each_label_by_hand():
+    """Per grasp mode, the stage fractions of its episodes counted by hand; [E] labels broadcast
+    over [seeds, E] stages; no stages give no breakdown."""
+    grasped = np.array([[1, 1, 1, 0], [1, 0, 1, 1]], bool)
+    carried = np.array([[1, 0, 1, 0], [1, 0, 0, 1]], bool)
+    st = {"grasped": grasped, "carried": carried, "placed": carried, "released": carried, "success": carried,
+          "xy_err": np.array([[0.01, 0.2, 0.03, 0.5], [0.02, 0.4, 0.3, 0.05]]), "closest_xy": np.zeros((2, 4))}
+    modes = np.array([0, 1, 0, 1])
+    by = stages.stages_by(st, {"grasp_mode": modes})
+    top, side = by["grasp_mode"]["top"], by["grasp_mode"]["side"]
+    assert top["grasped"] == 1.0 and top["carried"] == pytest.approx(3 / 4)       # episodes 0 and 2, both seeds
+    assert side["grasped"] == pytest.approx(2 / 4) and side["carried"] == pytest.approx(1 / 4)
+    assert top["xy_err_cm_median_grasped"] == pytest.approx(2.5)   # of 1, 3, 2, 30 cm
+    assert side["xy_err_cm_median_grasped"] == pytest.approx(12.5)  # of 20, 5 cm
+    assert stages.stages_by({}, {"grasp_mode": modes}) == {}
+    with pytest.raises(ValueError, match="keys"):
+        stages.stages_by(st, {"mode": modes})

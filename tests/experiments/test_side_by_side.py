@@ -110,14 +110,16 @@ def test_method_summary_and_its_plot(tmp_path):
     success = np.array([[1, 1, 0, 0, 1], [1, 0, 0, 0, 1]], bool)  # 2 seeds x 5 episodes; no side grasp succeeds
     modes = np.array([0, 0, 1, 1, 0])
     dist = np.array([[0.001, 0.002, 0.3, 0.2, 0.004]] * 2)
-    s = side_by_side.method_summary(success, dist, modes)
+    st = {k: success for k in ("grasped", "carried", "placed", "released", "success")} | {"xy_err": dist, "closest_xy": dist}
+    s = side_by_side.method_summary(success, dist, modes, st)
     assert s["success"]["rate"] == pytest.approx(5 / 10) and s["success"]["per_seed"] == pytest.approx([0.6, 0.4])
     assert s["final_dist_mm_median"] == pytest.approx(4.0)  # of 1, 1, 2, 2, 4, 4, 200, 200, 300, 300
     assert s["success_by"]["grasp_mode"] == {"top": {"rate": pytest.approx(5 / 6), "n": 6},
                                              "side": {"rate": 0.0, "n": 4}}
-    one = side_by_side.method_summary(success[0], dist[0], modes)  # one run of [E] episodes
+    assert s["stages"]["grasped"] == pytest.approx(5 / 10) and s["stages_by"]["grasp_mode"]["side"]["grasped"] == 0.0
+    one = side_by_side.method_summary(success[0], dist[0], modes, {k: v[0] for k, v in st.items()})  # [E] episodes
     assert one["success"]["n_episodes"] == 5 and one["success"]["per_seed"] == pytest.approx([0.6])
-    full = side_by_side.method_summary(np.ones(500, bool), np.zeros(500), np.r_[np.zeros(275, int), np.ones(225, int)])
+    full = side_by_side.method_summary(np.ones(500, bool), np.zeros(500), np.r_[np.zeros(275, int), np.ones(225, int)], {})
     res = {"scene": "pick_place", "protocol": "random", "n_episodes": 5, "horizon": 9, "armdn": s, "hsmm_plan": one,
            "hsmm_independent": full}  # rates of 0 and 1 (Wilson bounds a rounding error past them)
     png = side_by_side.plot_side_by_side(res, tmp_path / "sbs.png")

@@ -69,6 +69,27 @@ def test_executed_plan_puts_the_block_near_the_target(tiny):
     assert np.all(dist < 0.03), dist
     # and the scene's own success test (released, resting, within 3 cm) holds
     assert ep.success.shape == (keys.shape[0],) and np.all(np.asarray(ep.success)), (ep.success, dist)
+    # the recorded task inputs: the reset's first, and the last one's block-to-target distance is final_dist
+    phi = np.asarray(ep.phi)
+    assert phi.shape[:2] == (keys.shape[0], env.config.horizon + 1)
+    np.testing.assert_allclose(phi[:, 0], np.asarray(init["phi"]), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(phi[:, -1, :3] - phi[:, -1, 3:6], axis=1), dist, atol=1e-5)
+    assert np.all(np.asarray(ep.opening) > 0.7)  # released
+
+
+def test_evaluation_stages_follow_the_episodes(tiny):
+    """`evaluate`'s stages are `envs.stages.task_stages` of the recorded episodes: every stage
+    implies the one before, the last is the scene's success, and a block put at its target was
+    grasped and carried there."""
+    from envs.stages import STAGES
+
+    ev = scene_planner.evaluate(tiny["env"], tiny["model"], tiny["keys"], "plan", batch=2, replan=False)
+    assert set(STAGES) <= set(ev.stages) and all(v.shape == (2,) for v in ev.stages.values())
+    for before, after in zip(STAGES, STAGES[1:]):
+        assert np.all(ev.stages[before] | ~ev.stages[after]), (before, after)
+    np.testing.assert_array_equal(ev.stages["success"], ev.success)
+    assert np.all(ev.stages["carried"][ev.final_dist < 0.01])
+    np.testing.assert_array_equal(ev.success, np.asarray(tiny["episodes"].success))
 
 
 def test_replay_policy_returns_exactly_the_planned_targets(tiny):
@@ -125,6 +146,8 @@ def test_replanning_leaves_episodes_whose_target_stays_as_they_were(tiny):
     np.testing.assert_array_equal(np.asarray(r.episodes.success), np.asarray(ep.success))
     np.testing.assert_allclose(np.asarray(r.episodes.final_dist), np.asarray(ep.final_dist), atol=1e-6)
     np.testing.assert_allclose(np.asarray(r.episodes.ee_pos), np.asarray(ep.ee_pos), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.episodes.phi), np.asarray(ep.phi), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.episodes.opening), np.asarray(ep.opening), atol=1e-6)
 
 
 @pytest.mark.slow
