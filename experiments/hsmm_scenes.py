@@ -262,7 +262,9 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
         secs[method] = time.perf_counter() - t0
     init = scene_planner.initial_conditions(env, keys[:config.n_plot])
     reset = jax.jit(jax.vmap(env.reset))(keys[:config.n_plot])  # the target each episode's moves to, if it does
-    moved = np.where(np.asarray(reset.info["change_armed"])[:, None], np.asarray(reset.info["goal_1"]), np.nan)
+    goal_0, goal_1 = np.asarray(reset.info["goal_0"]), np.asarray(reset.info["goal_1"])
+    moves = np.asarray(reset.info["change_armed"]) & (np.linalg.norm(goal_1 - goal_0, axis=1) > 1e-3)  # stack's goal stays
+    moved = np.where(moves[:, None], goal_1, np.nan)
     png = plot_paths(out / f"{scene}_paths.png", scene, init, evals, config.n_plot, moved)
     n_same = min(config.n_expert, config.n_episodes)
     res = {
