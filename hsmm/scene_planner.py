@@ -11,8 +11,9 @@ Guo et al.) in the scenes of `envs`, batched over episodes:
    xi_0 = (p_home, 0, 0) to a goal with the gripper open and the wrist turned (g = 0, s = 1, last
    state an end state of release) at the episode's object / target poses, over the states of the
    task's grasp mode only (`allowed`: `hsmm.scenes.mode_states` of `SceneModel.mode_visits`,
-   the states the mode's demonstrations often enter or the other mode's seldom do). "independent" (the baseline): each skill's forward-variable
-   reproduction from where the previous one ended (`hsmm.independent`), each skill restricted
+   the states the mode's demonstrations often enter or the other mode's seldom do).
+   "independent" (the baseline): each skill's forward-variable reproduction from where the
+   previous one ended (`hsmm.independent`), each skill restricted
    to the same states (pi_k and a_jk of the others set to 0). Then LQT (`hsmm.lqt.track`, a
    double integrator) for a smooth path, the learned grasp orientation of the task's mode at
    the episode's object frame (R_g = A_obj R_rel, `SceneModel.grasp_rotation`), slerped from
@@ -158,8 +159,7 @@ def _plan_kernel(casc, allowed, grasp_rot, *per_episode, **static):
 
 def _planner_args(model: SceneModel, env: envs.Env, method: str, alpha: float, lqt_r: float, first: int):
     """(cascade of the skills from index `first` on, [2, K] the states each grasp mode may use
-    (`mode_states`, the failure state open to both), the
-    grasp rotations, static args)."""
+    (`mode_states`, the failure state open to both), the grasp rotations, static args)."""
     if method not in ("plan", "independent"):
         raise ValueError(f"method: expected 'plan' or 'independent', got {method!r}")
     skills = model.skills[first:]
