@@ -182,8 +182,8 @@ def summarize(ev: Evaluation) -> dict[str, Any]:
         out["side_grasp_fraction"] = float(np.mean(ev.mode == SIDE))
         out["success_by_mode"] = {m: (float(np.mean(ev.success[ev.mode == i])) if np.any(ev.mode == i) else None)
                                   for i, m in ((ABOVE, "above"), (SIDE, "side"))}
-        out["stages_by"] = stages.stages_by(ev.stages, {"grasp_mode": ev.mode}) if ev.stages else {}
-    out["stages"] = stages.stage_summary(ev.stages) if ev.stages else {}
+        out["stages_by"] = stages.stages_by(ev.stages or {}, {"grasp_mode": ev.mode})
+    out["stages"] = stages.stage_summary(ev.stages or {})
     return out
 
 
