@@ -13,7 +13,8 @@ import typing
 from typing import Any
 
 
-def _parse_bool(text: str) -> bool:
+def parse_bool(text: str) -> bool:
+    """A command-line boolean: 1 / true / yes / on or 0 / false / no / off (any case)."""
     t = text.strip().lower()
     if t in ("1", "true", "yes", "on"):
         return True
@@ -37,7 +38,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_cls: type) -> N
         if "choices" in f.metadata:
             kwargs["choices"] = f.metadata["choices"]
         if kind is bool:
-            kwargs.update(type=_parse_bool, metavar="BOOL")
+            kwargs.update(type=parse_bool, metavar="BOOL")
         elif origin is tuple:
             item = typing.get_args(kind)[0]
             kwargs.update(type=item, nargs="+")

@@ -18,13 +18,16 @@ result of the project uses) and scene it measures:
 * the solver's work: C MuJoCo's iteration count per physics step on those replays with the
   candidate's settings (islands off, as MJX solves), the episode mean and the maximum over the
   replayed episodes, which a vmapped batch pays;
-* with `--speed true` (on a GPU): env-steps/s of the scene at batch 1024 and 8192
-  (`experiments.bench_envs.bench_mjx`, the same moving-arm sweep as `envs_gpu.json`) and of
-  the expert's closed loop, compile time apart, with the reference run in the same process.
+* with `--speed true` (on a GPU): env-steps/s of the scene at each of `--speed-batches` (1024
+  and 8192) (`experiments.bench_envs.bench_mjx`, the same moving-arm sweep as `envs_gpu.json`)
+  and, unless `--speed-expert false`, of the expert's closed loop, compile time apart; name
+  "reference" among the candidates to have it in the same process.
 
-Writes `experiments/results/studies/physics_budget_<device>.json` after every candidate (an
+Writes `experiments/results/studies/physics_budget_<device>.json` after every stage (an
 interrupted run keeps what it finished); the candidates of an earlier run on the same kind of
-device that this run does not name are kept, each with the arguments it ran with.
+device that this run does not name are kept, each with the arguments it ran with. With
+`--speed-only true` the fidelity runs are skipped and the file is
+`physics_budget_<device>_speed.json`, so that a speed-only run never replaces measured fidelity.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ from envs.core import apply_physics
 from experiments import logs
 from experiments.bench_envs import bench_mjx
 from experiments.bench_harness import device_info, time_fn
+from experiments.cli import parse_bool
 from experiments.studies.solver_iterations import ctrl_of
 from hsmm import scene_planner
 from hsmm import scenes as hsmm_scenes
@@ -65,6 +69,12 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "solver limits": {"solver_tolerance": 1e-6, "solver_iterations": 3, "ls_iterations": 4},
     "solver limits, no joint friction": {"solver_tolerance": 1e-6, "solver_iterations": 3, "ls_iterations": 4,
                                          "joint_friction": 0.0},
+    "3 physics steps, solver limits, no joint friction": {"sim_dt": 0.025 / 3, "solver_tolerance": 1e-6,
+                                                          "solver_iterations": 3, "ls_iterations": 4,
+                                                          "joint_friction": 0.0},
+    "2 physics steps, solver limits, no joint friction": {"sim_dt": 0.0125, "solver_tolerance": 1e-6,
+                                                          "solver_iterations": 3, "ls_iterations": 4,
+                                                          "joint_friction": 0.0},
 }
 
 
@@ -191,20 +201,27 @@ def study(argv=None) -> dict[str, Any]:
     p.add_argument("--batch", type=int, default=200, help="expert episodes simulated together")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--hsmm-episodes", type=int, default=0, help="episodes of the hsmm plan per candidate (0: none)")
-    p.add_argument("--speed", type=lambda s: s.lower() in ("1", "true", "yes"), default=False,
-                   help="also time the scenes at batch 1024 and 8192 (a GPU)")
+    p.add_argument("--speed", type=parse_bool, default=False, help="also time the scenes (a GPU)")
+    p.add_argument("--speed-batches", type=int, nargs="+", default=[1024, 8192], help="batches timed with --speed")
+    p.add_argument("--speed-expert", type=parse_bool, default=True,
+                   help="with --speed: time the expert's closed loop too, not only the sweep")
+    p.add_argument("--speed-only", type=parse_bool, default=False,
+                   help="time the scenes only (implies --speed), no fidelity; writes physics_budget_<device>_speed.json")
     p.add_argument("--out", default=str(OUT))
     a = p.parse_args(argv)
     if a.episodes < 1 or a.replay < 1 or a.batch < 1 or a.hsmm_episodes < 0:
         p.error(f"--episodes, --replay, --batch, --hsmm-episodes: expected >= 1, >= 1, >= 1, >= 0, got "
                 f"{a.episodes}, {a.replay}, {a.batch}, {a.hsmm_episodes}")
+    if min(a.speed_batches) < 1:
+        p.error(f"--speed-batches: expected batches >= 1, got {a.speed_batches}")
+    a.speed = a.speed or a.speed_only
     dev = device_info()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].split()[1].lower()
-    path = out / f"physics_budget_{tag}.json"
+    path = out / f"physics_budget_{tag}{'_speed' if a.speed_only else ''}.json"
     res: dict[str, Any] = {"device": dev, "args": vars(a), "candidates": previous_candidates(path, dev)}
-    skills = {scene: reference_skills(scene) for scene in a.scenes} if a.hsmm_episodes else {}
+    skills = {scene: reference_skills(scene) for scene in a.scenes} if a.hsmm_episodes and not a.speed_only else {}
     clock = time.perf_counter()
 
     def saved(stage: str) -> None:
@@ -216,19 +233,24 @@ def study(argv=None) -> dict[str, Any]:
         ov = CANDIDATES[name]
         res["candidates"][name] = row = {"overrides": ov, "args": vars(a), "scenes": {}}
         for scene in a.scenes:
-            row["scenes"][scene] = r = fidelity(scene, ov, a.episodes, a.replay, a.batch, a.seed)
-            saved(f"{name}, {scene}, fidelity")
+            row["scenes"][scene] = r = {} if a.speed_only else fidelity(scene, ov, a.episodes, a.replay, a.batch, a.seed)
+            if not a.speed_only:
+                saved(f"{name}, {scene}, fidelity")
             if skills:
                 r["hsmm_plan_success"] = hsmm_success(scene, ov, skills[scene], a.hsmm_episodes,
                                                       min(a.batch, a.hsmm_episodes), a.seed)
                 saved(f"{name}, {scene}, hsmm plan")
             if a.speed:
                 r["speed"] = {}
-                for b in (1024, 8192):
+                for b in a.speed_batches:
                     r["speed"][str(b)] = {"sweep": bench_mjx(scene, "jax", b, 100, 5, **ov)["env_steps_per_s"]}
                     saved(f"{name}, {scene}, sweep at batch {b}")
-                    r["speed"][str(b)]["expert"] = expert_speed(scene, ov, b)["env_steps_per_s"]
-                    saved(f"{name}, {scene}, expert at batch {b}")
+                    if a.speed_expert:
+                        r["speed"][str(b)]["expert"] = expert_speed(scene, ov, b)["env_steps_per_s"]
+                        saved(f"{name}, {scene}, expert at batch {b}")
+            if a.speed_only:
+                print(f"{name:34s} {scene:10s} speed {r['speed']}", flush=True)
+                continue
             e, g, it = r["expert_success"], r["gap_to_c_mujoco"], r["c_solver_iterations"]
             print(f"{name:34s} {scene:10s} expert {100 * e['rate']:5.1f}% [{100 * e['ci95'][0]:.1f}, "
                   f"{100 * e['ci95'][1]:.1f}]  gap to C MuJoCo: block {1e3 * g['block_m_median']:.2f} mm median "

@@ -10,7 +10,8 @@
 #   CANDIDATES="reference|solver limits" SCENES="pick_place" bash experiments/studies/scale_gpu.sh
 #
 # CANDIDATES are `physics_budget.CANDIDATES` names separated by |; STUDIES (default
-# "hsmm bench physics") picks the studies; EPISODES (1000) and HSMM_EPISODES (1000) the fidelity runs.
+# "hsmm bench physics") picks the studies; EPISODES (1000) and HSMM_EPISODES (1000) the fidelity runs;
+# PHYSICS_ARGS more flags of the physics study, e.g. "--speed-only true --speed-batches 8192".
 set -u
 OUT=${OUT:-/tmp/out}
 LIMIT=${LIMIT:-570}
@@ -19,6 +20,7 @@ SCENES=${SCENES:-pick_place stack}
 CANDIDATES=${CANDIDATES:-reference|solver limits}
 EPISODES=${EPISODES:-1000}
 HSMM_EPISODES=${HSMM_EPISODES:-1000}
+PHYSICS_ARGS=${PHYSICS_ARGS:-}
 start=$(date +%s)
 . experiments/gpu_env.sh || exit 1
 mkdir -p "$OUT"
@@ -32,7 +34,7 @@ for s in $STUDIES; do
     physics)
       IFS='|' read -r -a cands <<< "$CANDIDATES"
       timeout "$(left)" python3 -m experiments.studies.physics_budget --scenes $SCENES --candidates "${cands[@]}" \
-        --episodes "$EPISODES" --batch "$EPISODES" --hsmm-episodes "$HSMM_EPISODES" --speed true --out "$OUT" \
+        --episodes "$EPISODES" --batch "$EPISODES" --hsmm-episodes "$HSMM_EPISODES" --speed true $PHYSICS_ARGS --out "$OUT" \
         > "$OUT/physics_budget.log" 2>&1
       echo "physics_budget rc $?"; grep -v "^ *$" "$OUT/physics_budget.log" | tail -8 ;;
     programs) timeout "$(left)" python3 -m experiments.studies.program_batching --hidden ${PROGRAM_HIDDEN:-256} \

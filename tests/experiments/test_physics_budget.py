@@ -37,3 +37,35 @@ def test_a_rerun_keeps_the_candidates_it_does_not_name(tmp_path):
     assert physics_budget.previous_candidates(path, {"device_kind": "NVIDIA H100 80GB HBM3"}) == {}
     path.write_text("{not json")
     assert physics_budget.previous_candidates(path, device) == {}
+
+
+def test_a_speed_only_run_times_the_named_batches_and_leaves_the_fidelity_file_alone(tmp_path, monkeypatch):
+    """`--speed-only true` runs no fidelity, times the sweep at each of `--speed-batches` with
+    each candidate's overrides (no expert with `--speed-expert false`), and writes the `_speed`
+    file: an existing fidelity file of the same device comes through byte for byte."""
+    import json
+
+    calls = []
+
+    def fake_bench(scene, impl, batch, n_steps, n_runs, **ov):
+        calls.append((scene, impl, batch, ov))
+        return {"env_steps_per_s": float(batch)}
+
+    def no_fidelity(*args, **kwargs):
+        raise AssertionError("a speed-only run measured fidelity")
+
+    monkeypatch.setattr(physics_budget, "bench_mjx", fake_bench)
+    monkeypatch.setattr(physics_budget, "fidelity", no_fidelity)
+    monkeypatch.setattr(physics_budget, "expert_speed", no_fidelity)
+    fidelity_file = tmp_path / "physics_budget_cpu.json"
+    fidelity_file.write_text('{"kept": true}')
+    res = physics_budget.study(["--scenes", "pick_place", "--candidates", "reference", "solver limits",
+                                "--speed-only", "true", "--speed-batches", "8", "16", "--speed-expert", "false",
+                                "--out", str(tmp_path)])
+    assert fidelity_file.read_text() == '{"kept": true}'
+    saved = json.loads((tmp_path / "physics_budget_cpu_speed.json").read_text())
+    assert saved["candidates"] == json.loads(json.dumps(res["candidates"]))
+    assert calls == [("pick_place", "jax", b, physics_budget.CANDIDATES[c]) for c in ("reference", "solver limits")
+                     for b in (8, 16)]
+    assert saved["candidates"]["solver limits"]["scenes"]["pick_place"]["speed"] == {"8": {"sweep": 8.0},
+                                                                                     "16": {"sweep": 16.0}}
