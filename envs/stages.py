@@ -46,8 +46,13 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
                 |b_z - g_z| < 1 cm);
       released: placed and the final opening > the scene's `release_opening` (0.7);
       success:  released and the scene's success test (which also asks for rest).
-    Also "xy_err" [E] (m): the final xy distance of block to goal, and "closest_xy" [E] (m): the
-    least xy distance of the lifted block to the goal (inf when it was never lifted 1 cm).
+    Also "xy_err" [E] (m): the final xy distance of block to goal; "closest_xy" [E] (m): the
+    least xy distance of the lifted block to the goal (inf when it was never lifted 1 cm); and
+    "set_down_xy" [E] (m): the xy distance to the goal where the grasped block was first set
+    down, the first step from its highest one with |b_z - g_z| < 1 cm (inf when it never came
+    down to the goal's height, or was not grasped), and "set_down_off" [E] bool: set_down_xy >=
+    tol. A carried block that is not placed was lost setting down (set_down_off) or after it
+    (the release and the retreat).
     """
     if scene not in MANIPULATION:
         raise ValueError(f"scene: task stages are defined for {MANIPULATION}, got {scene!r}")
@@ -68,18 +73,31 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
         at_goal = np.linalg.norm(block[:, -1] - goal[:, -1], axis=-1) < tol
     placed = carried & at_goal
     released = placed & (np.asarray(opening) > _config(scene).release_opening)
+    steps = np.arange(phi.shape[1])
+    down = (steps >= block[..., 2].argmax(axis=1)[:, None]) & (np.abs(block[..., 2] - goal[..., 2]) < 0.01)
+    first_down = np.take_along_axis(xy, down.argmax(axis=1)[:, None], axis=1)[:, 0]
+    set_down = np.where(grasped & down.any(axis=1), first_down, np.inf)
     return {"grasped": grasped, "carried": carried, "placed": placed, "released": released,
-            "success": released & np.asarray(success, bool), "xy_err": xy[:, -1], "closest_xy": closest}
+            "success": released & np.asarray(success, bool), "xy_err": xy[:, -1], "closest_xy": closest,
+            "set_down_xy": set_down, "set_down_off": set_down >= tol}
 
 
 def stage_summary(stages: dict[str, np.ndarray]) -> dict[str, Any]:
     """{stage: fraction of episodes that got that far} plus the median final xy error (cm) of
-    the grasped episodes (None without stages, or when none was grasped)."""
+    the grasped episodes (None without stages, or when none was grasped). With stages that hold
+    "set_down_off", the carried blocks that were not placed, split by where they were lost
+    (fractions of all episodes): "lost_setting_down" (set down off the goal, or never down at
+    its height) and "lost_after_set_down" (set down within tolerance, then moved)."""
     if not stages:
         return {}
     out: dict[str, Any] = {k: float(np.mean(stages[k])) for k in STAGES}
     g = np.asarray(stages["grasped"], bool)
     out["xy_err_cm_median_grasped"] = float(100 * np.median(stages["xy_err"][g])) if g.any() else None
+    if "set_down_off" in stages:
+        lost = np.asarray(stages["carried"], bool) & ~np.asarray(stages["placed"], bool)
+        off = np.asarray(stages["set_down_off"], bool)
+        out["lost_setting_down"] = float(np.mean(lost & off))
+        out["lost_after_set_down"] = float(np.mean(lost & ~off))
     return out
 
 
@@ -89,7 +107,11 @@ def stage_line(summary: dict[str, Any]) -> str:
         return ""
     line = " > ".join(f"{k} {100 * summary[k]:.1f}%" for k in STAGES)
     err = summary["xy_err_cm_median_grasped"]
-    return line + ("" if err is None else f"; grasped blocks end {err:.1f} cm (median, xy) from the goal")
+    line += "" if err is None else f"; grasped blocks end {err:.1f} cm (median, xy) from the goal"
+    if "lost_setting_down" in summary:
+        line += (f"; carried, not placed: {100 * summary['lost_setting_down']:.1f}% set down off the goal, "
+                 f"{100 * summary['lost_after_set_down']:.1f}% moved after")
+    return line
 
 
 def episode_conditions(scene: str, phi: np.ndarray, psi: np.ndarray) -> dict[str, np.ndarray]:

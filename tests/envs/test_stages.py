@@ -5,6 +5,7 @@ import pytest
 
 import envs
 from envs import stages
+from envs.core import block_goal
 
 
 def _block_path(points, steps=10, length=31):
@@ -52,6 +53,33 @@ def test_stack_stages_need_the_block_on_top():
     with pytest.raises(ValueError, match="scene"):
         stages.task_stages("reach", phi, np.ones(2), np.ones(2, bool))
     assert stages.stage_summary({}) == {} and stages.stage_line({}) == ""
+
+
+def test_a_carried_block_that_is_not_placed_is_lost_setting_down_or_after():
+    """Hand-made stacking episodes: set down 3 cm off the goal, or dropped beside the base, are
+    lost setting down; set down on the goal and then dragged 4 cm is lost after; an unmoved block
+    has no set-down. The fractions come from the five episodes counted by hand."""
+    base = np.array([0.6, 0.1, 0.025])
+    goal = block_goal("stack", np.concatenate([base, base]))
+    start, up, over = np.array([0.5, -0.1, 0.025]), np.array([0.5, -0.1, 0.2]), goal + [0, 0, 0.1]
+    dx = lambda d: np.array([d, 0.0, 0.0])  # noqa: E731
+    paths = [
+        [start, up, over, over + dx(0.03), goal + dx(0.03)],               # set down 3 cm off
+        [start, up, over, goal, goal + dx(0.04)],                          # set down on it, dragged off
+        [start, up, over, over + dx(0.04), base + dx(0.04)],               # dropped beside the base
+        [start, up, over, goal, goal],                                     # placed
+        [start, start, start, start, start],                               # never grasped
+    ]
+    phi = np.stack([np.concatenate([p, np.broadcast_to(base, p.shape)], -1)
+                    for p in (_block_path(q, length=61) for q in paths)])
+    st = stages.task_stages("stack", phi, np.ones(5), np.array([False, False, False, True, False]))
+    np.testing.assert_allclose(st["set_down_xy"][:4], [0.03, 0.0, 0.04, 0.0], atol=1e-9)
+    assert st["set_down_xy"][4] == np.inf
+    assert st["set_down_off"].tolist() == [True, False, True, False, True]
+    assert st["carried"].tolist() == [True] * 4 + [False] and st["placed"].tolist() == [False] * 3 + [True, False]
+    summary = stages.stage_summary(st)
+    assert summary["lost_setting_down"] == 2 / 5 and summary["lost_after_set_down"] == 1 / 5
+    assert "40.0% set down off the goal, 20.0% moved after" in stages.stage_line(summary)
 
 
 def test_stage_tolerances_are_the_scenes():
