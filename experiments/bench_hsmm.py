@@ -59,7 +59,7 @@ GPU_BATCHES = {"forward": (1, 256, 4096), "viterbi": (1, 256, 4096), "posterior"
 # The goals at B = 4096 (seconds): forward, Viterbi and posterior.
 GPU_GOALS_S = {"forward": 0.025, "viterbi": 0.015, "posterior": 0.1}
 # The layout study: the forward and Viterbi kernels with each message layout and scan unroll.
-LAYOUTS = ("shifted", "ring")
+LAYOUTS = ("shifted", "ring", "blocked")
 # The layout of the public forward / Viterbi rows (`hsmm.forward(..., layout=...)`; "auto", the
 # default callers get, is shifted on CPUs and the ring elsewhere); the posterior always shifts.
 PUBLIC_LAYOUT = "auto"
@@ -218,7 +218,8 @@ def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4,
     A log-sum-exp over n entries costs ~4n flops (add, max, subtract, sum) and n exponentials;
     the shift-and-add of the [D, K] messages 2DK flops. Bytes: the inputs and outputs (floor),
     and with the [D, K] carry read and written once per step (what a scan without on-chip
-    carries moves; the ring layout reads it and writes one [K] row).
+    carries moves; the ring layout reads it and writes one [K] row; the blocked layout reads
+    and writes it once per block of L = `hsmm.kernels.BLOCK` steps, and [K, L] every step).
     """
     DK, KK = D * K, K * K
     if name == "forward":  # alpha and occupancy lse over [D, K], next starts over [K, K], rescale
@@ -238,9 +239,15 @@ def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4,
         "flops": float(B * T * flops),
         "transcendentals": float(B * T * trans),
         "bytes_floor": float(B * io * dtype_bytes),
-        "bytes_with_carry": float(B * (io + T * (carry_io if layout == "shifted" or name == "posterior"
-                                                  else DK + K)) * dtype_bytes),
+        "bytes_with_carry": float(B * (io + T * _carry_bytes(layout if name != "posterior" else "shifted",
+                                                             carry_io, D, K)) * dtype_bytes),
     }
+
+
+def _carry_bytes(layout: str, carry_io: int, D: int, K: int) -> float:
+    """Carried message entries read and written per step and sequence, by layout (`_counts`)."""
+    L = min(kernels.BLOCK, D)
+    return {"shifted": carry_io, "ring": D * K + K, "blocked": 2 * D * K / L + 2 * K * L}[layout]
 
 
 def measure_ceilings(n: int = 1 << 27) -> dict[str, float]:

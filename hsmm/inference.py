@@ -114,15 +114,17 @@ def forward(params: HSMMParams, log_lik: Array, mask: Array | None = None,
       censored: if True the last segment may continue past length - 1 (survival S instead of p).
       layout: how the in-progress segment messages [K, D] are kept from step to step, which
         changes the speed, not the results: "shifted" (moved by one duration slot per step),
-        "ring" (a ring buffer, one row written per step: fewer bytes moved, faster on GPUs) or
-        "auto" (shifted on CPUs, the ring elsewhere, chosen when the kernel is lowered).
+        "ring" (a ring buffer, one row written per step: fewer bytes moved, faster on GPUs),
+        "blocked" (the older messages reduced once per block of 16 steps, the steps within a
+        block carrying [K, 16]) or "auto" (shifted on CPUs, the ring elsewhere, chosen when the
+        kernel is lowered).
 
     Returns:
       ForwardResult(log_alpha [T, K], log_occupancy [T, K], log_likelihood []).
 
     Raises:
       ValueError: on shapes that disagree, D < 1, a wrong mask, length outside [1, T], a layout
-        other than "auto", "shifted" or "ring", or (for concrete arrays) probabilities that do
+        other than "auto", "shifted", "ring" or "blocked", or (for concrete arrays) probabilities that do
         not normalise, a finite diagonal of log_trans, NaN or +inf at observed steps of log_lik.
     """
     layout = check_layout(layout)
@@ -137,7 +139,7 @@ def viterbi(params: HSMMParams, log_lik: Array, mask: Array | None = None,
 
     With mask True only at 0 and length - 1 this is the modified Viterbi of the sequencing paper
     (observations only at the start and the goal): the jointly most probable state sequence.
-    Arguments as in `forward` (`layout`: "auto", "shifted" or "ring", the same results); returns
+    Arguments as in `forward` (`layout`: "auto", "shifted", "ring" or "blocked", the same results); returns
     ViterbiResult(states [T] int32, log_prob []).
     """
     layout = check_layout(layout)

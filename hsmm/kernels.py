@@ -25,10 +25,11 @@ How the recursions run (one `lax.scan` step per time step, O(K (D + K)) work eac
   chosen segment its best duration (from the start messages and a window sum of the last D
   log-likelihoods) and predecessor.
 * Layouts. The forward and Viterbi recursions run with the messages either shifted by one
-  slot per step (`_shifted_scan`) or in a ring buffer written one row per step (`_ring_scan`);
+  slot per step (`_shifted_scan`), in a ring buffer written one row per step (`_ring_scan`),
+  or in blocks of steps whose older messages are reduced once per block (`_blocked_scan`);
   the `layout` argument of `forward` and `viterbi` picks one ("auto", the default: shifted on
-  CPUs, the ring on GPUs); both give the same results (tested) and `experiments/bench_hsmm.py`
-  times both.
+  CPUs, the ring on GPUs); all give the same results (tested) and `experiments/bench_hsmm.py`
+  times them.
 
 -inf is handled without NaN (never -inf - -inf, guarded log-sum-exp), also in gradients: the
 kernels are differentiable in the parameters and in `log_lik`.
@@ -51,7 +52,9 @@ Array = jax.Array
 _UNROLL = 2
 # How the forward and Viterbi kernels may lay out the in-progress segment messages (the `layout`
 # argument, see `_segment_scan`); the posterior always shifts (it keeps them).
-LAYOUTS = ("auto", "shifted", "ring")
+LAYOUTS = ("auto", "shifted", "ring", "blocked")
+# Steps per block of the "blocked" layout (`_blocked_scan`; at most D)
+BLOCK = 16
 
 
 class HSMMParams(NamedTuple):
@@ -304,6 +307,56 @@ def _ring_scan(p: _Prepared, weights: Array, reduce: Reduce, unroll: int | None 
     return _Scan(*(flat(x) for x in out), None)
 
 
+def _blocked_scan(p: _Prepared, weights: Array, reduce: Reduce, block: int = BLOCK, unroll: int | None = None) -> _Scan:
+    """Segment recursion in blocks of L = min(block, D) steps, the older messages read once a block.
+
+    With H(k, e) = M_{T0-1}(k, e) the messages at the start of a block T0..T0+L-1, a segment
+    that was e steps old then has, at t = T0 + i, M_t(k, e + i + 1) = H(k, e) + A_i(k) with
+    A_i(k) = sum_{u=T0..t} (log b_k(xi_u) - c_{u-1}). Its share of step t's reduction is
+    G_i(k) + A_i(k), G_i(k) = reduce_e H(k, e) + weights(k, e + i + 1) (weights -inf beyond
+    D), all L of them computed from H in one pass before the block's steps. The steps then carry
+    only the [K, L] messages of the segments that started inside the block (shifted as in
+    `_shifted_scan`) and A; at the block's end H becomes those L messages followed by H + A,
+    shifted by L slots. A sums at most L log-likelihoods, and no message is ever subtracted, so a
+    -inf log-likelihood needs no masking.
+    """
+    K, D = p.log_dur.shape
+    T = p.ll.shape[0]
+    n = weights.shape[0]
+    dtype = p.ll.dtype
+    L = max(1, min(block, D))
+    n_blocks = -(-T // L)
+    ll = jnp.concatenate([p.ll, jnp.zeros((n_blocks * L - T, K), dtype)]).reshape(n_blocks, L, K)
+    # windows[:, i, :, e - 1] = weights[:, :, e + i]: the weight of a segment e steps old at the
+    # block's start, i + 1 steps into the block (durations beyond D: -inf)
+    padded = jnp.concatenate([weights, jnp.full((n, K, L), -jnp.inf, dtype)], axis=2)
+    windows = jnp.stack([padded[:, :, i + 1:i + 1 + D] for i in range(L)], axis=1)  # [n, L, K, D]
+    inner = weights[:, :, :L]
+
+    def step(carry, xs):
+        Q, A, start, c_prev = carry
+        ll_t, g = xs
+        inc = ll_t - c_prev
+        Q = _shift_in(start, Q) + inc[:, None]
+        A = A + inc
+        red = reduce(jnp.stack([reduce(Q[None] + inner, 2), g + A]), 0)
+        nxt = reduce(red[0][:, None] + p.log_trans, 0)
+        c = lax.stop_gradient(_finite_or_zero(jnp.max(nxt)))
+        return (Q, A, nxt, c), (red, start - c_prev, c)
+
+    def block_step(carry, ll_b):
+        H, start, c_prev = carry
+        G = jnp.swapaxes(reduce(H[None, None] + windows, 3), 0, 1)  # [L, n, K]
+        init = (jnp.full((K, L), -jnp.inf, dtype), jnp.zeros((K,), dtype), start, c_prev)
+        (Q, A, start, c_prev), out = lax.scan(step, init, (ll_b, G), unroll=True)
+        return (jnp.concatenate([Q, H[:, :D - L] + A[:, None]], axis=1), start, c_prev), out
+
+    _, out = lax.scan(block_step, (jnp.full((K, D), -jnp.inf, dtype), p.log_init, jnp.zeros((), dtype)), ll,
+                      unroll=unroll or 1)
+    flat = lambda x: x.reshape((n_blocks * L,) + x.shape[2:])[:T]
+    return _Scan(*(flat(x) for x in out), None)
+
+
 def auto_layout(platform: str) -> str:
     """The layout "auto" takes on a platform ("cpu", "cuda", ...)."""
     return "shifted" if platform == "cpu" else "ring"
@@ -314,7 +367,8 @@ def _segment_scan(p: _Prepared, weights: Array, reduce: Reduce, layout: str, unr
     moves fewer bytes, which is what a GPU's time goes to; on a CPU the shift is cheaper:
     `experiments/results/bench/hsmm_kernels_{cpu,gpu}.json`), chosen when the kernel is lowered."""
     scans = {"ring": lambda p, w: _ring_scan(p, w, reduce, unroll),
-             "shifted": lambda p, w: _shifted_scan(p, w, reduce, unroll=unroll)}
+             "shifted": lambda p, w: _shifted_scan(p, w, reduce, unroll=unroll),
+             "blocked": lambda p, w: _blocked_scan(p, w, reduce, unroll=unroll)}
     if layout == "auto":
         return lax.platform_dependent(p, weights, cpu=scans[auto_layout("cpu")], default=scans[auto_layout("gpu")])
     return scans[check_layout(layout)](p, weights)

@@ -16,6 +16,9 @@ Every variant computes `hsmm.forward`'s log alpha and log occupancy of B sequenc
 * "viterbi_ring", "viterbi_ring_dk": the max-product pass of `hsmm.viterbi` (delta, without the
   backtracking) in the ring, [K, D] and [D, K]; its gap is to float64 max-product (the same
   kernel pass with x64 on).
+* "blocked_8", "blocked_16", "blocked_32": `hsmm.kernels`' blocked layout with blocks of 8, 16
+  (the kernels' `BLOCK`) and 32 steps: the older messages reduced once per block, the steps
+  carrying [K, L]; "viterbi_blocked": the max-product pass in it (blocks of 16);
 * "linear": the shifted recursion in the linear domain, messages [K, D] scaled per state
   (sigma_k: M(k, d) = sigma_k * M_lin(k, d), max_d M_lin = 1 after each step), duration weights
   exp(log p): one exponential per state and step instead of two per message. Inexact where a
@@ -47,9 +50,10 @@ from hsmm import kernels
 from lfd_common.io import write_json_atomic
 
 OUT_DIR = Path(__file__).resolve().parents[1] / "results" / "studies"
-VARIANTS = ("ring", "ring_dk", "ring_online", "shifted", "shifted_dk", "linear")
-# Viterbi's max-product pass (delta_t(k) before the backtracking), in the two ring layouts.
-VITERBI_VARIANTS = ("viterbi_ring", "viterbi_ring_dk")
+VARIANTS = ("ring", "ring_dk", "ring_online", "shifted", "shifted_dk", "blocked_8", "blocked_16", "blocked_32",
+            "linear")
+# Viterbi's max-product pass (delta_t(k) before the backtracking), in the two ring layouts and blocked.
+VITERBI_VARIANTS = ("viterbi_ring", "viterbi_ring_dk", "viterbi_blocked")
 
 
 def _lse_online(x: jax.Array, axis: int) -> jax.Array:
@@ -160,8 +164,11 @@ def variant_forward(name: str, params: hsmm.HSMMParams, log_lik: jax.Array) -> t
     p = kernels._prepare(params, log_lik, jnp.ones((T,), bool), T)
     if name in VITERBI_VARIANTS:
         w = p.log_dur[None]
-        red, c = (kernels._ring_scan(p, w, kernels._max)[::2] if name == "viterbi_ring"
-                  else _ring_dk(p, w, kernels._max))
+        if name == "viterbi_ring_dk":
+            red, c = _ring_dk(p, w, kernels._max)
+        else:
+            scan = kernels._ring_scan if name == "viterbi_ring" else kernels._blocked_scan
+            red, c = scan(p, w, kernels._max)[::2]
         delta = red[:, 0] + kernels._exclusive_cumsum(c)[:, None]
         return delta, delta
     if name in ("ring", "shifted"):
@@ -172,6 +179,8 @@ def variant_forward(name: str, params: hsmm.HSMMParams, log_lik: jax.Array) -> t
         red, c = _ring_dk(p, weights, kernels._lse)
     elif name == "ring_online":
         red, _, c, _ = kernels._ring_scan(p, weights, _lse_online)
+    elif name.startswith("blocked_"):
+        red, _, c, _ = kernels._blocked_scan(p, weights, kernels._lse, block=int(name.split("_")[1]))
     elif name == "shifted_dk":
         red, c = _shifted_dk(p, weights)
     elif name == "linear":

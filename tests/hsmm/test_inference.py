@@ -11,17 +11,19 @@ from scipy.stats import norm
 
 import hsmm
 from hsmm import HSMMParams
+from hsmm.kernels import LAYOUTS
 from tests.helpers import assert_trees_close, enable_x64
 from tests.hsmm import reference as ref
 
 FORWARD_FIELDS = ("log_alpha", "log_occupancy", "log_likelihood")
+EXPLICIT_LAYOUTS = tuple(lay for lay in LAYOUTS if lay != "auto")
 POSTERIOR_FIELDS = ("log_gamma", "log_trans_counts", "log_dur_counts", "log_init_counts", "log_likelihood")
 
 
-@pytest.fixture(params=["shifted", "ring"])
+@pytest.fixture(params=EXPLICIT_LAYOUTS)
 def layout(request):
     """The `layout` argument of `hsmm.forward` and `hsmm.viterbi`: a test that takes this fixture
-    runs with both message layouts and passes it to every forward / Viterbi call."""
+    runs with every message layout and passes it to every forward / Viterbi call."""
     return request.param
 
 
@@ -496,17 +498,17 @@ def test_benchmark_baselines_and_batched_suite_run():
     saved = []
     records = bench_hsmm.run_gpu(n_runs=2, size=(16, 3, 4), batches_by_kernel={"viterbi": (3,)}, ceiling_n=1 << 12,
                                  layout_batches=(2,), unrolls=(1,), on_record=lambda r: saved.append(len(r)))
-    assert [r["sizes"]["B"] for r in records] == [3, 2, 2, 2, 2]
+    assert [r["sizes"]["B"] for r in records] == [3, 2, 2, 2, 2, 2, 2]
     assert [r["name"] for r in records[1:]] == [f"{k} {lay} layout, unroll 1" for k in ("forward", "viterbi")
-                                                for lay in ("shifted", "ring")]
-    assert saved == [1, 2, 3, 4, 5]
+                                                for lay in ("shifted", "ring", "blocked")]
+    assert saved == [1, 2, 3, 4, 5, 6, 7]
     for r in records:
         assert "error" not in r and r["sequences_per_s"] > 0 and r["flops"] > 0 and r["bytes_floor"] > 0
 
 
-def test_auto_layout_matches_both_layouts(x64):
-    """The default layout ("auto", chosen per platform when lowered) gives the results of both
-    explicit layouts, also under vmap and in gradients."""
+def test_auto_layout_matches_every_layout(x64):
+    """The default layout ("auto", chosen per platform when lowered) gives the results of every
+    explicit layout, also under vmap and in gradients."""
     rng = np.random.default_rng(31)
     T, K, D = 30, 4, 6
     params = _params(rng, K, D)
@@ -514,14 +516,14 @@ def test_auto_layout_matches_both_layouts(x64):
     lengths = np.array([30, 17, 9], np.int32)
     masks = np.ones((3, T), bool)
     out = {}
-    for layout in ("auto", "shifted", "ring"):
+    for layout in ("auto",) + EXPLICIT_LAYOUTS:
         fw = jax.vmap(lambda x, m, n, lay=layout: hsmm.forward(params, x, m, n, layout=lay))(lls, masks, lengths)
         vi = jax.vmap(lambda x, m, n, lay=layout: hsmm.viterbi(params, x, m, n, layout=lay))(lls, masks, lengths)
         g = jax.grad(lambda x, lay=layout: hsmm.forward(params, x, masks[0], 30, True, layout=lay).log_likelihood)(
             lls[0])
         out[layout] = (fw, vi, g)
     assert_trees_close(hsmm.forward(params, lls[0]), hsmm.forward(params, lls[0], layout="auto"), rtol=0)  # default
-    for layout in ("shifted", "ring"):
+    for layout in EXPLICIT_LAYOUTS:
         assert_trees_close(out["auto"], out[layout], rtol=1e-10, atol=1e-10)
 
 
@@ -529,5 +531,5 @@ def test_auto_layout_matches_both_layouts(x64):
 @pytest.mark.parametrize("bad", ["Ring", "", None, 1])
 def test_unknown_layout_is_a_value_error_naming_it(fn, bad):
     p, ll = _valid()
-    with pytest.raises(ValueError, match=r"layout: expected one of \('auto', 'shifted', 'ring'\)"):
+    with pytest.raises(ValueError, match=r"layout: expected one of \('auto', 'shifted', 'ring', 'blocked'\)"):
         fn(p, ll, layout=bad)
