@@ -25,7 +25,8 @@ result of the project uses) and scene it measures:
 
 Writes `experiments/results/studies/physics_budget_<device>.json` after every stage (an
 interrupted run keeps what it finished); the candidates of an earlier run on the same kind of
-device that this run does not name are kept, each with the arguments it ran with. With
+device that this run does not name are kept, each with the arguments it ran with, and so are
+the scenes of a named candidate that this run does not measure. With
 `--speed-only true` the fidelity runs are skipped and the file is
 `physics_budget_<device>_speed.json`, so that a speed-only run never replaces measured fidelity.
 """
@@ -168,6 +169,15 @@ def expert_speed(scene: str, overrides: dict[str, Any], batch: int, n_runs: int 
     return rec
 
 
+def kept_scenes(previous: dict[str, Any] | None, overrides: dict[str, Any], scenes: list[str]) -> dict[str, Any]:
+    """The scenes of a candidate's earlier row that this run does not measure, each with the
+    arguments it ran with; {} when there is no earlier row or its overrides were others."""
+    if not previous or previous.get("overrides") != overrides:
+        return {}
+    return {sc: {**r, "args": r.get("args", previous.get("args"))} for sc, r in previous.get("scenes", {}).items()
+            if sc not in scenes}
+
+
 def previous_candidates(path: Path, device: dict[str, Any]) -> dict[str, Any]:
     """The candidates of an earlier run in `path` on the same kind of device, each with the
     arguments it ran with (a rerun replaces the candidates it names and keeps the others); {}
@@ -231,7 +241,8 @@ def study(argv=None) -> dict[str, Any]:
 
     for name in a.candidates:
         ov = CANDIDATES[name]
-        res["candidates"][name] = row = {"overrides": ov, "args": vars(a), "scenes": {}}
+        res["candidates"][name] = row = {"overrides": ov, "args": vars(a),
+                                         "scenes": kept_scenes(res["candidates"].get(name), ov, a.scenes)}
         for scene in a.scenes:
             row["scenes"][scene] = r = {} if a.speed_only else fidelity(scene, ov, a.episodes, a.replay, a.batch, a.seed)
             if not a.speed_only:

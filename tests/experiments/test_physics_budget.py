@@ -69,3 +69,13 @@ def test_a_speed_only_run_times_the_named_batches_and_leaves_the_fidelity_file_a
                      for b in (8, 16)]
     assert saved["candidates"]["solver limits"]["scenes"]["pick_place"]["speed"] == {"8": {"sweep": 8.0},
                                                                                      "16": {"sweep": 16.0}}
+
+
+def test_a_rerun_of_a_candidate_on_one_scene_keeps_its_other_scenes():
+    """A candidate measured earlier on pick_place and now on stack keeps its pick_place entry,
+    with the arguments it ran with; an earlier row with other overrides is not mixed in."""
+    prev = {"overrides": {}, "args": {"episodes": 8}, "scenes": {"pick_place": {"speed": 1}, "stack": {"speed": 2}}}
+    assert physics_budget.kept_scenes(prev, {}, ["stack"]) == {"pick_place": {"speed": 1, "args": {"episodes": 8}}}
+    assert physics_budget.kept_scenes(prev, {}, ["pick_place", "stack"]) == {}
+    assert physics_budget.kept_scenes(prev, {"sim_dt": 0.0125}, ["stack"]) == {}
+    assert physics_budget.kept_scenes(None, {}, ["stack"]) == {}
