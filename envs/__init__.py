@@ -19,10 +19,10 @@ if not os.environ.get("DISPLAY") and ctypes.util.find_library("EGL"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 from envs import pick_place, reach, stack
-from envs.core import GRASP_MODES, PROTOCOLS, TASKS, Env, EnvConfig, Policy, State, default_impl
+from envs.core import GRASP_MODES, PHYSICS, PROTOCOLS, TASKS, Env, EnvConfig, Policy, State, default_impl
 from envs.run import Trajectory, rollout
 
-__all__ = ["GRASP_MODES", "PROTOCOLS", "TASKS", "Env", "EnvConfig", "Policy", "State", "Trajectory", "default_config",
+__all__ = ["GRASP_MODES", "PHYSICS", "PROTOCOLS", "TASKS", "Env", "EnvConfig", "Policy", "State", "Trajectory", "default_config",
            "default_impl", "make", "protocol_overrides", "rollout", "state_dims"]
 
 
@@ -63,16 +63,21 @@ def protocol_overrides(name: str, protocol: str) -> dict:
     return dict(reg[name][2][protocol], protocol=protocol)
 
 
-def make(name: str, config: EnvConfig | None = None, *, protocol: str = "random", **overrides) -> Env:
+def make(name: str, config: EnvConfig | None = None, *, protocol: str = "random", physics: str = "reference",
+         **overrides) -> Env:
     """Build scene `name` ("reach", "pick_place", "stack"): its default config (or `config`),
-    then the protocol's preset (`protocol_overrides`), then `overrides`."""
+    then the protocol's preset (`protocol_overrides`), then the named physics settings
+    (`envs.PHYSICS[physics]`: "reference", or "fast" / "fastest", which trade fidelity to C
+    MuJoCo for 2x / 3x the env-steps/s), then `overrides`."""
     reg = _registry()
     if name not in reg:
         raise ValueError(f"name: expected one of {tuple(reg)}, got {name!r}")
+    if physics not in PHYSICS:
+        raise ValueError(f"physics: expected one of {tuple(PHYSICS)}, got {physics!r}")
     cls, cfg_cls, _ = reg[name]
     config = cfg_cls() if config is None else config
     fields = {f.name for f in dataclasses.fields(cfg_cls)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"overrides: unknown config fields {unknown} for {name!r}; expected some of {sorted(fields)}")
-    return cls(dataclasses.replace(config, **{**protocol_overrides(name, protocol), **overrides}))
+    return cls(dataclasses.replace(config, **{**protocol_overrides(name, protocol), **PHYSICS[physics], **overrides}))

@@ -37,6 +37,21 @@ MANIPULATION = ("pick_place", "stack")  # the scenes with a block to move to a g
 GRASP_MODES = ("top", "side")  # grasp_mode 0 / 1 of the manipulation scenes (-1: none, reach)
 ABOVE, SIDE = GRASP_MODES.index("top"), GRASP_MODES.index("side")
 PROTOCOLS = ("random", "paper")
+# Named physics settings (`envs.make(..., physics=name)`), EnvConfig fields over the model file's.
+# "reference" is what every result of the project uses unless it names another. Measured in
+# experiments/results/studies/physics_budget_{cpu,h100,h100_speed}.json (MJX-JAX, one H100, batch
+# 8192, the moving-arm sweep; the expert over 1000 random-protocol episodes):
+#   "fast": 3 physics steps per control step, solver limits, no joint friction: 2.0x the
+#     reference's env-steps/s (pick_place 786k, stack 578k); the expert 100.0 / 99.8%
+#     (pick_place / stack); blocks within 1.5 mm (median) of C MuJoCo's reference replay.
+#   "fastest": 2 physics steps: 3.0x (1.18M, 868k); the expert 98.3 / 95.6%, 3.3-3.5 mm.
+PHYSICS = {
+    "reference": {},
+    "fast": {"sim_dt": 0.025 / 3, "solver_tolerance": 1e-6, "solver_iterations": 3, "ls_iterations": 4,
+             "joint_friction": 0.0},
+    "fastest": {"sim_dt": 0.0125, "solver_tolerance": 1e-6, "solver_iterations": 3, "ls_iterations": 4,
+                "joint_friction": 0.0},
+}
 GOAL_CHANGE_TRIGGERS = ("time", "lift")
 ACTION_DIM = 8
 NO_CHANGE = 2**30  # goal-change step of an episode whose goal never changes

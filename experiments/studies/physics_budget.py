@@ -70,12 +70,8 @@ CANDIDATES: dict[str, dict[str, Any]] = {
     "solver limits": {"solver_tolerance": 1e-6, "solver_iterations": 3, "ls_iterations": 4},
     "solver limits, no joint friction": {"solver_tolerance": 1e-6, "solver_iterations": 3, "ls_iterations": 4,
                                          "joint_friction": 0.0},
-    "3 physics steps, solver limits, no joint friction": {"sim_dt": 0.025 / 3, "solver_tolerance": 1e-6,
-                                                          "solver_iterations": 3, "ls_iterations": 4,
-                                                          "joint_friction": 0.0},
-    "2 physics steps, solver limits, no joint friction": {"sim_dt": 0.0125, "solver_tolerance": 1e-6,
-                                                          "solver_iterations": 3, "ls_iterations": 4,
-                                                          "joint_friction": 0.0},
+    "3 physics steps, solver limits, no joint friction": envs.PHYSICS["fast"],
+    "2 physics steps, solver limits, no joint friction": envs.PHYSICS["fastest"],
 }
 
 

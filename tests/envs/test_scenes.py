@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -158,6 +160,20 @@ def test_make_validates():
         envs.make("reach", ctrl_dt=0.012)
     assert envs.make("reach", impl="auto").impl == envs.default_impl()
     assert envs.default_config("stack").horizon == envs.make("stack").config.horizon
+
+
+def test_named_physics_sets_its_fields_under_the_overrides():
+    """`physics=` applies envs.PHYSICS[name] over the protocol's preset, explicit overrides win
+    over it, "reference" changes nothing, and an unknown name is refused."""
+    ref = envs.make("stack", protocol="paper").config
+    fast = envs.make("stack", protocol="paper", physics="fast").config
+    assert fast.n_substeps == 3 and (fast.solver_iterations, fast.ls_iterations, fast.joint_friction) == (3, 4, 0.0)
+    assert envs.make("stack", protocol="paper", physics="fastest").config.n_substeps == 2
+    assert dataclasses.replace(fast, **{k: getattr(ref, k) for k in envs.PHYSICS["fast"]}) == ref
+    assert envs.make("stack", physics="fast", joint_friction=0.5).config.joint_friction == 0.5
+    assert envs.make("stack", physics="reference").config == envs.make("stack").config
+    with pytest.raises(ValueError, match=r"physics: expected one of \('reference', 'fast', 'fastest'\)"):
+        envs.make("stack", physics="quick")
 
 
 @pytest.mark.slow
