@@ -29,7 +29,8 @@ from lfd_common.io import write_json_atomic
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
 
-def set_down_events(scene: str, phi: np.ndarray, action: np.ndarray) -> dict[str, np.ndarray]:
+def set_down_events(scene: str, phi: np.ndarray, action: np.ndarray, ee_pos: np.ndarray | None = None
+                    ) -> dict[str, np.ndarray]:
     """Per episode, around the block's set-down (the first step from its highest one within 1 cm
     of the goal's height, as `envs.stages.task_stages`):
 
@@ -38,7 +39,9 @@ def set_down_events(scene: str, phi: np.ndarray, action: np.ndarray) -> dict[str
     [E] the first step >= t_set whose gripper command is < 0.5 (-1: none), "xy_set", "xy_open",
     "xy_end": [E] the block's xy distance to the goal (m) at t_set, at t_open (before that step's
     action) and after the last step (nan where the event is missing), "dz_end": [E] the final
-    block height above the goal (m)}.
+    block height above the goal (m), "t_off": [E] the first phi index >= t_open with the block
+    beyond the scene's tolerance in xy (-1: none)}; with ee_pos [E, H, 3] (after each step) also
+    "ee_moved": [E] how far (m) the end effector moved from t_open to t_off (nan: no t_off).
     """
     phi, action = np.asarray(phi, np.float64), np.asarray(action, np.float64)
     if phi.ndim != 3 or action.ndim != 3 or action.shape[:2] != (phi.shape[0], phi.shape[1] - 1):
@@ -51,8 +54,16 @@ def set_down_events(scene: str, phi: np.ndarray, action: np.ndarray) -> dict[str
     opening = (action[..., 7] < 0.5) & (steps[None, :-1] >= t_set[:, None]) & (t_set[:, None] >= 0)
     t_open = np.where(opening.any(axis=1), opening.argmax(axis=1), -1)
     at = lambda t: np.where(t >= 0, np.take_along_axis(xy, np.maximum(t, 0)[:, None], axis=1)[:, 0], np.nan)  # noqa: E731
-    return {"t_set": t_set, "t_open": t_open, "xy_set": at(t_set), "xy_open": at(t_open), "xy_end": xy[:, -1],
-            "dz_end": block[:, -1, 2] - goal[:, -1, 2]}
+    off = (xy >= stages.place_tolerance(scene)) & (steps >= t_open[:, None]) & (t_open[:, None] >= 0)
+    t_off = np.where(off.any(axis=1), off.argmax(axis=1), -1)
+    out = {"t_set": t_set, "t_open": t_open, "xy_set": at(t_set), "xy_open": at(t_open), "xy_end": xy[:, -1],
+           "dz_end": block[:, -1, 2] - goal[:, -1, 2], "t_off": t_off}
+    if ee_pos is not None:
+        # the end effector before step t is ee_pos[t - 1] (after step t - 1); at reset, ee_pos[0]
+        ee = np.asarray(ee_pos, np.float64)
+        ee_at = lambda t: np.take_along_axis(ee, np.maximum(t - 1, 0)[:, None, None], axis=1)[:, 0]  # noqa: E731
+        out["ee_moved"] = np.where(t_off > 0, np.linalg.norm(ee_at(t_off) - ee_at(t_open), axis=-1), np.nan)
+    return out
 
 
 def lost_after_set_down(scene: str, st: dict[str, np.ndarray], ev: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -67,6 +78,8 @@ def lost_after_set_down(scene: str, st: dict[str, np.ndarray], ev: dict[str, np.
             "fell": int((lost & (ev["dz_end"] < -0.02)).sum()),
             "steps_set_to_open_median": float(np.median((ev["t_open"] - ev["t_set"])[lost & (ev["t_open"] >= 0)]))
             if (lost & (ev["t_open"] >= 0)).any() else None,
+            "steps_open_to_off": [int(v) for v in (ev["t_off"] - ev["t_open"])[lost & (ev["t_off"] >= 0)]],
+            "ee_moved_cm": [round(100 * float(v), 2) for v in ev["ee_moved"][lost]] if "ee_moved" in ev else None,
             "xy_cm": {k: [round(100 * float(v), 2) for v in ev[k][lost]] for k in ("xy_set", "xy_open", "xy_end")}}
 
 
@@ -85,7 +98,7 @@ def main(argv=None) -> dict[str, Any]:
     model = scenes.load_model(a.skills)
     env = scene_planner.make_env(a.scene, a.batch, "auto", 0.0, a.protocol)
     keys = jax.random.split(jax.random.key(a.seed), a.episodes)
-    phi, act, succ, opening, mode = [], [], [], [], []
+    phi, act, ee, succ, opening, mode = [], [], [], [], [], []
     for lo in range(0, a.episodes, a.batch):
         k = keys[lo:lo + a.batch]
         pad = a.batch - k.shape[0]
@@ -94,12 +107,12 @@ def main(argv=None) -> dict[str, Any]:
         pl = scene_planner.plan_batch(model, env, init, "plan")
         ep = jax.block_until_ready(scene_planner.replay(env, pl.actions, k))
         m = a.batch - pad
-        phi.append(np.asarray(ep.phi)[:m]), act.append(np.asarray(ep.action)[:m])
+        phi.append(np.asarray(ep.phi)[:m]), act.append(np.asarray(ep.action)[:m]), ee.append(np.asarray(ep.ee_pos)[:m])
         succ.append(np.asarray(ep.success)[:m]), opening.append(np.asarray(ep.opening)[:m]), mode.append(np.asarray(pl.mode)[:m])
         print(f"  {min(lo + a.batch, a.episodes)} / {a.episodes} episodes", flush=True)
-    phi, act, succ, opening, mode = (np.concatenate(x) for x in (phi, act, succ, opening, mode))
+    phi, act, ee, succ, opening, mode = (np.concatenate(x) for x in (phi, act, ee, succ, opening, mode))
     st = stages.task_stages(a.scene, phi, opening, succ)
-    ev = set_down_events(a.scene, phi, act)
+    ev = set_down_events(a.scene, phi, act, ee)
     res = {"scene": a.scene, "skills": a.skills, "args": vars(a), "success": float(succ.mean()),
            "by_mode": {}}
     for m, name in ((scenes.ABOVE, "top"), (scenes.SIDE, "side")):
@@ -111,7 +124,8 @@ def main(argv=None) -> dict[str, Any]:
                                     "lost_after_set_down": r}
             print(f"{name}: {sel.sum()} episodes, success {100 * succ[sel].mean():.1f}%; set down within tolerance and "
                   f"lost: {r['n']} ({r['off_before_release']} off before the release, {r['off_after_release']} after; "
-                  f"{r['fell']} fell; median {r['steps_set_to_open_median']} steps from set-down to release)", flush=True)
+                  f"{r['fell']} fell; median {r['steps_set_to_open_median']} steps from set-down to release; off the goal "
+                  f"{r['steps_open_to_off']} steps after the release, the hand moved {r['ee_moved_cm']} cm by then)", flush=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     path = write_json_atomic(out / f"set_down_{a.scene}.json", res)
