@@ -43,7 +43,8 @@ PROTOCOLS = ("random", "paper")
 # 8192, the moving-arm sweep; the expert over 1000 random-protocol episodes):
 #   "fast": 3 physics steps per control step, solver limits, no joint friction: 2.0x the
 #     reference's env-steps/s (pick_place 786k, stack 578k); the expert 100.0 / 99.8%
-#     (pick_place / stack); blocks within 1.5 mm (median) of C MuJoCo's reference replay.
+#     (pick_place / stack); blocks within 1.5 mm (median) of C MuJoCo's reference replay; the
+#     hsmm plan as under the reference (CPU, 200 episodes: 99.5 / 95.5%, physics_budget_cpu_hsmm.json).
 #   "fastest": 2 physics steps: 3.0x (1.18M, 868k); the expert 98.3 / 95.6%, 3.3-3.5 mm.
 PHYSICS = {
     "reference": {},
