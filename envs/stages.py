@@ -73,13 +73,22 @@ def task_stages(scene: str, phi: np.ndarray, opening: np.ndarray, success: np.nd
         at_goal = np.linalg.norm(block[:, -1] - goal[:, -1], axis=-1) < tol
     placed = carried & at_goal
     released = placed & (np.asarray(opening) > _config(scene).release_opening)
-    steps = np.arange(phi.shape[1])
-    down = (steps >= block[..., 2].argmax(axis=1)[:, None]) & (np.abs(block[..., 2] - goal[..., 2]) < 0.01)
-    first_down = np.take_along_axis(xy, down.argmax(axis=1)[:, None], axis=1)[:, 0]
-    set_down = np.where(grasped & down.any(axis=1), first_down, np.inf)
+    t_set = set_down_step(scene, phi)
+    first_down = np.take_along_axis(xy, np.maximum(t_set, 0)[:, None], axis=1)[:, 0]
+    set_down = np.where(grasped & (t_set >= 0), first_down, np.inf)
     return {"grasped": grasped, "carried": carried, "placed": placed, "released": released,
             "success": released & np.asarray(success, bool), "xy_err": xy[:, -1], "closest_xy": closest,
             "set_down_xy": set_down, "set_down_off": set_down >= tol}
+
+
+def set_down_step(scene: str, phi: np.ndarray) -> np.ndarray:
+    """[E] int: the step (index into phi [E, T, >= 6], as in `task_stages`) where the block was
+    first set down, the first step from its highest one with |b_z - g_z| < 1 cm; -1 where none."""
+    phi = np.asarray(phi, np.float64)
+    block, goal = phi[..., :3], block_goal(scene, phi)
+    steps = np.arange(phi.shape[1])
+    down = (steps >= block[..., 2].argmax(axis=1)[:, None]) & (np.abs(block[..., 2] - goal[..., 2]) < 0.01)
+    return np.where(down.any(axis=1), down.argmax(axis=1), -1)
 
 
 def stage_summary(stages: dict[str, np.ndarray]) -> dict[str, Any]:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from envs import stages
@@ -31,8 +32,7 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
 def set_down_events(scene: str, phi: np.ndarray, action: np.ndarray, ee_pos: np.ndarray | None = None
                     ) -> dict[str, np.ndarray]:
-    """Per episode, around the block's set-down (the first step from its highest one within 1 cm
-    of the goal's height, as `envs.stages.task_stages`):
+    """Per episode, around the block's set-down (`envs.stages.set_down_step`):
 
     phi [E, H + 1, >= 6] (reset, then after each step), action [E, H, 8] (index 7: the gripper
     command, 1 closed). Returns {"t_set": [E] phi index of the set-down (-1: none), "t_open":
@@ -49,8 +49,7 @@ def set_down_events(scene: str, phi: np.ndarray, action: np.ndarray, ee_pos: np.
     block, goal = phi[..., :3], block_goal(scene, phi)
     xy = np.linalg.norm(block[..., :2] - goal[..., :2], axis=-1)
     steps = np.arange(phi.shape[1])
-    down = (steps >= block[..., 2].argmax(axis=1)[:, None]) & (np.abs(block[..., 2] - goal[..., 2]) < 0.01)
-    t_set = np.where(down.any(axis=1), down.argmax(axis=1), -1)
+    t_set = stages.set_down_step(scene, phi)
     opening = (action[..., 7] < 0.5) & (steps[None, :-1] >= t_set[:, None]) & (t_set[:, None] >= 0)
     t_open = np.where(opening.any(axis=1), opening.argmax(axis=1), -1)
     at = lambda t: np.where(t >= 0, np.take_along_axis(xy, np.maximum(t, 0)[:, None], axis=1)[:, 0], np.nan)  # noqa: E731
@@ -102,7 +101,7 @@ def main(argv=None) -> dict[str, Any]:
     for lo in range(0, a.episodes, a.batch):
         k = keys[lo:lo + a.batch]
         pad = a.batch - k.shape[0]
-        k = jax.numpy.concatenate([k, keys[:pad]]) if pad else k
+        k = jnp.concatenate([k, keys[:pad]]) if pad else k
         init = scene_planner.initial_conditions(env, k)
         pl = scene_planner.plan_batch(model, env, init, "plan")
         ep = jax.block_until_ready(scene_planner.replay(env, pl.actions, k))
