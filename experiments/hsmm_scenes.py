@@ -12,7 +12,10 @@ et al.) in the Sawyer scenes, with `experiments/hsmm_skills.py`'s structure:
    targets), g the gripper command, s in [0, 1] the progress of the wrist rotation from the home
    orientation R_0 to the grasp orientation R_g (s = angle(R_0, R) / angle(R_0, R_g)). Frames
    (A_p, b_p) from the demos' frames_A / frames_b act on p and leave (g, s) unchanged:
-   reach, grasp: (world, object); transport: (object, target); place, release: (target).
+   reach, grasp: (world, object); transport: (object, target); place: (target); release:
+   (target, grasp), the grasp frame being the grasp orientation R_g at the target's origin, in
+   which the retreat after a release is one path whichever face of the block was grasped
+   (`hsmm.scenes.frames_by_name`).
    The grasp has two modes (from above, from the side): one reach and one release skill hold
    both modes (their paths differ: descent from above or from the side, retreat up or back),
    the grasp skill itself is one skill whose two modes lie 6 mm apart in position; each state

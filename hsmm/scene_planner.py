@@ -47,7 +47,7 @@ from envs.core import MANIPULATION, replay_policy
 from envs.run import Trajectory, run_episodes
 from envs.stages import task_stages
 from hsmm import lqt, sequence
-from hsmm.scenes import D_DATA, SceneModel, check_scene, frames5, mode_states
+from hsmm.scenes import D_DATA, SceneModel, check_scene, frames5, frames_by_name, mode_states
 from lfd_common import geometry
 
 
@@ -94,9 +94,9 @@ def plan_horizon(model: SceneModel, first: int = 0) -> int:
     return int(round(sum(float(s.mean_length) for s in model.skills[first:])))
 
 
-def _task_frames(frame_names, frames_A, frames_b):
-    fr = frames5(frames_A, frames_b)
-    return {n: (fr.A[p], fr.b[p]) for p, n in enumerate(frame_names)}
+def _task_frames(frame_names, frames_A, frames_b, rg):
+    """The task frames over xi (`frames5`) of one episode by name (`hsmm.scenes.frames_by_name`, R_g = rg)."""
+    return {n: tuple(frames5(A, b)) for n, (A, b) in frames_by_name(frame_names, frames_A, frames_b, rg).items()}
 
 
 def _restricted(skill, ok):
@@ -141,10 +141,10 @@ def _plan_one(casc, allowed, grasp_rot, frames_A, frames_b, q0, mode, *, method,
     kin = sawyer.default_kinematics()
     ee0, rot0 = sawyer.fk(kin, q0)
     start = jnp.concatenate([ee0, jnp.zeros(2, ee0.dtype)])
-    tf = _task_frames(frame_names, frames_A, frames_b)
+    rg = grasp_orientation(grasp_rot, frames_A, mode)
+    tf = _task_frames(frame_names, frames_A, frames_b, rg)
     pl = _sequence(method, casc, allowed, tf, start, mode, horizon=horizon, horizons=horizons)
     x0 = jnp.concatenate([start, jnp.zeros(D_DATA, start.dtype)])
-    rg = grasp_orientation(grasp_rot, frames_A, mode)
     y, actions, ik_pos = _track(pl, x0, rot0, rg, q0, first_row=0, **track)
     return ScenePlan(y, pl.states, pl.skill, mode.astype(jnp.int32), actions, ik_pos, start)
 

@@ -22,7 +22,7 @@ command, s_r = angle(R_0, R(q_r)) / angle(R_0, R_g) the rotation progress of the
 object frame) and J(q) dq the end-effector velocity of the measured joints (q, dq).
 
 What. The cascade of the skills after the grasp (transport, place, release) with its emissions
-at the task parameters of step t_r (the block's frame; the target frame at goal_1), and the
+at the task parameters of step t_r (the block's frame; the target and grasp frames at goal_1), and the
 modified Viterbi over the task mode's states from xi_r to the reset plan's goal:
 
     s*_{0:T'-1} = argmax_s P(s_{0:T'-1} | xi_0 = xi_r, (g, s)_{T'-1} = (0, 1), s_{T'-1} an end state of release),
@@ -73,7 +73,7 @@ def _replan_one(casc, allowed, grasp_rot, frames_A, frames_b, q_cmd, g_cmd, qpos
     start = jnp.concatenate([p_cmd, jnp.stack([g_cmd, s_cmd]).astype(p_cmd.dtype)])
     vel = jax.jvp(lambda q: sawyer.fk(kin, q)[0], (qpos,), (qvel,))[1]
     x0 = jnp.concatenate([start, vel.astype(start.dtype), jnp.zeros(2, start.dtype)])
-    tf = _task_frames(frame_names, frames_A, frames_b)
+    tf = _task_frames(frame_names, frames_A, frames_b, rg)
     log_init = jnp.where(casc.skill_of_state == skill_now, 0.0, -jnp.inf).astype(casc.params.log_init.dtype)
     pl = _sequence(method, casc, allowed, tf, start, mode, horizon=horizon, horizons=horizons, log_init=log_init)
     y, actions, ik_pos = _track(pl, x0, rot0, rg, q_cmd, first_row=1, **track)

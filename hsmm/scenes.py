@@ -12,8 +12,11 @@ The skill learning of "Fast Learning and Sequencing of Object-centric Manipulati
   demonstrations of that mode (`grasp_rotations`: a robust mean over them) and gives the grasp
   orientation at new task parameters, R_g = A_obj R_rel, and the wrist R(s) = slerp(R_0, R_g, s).
 * Frames. (A_p, b_p) from the demonstrations' frames_A / frames_b act on p and leave (g, s)
-  unchanged (`frames5`); each skill sees some of the scene's frames (`skill_frames`): reach,
-  grasp: (world, object); transport: (object, target); place, release: (target).
+  unchanged (`frames5`). Besides the scene's frames (world, object, target), GRASP_FRAME is the
+  grasp orientation at the target's origin, (A, b) = (R_g, b_target) (`frames_by_name`): seen
+  from it, the hand's way out of a release is one path whichever face of the block it grasped.
+  Each skill sees some of them (`skill_frames`): reach, grasp: (world, object); transport:
+  (object, target); place: (target); release: (target, grasp).
 * Segmentation. The expert's phase labels (reach, grasp, transport, place, release) cut every
   demonstration into one segment per skill (`segment`).
 * Learning. Each skill is a TP-HSMM fitted to its segments only (`hsmm.learn.fit`, k-means
@@ -50,6 +53,7 @@ D_DATA = 5  # (x, y, z, gripper, rotation progress)
 MODE_SHARE = 0.25  # a grasp mode often enters a state when at least this share of its demonstrations do
 MAX_DEMOS = 50  # demonstrations per scene the skills are learned from, at most
 INLIER_ANGLE = 0.25  # rad: demonstrations' grasp rotations this close to their medoid enter its mean
+GRASP_FRAME = "grasp"  # the grasp orientation R_g at the target's origin (`frames_by_name`)
 
 
 def check_scene(scene: str) -> str:
@@ -114,6 +118,15 @@ def _project_rotation(m: np.ndarray) -> np.ndarray:
     return u @ np.diag([1.0, 1.0, d]) @ vt
 
 
+def demo_grasp_rotations(demos: data.Demos) -> np.ndarray:
+    """[N, 3, 3] R_g of each demonstration: the FK rotation of its joint targets at its first
+    grasp-phase step (the hand keeps it through transport, place and release)."""
+    kin = sawyer.default_kinematics()
+    first_grasp = np.argmax(np.asarray(demos.phase) == 1, axis=1)
+    q = jnp.asarray(np.asarray(demos.action)[np.arange(len(demos.lengths)), first_grasp, :7])
+    return np.asarray(jax.vmap(lambda x: sawyer.fk(kin, x)[1])(q), np.float64)
+
+
 def grasp_rotations(demos: data.Demos) -> np.ndarray:
     """[2, 3, 3] the learned grasp orientation of each grasp mode (ABOVE, SIDE) in the object's frame.
 
@@ -124,12 +137,7 @@ def grasp_rotations(demos: data.Demos) -> np.ndarray:
     bend it. A mode without demonstrations gets the other mode's (a model without that mode's
     data has no states of it either).
     """
-    kin = sawyer.default_kinematics()
-    n = len(demos.lengths)
-    first_grasp = np.argmax(np.asarray(demos.phase) == 1, axis=1)
-    q = jnp.asarray(np.asarray(demos.action)[np.arange(n), first_grasp, :7])
-    rg = np.asarray(jax.vmap(lambda x: sawyer.fk(kin, x)[1])(q), np.float64)
-    rel = np.einsum("nji,njk->nik", np.asarray(demos.frames_A, np.float64)[:, 1], rg)
+    rel = np.einsum("nji,njk->nik", np.asarray(demos.frames_A, np.float64)[:, 1], demo_grasp_rotations(demos))
     modes = np.asarray(demos.grasp_mode)
     out = {}
     for mode in (ABOVE, SIDE):
@@ -146,10 +154,19 @@ def grasp_rotations(demos: data.Demos) -> np.ndarray:
 
 
 def skill_frames(scene: str) -> dict[str, tuple[str, ...]]:
-    """Frame names of each skill (the scene's names: world, object, target)."""
+    """Frame names of each skill (the scene's names: world, object, target; and GRASP_FRAME)."""
     world, obj, tgt = expert.frame_names(check_scene(scene))
     return {"reach": (world, obj), "grasp": (world, obj), "transport": (obj, tgt), "place": (tgt,),
-            "release": (tgt,)}
+            "release": (tgt, GRASP_FRAME)}
+
+
+def frames_by_name(frame_names, frames_A, frames_b, grasp_rot) -> dict:
+    """{name: (A [..., 3, 3], b [..., 3])}: the scene's frames (frames_A [..., P, 3, 3], frames_b
+    [..., P, 3] in the order of frame_names: world, object, target) and GRASP_FRAME = (R_g, b_target),
+    grasp_rot [..., 3, 3] the hand's grasp orientation R_g."""
+    out = {str(n): (frames_A[..., p, :, :], frames_b[..., p, :]) for p, n in enumerate(frame_names)}
+    out[GRASP_FRAME] = (grasp_rot, frames_b[..., 2, :])
+    return out
 
 
 def frames5(A3, b3) -> gaussian.Frames:
@@ -210,12 +227,14 @@ def _phase_data(scene: str, demos: data.Demos) -> list[tuple[np.ndarray, np.ndar
     `segment`) and their task frames (`skill_frames`)."""
     x = task_space(demos)
     lengths, phase = np.asarray(demos.lengths), np.asarray(demos.phase)
-    names = tuple(str(n) for n in demos.frame_names)
+    frames = frames_by_name(demos.frame_names, np.asarray(demos.frames_A, np.float64),
+                            np.asarray(demos.frames_b, np.float64), demo_grasp_rotations(demos))
     out = []
     for j, name in enumerate(PHASE_NAMES):
-        idx = [names.index(f) for f in skill_frames(scene)[name]]
+        seen = skill_frames(scene)[name]
         out.append((*segment(x, phase, lengths, j),
-                    frames5(np.asarray(demos.frames_A)[:, idx], np.asarray(demos.frames_b)[:, idx])))
+                    frames5(np.stack([frames[f][0] for f in seen], axis=1).astype(np.float32),
+                            np.stack([frames[f][1] for f in seen], axis=1).astype(np.float32))))
     return out
 
 

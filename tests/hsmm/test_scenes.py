@@ -58,6 +58,28 @@ def test_the_grasp_orientation_is_learned_in_the_object_frame(tiny):
     np.testing.assert_array_equal(got[SIDE], got[ABOVE])  # no side data: the top rotation
 
 
+def test_the_release_ends_at_one_point_of_the_grasp_frame(tiny):
+    """Seen from GRASP_FRAME (the demonstration's grasp orientation at the target), the end of every
+    release is the expert's retreat keypoint of its grasp mode, whatever the block's pose: back
+    along the approach by the standoff, and for side grasps also 3 cm up (x_g points up)."""
+    demos, c = tiny["demos"], expert.ExpertConfig()
+    assert scenes.skill_frames("pick_place")["release"] == (demos.frame_names[2], scenes.GRASP_FRAME)
+    x = scenes.task_space(demos)
+    seg, lens = scenes.segment(x, np.asarray(demos.phase), np.asarray(demos.lengths), PHASE_NAMES.index("release"))
+    end = seg[np.arange(len(lens)), lens - 1, :3].astype(np.float64)
+    frames = scenes.frames_by_name(demos.frame_names, np.asarray(demos.frames_A, np.float64),
+                                   np.asarray(demos.frames_b, np.float64), scenes.demo_grasp_rotations(demos))
+    A, b = frames[scenes.GRASP_FRAME]
+    np.testing.assert_array_equal(b, np.asarray(demos.frames_b)[:, 2])
+    local = np.einsum("nji,nj->ni", A, end - b)
+    want = {ABOVE: [0.0, 0.0, -(c.standoff + c.place_clearance + c.grasp_dz_above)],
+            SIDE: [c.place_clearance + 0.03, 0.0, -c.standoff]}
+    modes = np.asarray(demos.grasp_mode)
+    assert set(modes) == {ABOVE, SIDE}
+    for n in range(len(lens)):
+        np.testing.assert_allclose(local[n], want[int(modes[n])], atol=2e-3, err_msg=f"demonstration {n}")
+
+
 def test_bad_demonstrations_are_a_value_error(tmp_path, example_path):
     with pytest.raises(ValueError, match="no such dataset"):
         scenes.load_demos("pick_place", tmp_path / "missing.npz", n=4)
