@@ -13,7 +13,8 @@ result of the project uses) and scene it measures:
   MuJoCo (float64) with the reference settings, the largest block-position and arm-joint gap
   over each demonstration (median and maximum over demonstrations);
 * with `--hsmm-episodes N`: the TP-HSMM plan's success (`hsmm.scene_planner.evaluate`,
-  replanned when the target moves) on N episodes of the candidate's physics, the skills learned
+  replanned when the target moves, `--hsmm-batch` episodes at a time) on N episodes of the
+  candidate's physics, the skills learned
   once per scene from the first 50 reference demonstrations (`hsmm.scenes.learn_skills`);
 * the solver's work: C MuJoCo's iteration count per physics step on those replays with the
   candidate's settings (islands off, as MJX solves), the episode mean and the maximum over the
@@ -207,6 +208,8 @@ def study(argv=None) -> dict[str, Any]:
     p.add_argument("--batch", type=int, default=200, help="expert episodes simulated together")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--hsmm-episodes", type=int, default=0, help="episodes of the hsmm plan per candidate (0: none)")
+    p.add_argument("--hsmm-batch", type=int, default=100,
+                   help="hsmm episodes simulated together (on the CPU's MJX-Warp, a batch of 200 replanned episodes once stalled)")
     p.add_argument("--speed", type=parse_bool, default=False, help="also time the scenes (a GPU)")
     p.add_argument("--speed-batches", type=int, nargs="+", default=[1024, 8192], help="batches timed with --speed")
     p.add_argument("--speed-expert", type=parse_bool, default=True,
@@ -215,9 +218,9 @@ def study(argv=None) -> dict[str, Any]:
                    help="time the scenes only (implies --speed), no fidelity; writes physics_budget_<device>_speed.json")
     p.add_argument("--out", default=str(OUT))
     a = p.parse_args(argv)
-    if a.episodes < 1 or a.replay < 1 or a.batch < 1 or a.hsmm_episodes < 0:
-        p.error(f"--episodes, --replay, --batch, --hsmm-episodes: expected >= 1, >= 1, >= 1, >= 0, got "
-                f"{a.episodes}, {a.replay}, {a.batch}, {a.hsmm_episodes}")
+    if a.episodes < 1 or a.replay < 1 or a.batch < 1 or a.hsmm_episodes < 0 or a.hsmm_batch < 1:
+        p.error(f"--episodes, --replay, --batch, --hsmm-episodes, --hsmm-batch: expected >= 1, >= 1, >= 1, >= 0, >= 1, "
+                f"got {a.episodes}, {a.replay}, {a.batch}, {a.hsmm_episodes}, {a.hsmm_batch}")
     if min(a.speed_batches) < 1:
         p.error(f"--speed-batches: expected batches >= 1, got {a.speed_batches}")
     a.speed = a.speed or a.speed_only
@@ -245,7 +248,7 @@ def study(argv=None) -> dict[str, Any]:
                 saved(f"{name}, {scene}, fidelity")
             if skills:
                 r["hsmm_plan_success"] = hsmm_success(scene, ov, skills[scene], a.hsmm_episodes,
-                                                      min(a.batch, a.hsmm_episodes), a.seed)
+                                                      min(a.hsmm_batch, a.hsmm_episodes), a.seed)
                 saved(f"{name}, {scene}, hsmm plan")
             if a.speed:
                 r["speed"] = {}

@@ -36,7 +36,7 @@ for s in $STUDIES; do
     physics)
       IFS='|' read -r -a cands <<< "$CANDIDATES"
       timeout "$(left)" python3 -m experiments.studies.physics_budget --scenes $SCENES --candidates "${cands[@]}" \
-        --episodes "$EPISODES" --batch "$EPISODES" --hsmm-episodes "$HSMM_EPISODES" --speed true $PHYSICS_ARGS --out "$OUT" \
+        --episodes "$EPISODES" --batch "$EPISODES" --hsmm-episodes "$HSMM_EPISODES" --hsmm-batch "$EPISODES" --speed true $PHYSICS_ARGS --out "$OUT" \
         > "$OUT/physics_budget.log" 2>&1
       echo "physics_budget rc $?"; grep -v "^ *$" "$OUT/physics_budget.log" | tail -8 ;;
     programs) timeout "$(left)" python3 -m experiments.studies.program_batching --hidden ${PROGRAM_HIDDEN:-256} \

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from experiments.studies import physics_budget
 
@@ -79,3 +80,10 @@ def test_a_rerun_of_a_candidate_on_one_scene_keeps_its_other_scenes():
     assert physics_budget.kept_scenes(prev, {}, ["pick_place", "stack"]) == {}
     assert physics_budget.kept_scenes(prev, {"sim_dt": 0.0125}, ["stack"]) == {}
     assert physics_budget.kept_scenes(None, {}, ["stack"]) == {}
+
+
+def test_impossible_counts_are_an_error_before_any_simulation(capsys):
+    for flag in ("--episodes", "--batch", "--hsmm-batch"):
+        with pytest.raises(SystemExit):
+            physics_budget.study([flag, "0"])
+        assert flag in capsys.readouterr().err
