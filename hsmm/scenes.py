@@ -227,14 +227,13 @@ def _phase_data(scene: str, demos: data.Demos) -> list[tuple[np.ndarray, np.ndar
     `segment`) and their task frames (`skill_frames`)."""
     x = task_space(demos)
     lengths, phase = np.asarray(demos.lengths), np.asarray(demos.phase)
-    frames = frames_by_name(demos.frame_names, np.asarray(demos.frames_A, np.float64),
-                            np.asarray(demos.frames_b, np.float64), demo_grasp_rotations(demos))
+    frames = frames_by_name(demos.frame_names, np.asarray(demos.frames_A, np.float32),
+                            np.asarray(demos.frames_b, np.float32), demo_grasp_rotations(demos).astype(np.float32))
     out = []
     for j, name in enumerate(PHASE_NAMES):
         seen = skill_frames(scene)[name]
         out.append((*segment(x, phase, lengths, j),
-                    frames5(np.stack([frames[f][0] for f in seen], axis=1).astype(np.float32),
-                            np.stack([frames[f][1] for f in seen], axis=1).astype(np.float32))))
+                    frames5(np.stack([frames[f][0] for f in seen], axis=1), np.stack([frames[f][1] for f in seen], axis=1))))
     return out
 
 
