@@ -61,6 +61,8 @@ class Hyper:
     lr_schedule: str = dataclasses.field(default="constant", metadata={
         "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})
     nll_beta: float = dataclasses.field(default=0.0, metadata={"help": "beta-NLL weight exponent (MDN heads; 0: plain NLL)"})
+    weight_decay: float = dataclasses.field(default=0.0, metadata={
+        "help": "decoupled weight decay of the weight matrices (AdamW; 0: Adam)"})
     min_scale: float = dataclasses.field(default=0.1, metadata={
         "help": "lower bound on the MDN sigmas (normalised units; caps the NLL's precision weight 1/sigma^2)"})
     feedback: str = dataclasses.field(default="mean", metadata={
@@ -98,7 +100,7 @@ def train_config(variant: str, scene: str, hyper: Hyper = Hyper()) -> train.Trai
     return train.TrainConfig(model=model_config, unroll=unroll,
                              batch_size=hyper.batch_size, n_steps=hyper.n_steps, learning_rate=hyper.learning_rate,
                              nll_beta=hyper.nll_beta, hold_steps=hyper.hold_steps, hold_to=hyper.hold_to,
-                             lr_schedule=hyper.lr_schedule)
+                             lr_schedule=hyper.lr_schedule, weight_decay=hyper.weight_decay)
 
 
 def load_demos(scene: str, path: str = "", n_demos: int = 50, *, protocol: str = "random", backend: str = "auto"):

@@ -44,6 +44,9 @@ class TrainConfig:
         "help": "learning rate over the run: constant, or cosine (decayed from learning_rate to 0 at n_steps)",
         "choices": ("constant", "cosine")})
     clip_norm: float = dataclasses.field(default=1.0, metadata={"help": "global gradient-norm clip"})
+    weight_decay: float = dataclasses.field(default=0.0, metadata={
+        "help": "decoupled weight decay (AdamW) on the weight matrices, not the biases: each step also subtracts "
+                "lr_k * weight_decay * W; 0 is plain Adam"})
     min_std: float = dataclasses.field(default=1e-3, metadata={"help": "floor on normalisation std"})
     min_std_unit: float = dataclasses.field(default=0.1, metadata={
         "help": "floor on the normalisation std of phi's entries after its points (unit-scale features such as "
@@ -78,6 +81,8 @@ class TrainConfig:
         for name in ("learning_rate", "clip_norm", "min_std", "min_std_unit"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.weight_decay < float("inf"):
+            raise ValueError(f"TrainConfig.weight_decay: expected a finite value >= 0, got {self.weight_decay!r}")
 
 
 class TrainData(NamedTuple):
@@ -310,12 +315,19 @@ def batch_loss(params: model.Params, states: jax.Array, lengths: jax.Array, key:
     return tot / jnp.maximum(cnt, 1.0)
 
 
+def _is_weight_matrix(params):
+    return jax.tree.map(lambda p: p.ndim >= 2, params)
+
+
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
     """clip_by_global_norm(clip_norm) then Adam at learning_rate, constant or on the cosine
-    schedule lr_k = learning_rate * (1 + cos(pi k / n_steps)) / 2."""
+    schedule lr_k = learning_rate * (1 + cos(pi k / n_steps)) / 2; with weight_decay > 0, AdamW:
+    the step also subtracts lr_k * weight_decay * W from every weight matrix (biases undecayed)."""
     lr = config.learning_rate if config.lr_schedule == "constant" else optax.cosine_decay_schedule(
         config.learning_rate, max(config.n_steps, 1))
-    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(lr))
+    adam = optax.adam(lr) if config.weight_decay == 0 else optax.adamw(
+        lr, weight_decay=config.weight_decay, mask=_is_weight_matrix)
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), adam)
 
 
 def init_state(key: jax.Array, data: TrainData, config: TrainConfig) -> TrainState:

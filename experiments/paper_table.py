@@ -76,6 +76,7 @@ def setting(cell: dict[str, Any]) -> str:
     held = "" if not hold else f", held to {cell['held_to']} steps" if cell.get("held_to") else f", held +{hold} steps"
     cos = ", cosine" if h.get("lr_schedule", "constant") == "cosine" else ""
     batch = "" if h.get("batch_size", 16) == 16 else f", batch {h['batch_size']}"
+    decay = "" if not h.get("weight_decay", 0.0) else f", weight decay {h['weight_decay']:g}"
     head_kind, auto = scenes.VARIANTS.get(cell.get("variant"), ("mdn", True))
     # teacher forcing feeds nothing back, and an MSE head has no sigma: those options do not act
     ac = "" if not auto else (("" if h.get("feedback", "mean") == "mean" else f", feedback {h['feedback']}")
@@ -85,7 +86,7 @@ def setting(cell: dict[str, Any]) -> str:
     head = "" if head_kind != "mdn" else (
         ("" if h.get("min_scale", default.min_scale) == default.min_scale else f", sigma >= {h['min_scale']:g}")
         + ("" if h.get("nll_beta", default.nll_beta) == default.nll_beta else f", beta-NLL {h['nll_beta']:g}"))
-    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{held}{head}{ac}"
+    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{decay}{held}{head}{ac}"
             + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how]))
 
 

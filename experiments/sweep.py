@@ -71,6 +71,8 @@ class Config:
         "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})
     nll_beta: float = dataclasses.field(default=Hyper.nll_beta, metadata={
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
+    weight_decay: float = dataclasses.field(default=Hyper.weight_decay, metadata={
+        "help": "decoupled weight decay of the weight matrices (AdamW; 0: Adam)"})
     min_scale: float = dataclasses.field(default=Hyper.min_scale, metadata={
         "help": "lower bound on the MDN sigmas (normalised units)"})
     feedback: str = dataclasses.field(default=Hyper.feedback, metadata={
@@ -118,6 +120,8 @@ class Config:
             raise ValueError(f"how: expected some of 'mean', 'sample', 'mode', got {self.how!r}")
         if any(not s > 0 for s in self.lr_scales):
             raise ValueError(f"lr_scales: expected > 0, got {self.lr_scales}")
+        if not 0.0 <= self.weight_decay < float("inf"):
+            raise ValueError(f"weight_decay: expected a finite value >= 0, got {self.weight_decay!r}")
         if self.hold_steps < 0 or self.hold_to < 0 or (self.hold_steps and self.hold_to):
             raise ValueError(f"hold_steps, hold_to: expected one of them >= 0 and the other 0, got {self.hold_steps}, "
                              f"{self.hold_to}")

@@ -45,6 +45,8 @@ class Config:
         "help": "learning rate over the run: constant or cosine (to 0 at the last step)", "choices": ("constant", "cosine")})
     nll_beta: float = dataclasses.field(default=scenes.Hyper.nll_beta, metadata={
         "help": "beta-NLL exponent for the MDN heads (0: the plain NLL)"})
+    weight_decay: float = dataclasses.field(default=scenes.Hyper.weight_decay, metadata={
+        "help": "decoupled weight decay of the weight matrices (AdamW; 0: Adam)"})
     min_scale: float = dataclasses.field(default=scenes.Hyper.min_scale, metadata={
         "help": "lower bound on the MDN sigmas (normalised units)"})
     feedback: str = dataclasses.field(default=scenes.Hyper.feedback, metadata={

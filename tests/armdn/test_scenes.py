@@ -36,6 +36,8 @@ def test_configs_reject_bad_input(tmp_path):
         sweep.Config(n_demos=(501,))
     with pytest.raises(ValueError, match="lr_scales"):
         sweep.Config(lr_scales=(0.0,))
+    with pytest.raises(ValueError, match="weight_decay"):
+        sweep.Config(weight_decay=-0.1)
     with pytest.raises(ValueError, match="demos"):
         experiments.train.Config(demos=str(tmp_path / "missing.npz"))
     with pytest.raises(ValueError, match="run"):

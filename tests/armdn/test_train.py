@@ -7,6 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from armdn import checkpoint, model, policy, synthetic, train, unroll
@@ -405,6 +406,32 @@ def test_cosine_schedule_scales_adam_steps_by_the_closed_form():
     np.testing.assert_allclose(float(-upd["w"][0]), cfg.learning_rate, rtol=1e-4)  # constant: lr at every step
     with pytest.raises(ValueError, match="lr_schedule"):
         _config(lr_schedule="linear")
+
+
+def test_weight_decay_shrinks_only_the_weight_matrices_by_the_closed_form():
+    """AdamW's decoupled decay: with Adam's step known (a constant gradient gives lr_k sign(g) at
+    every step), the update is -lr_k (sign(g) + wd W) for matrices and -lr_k sign(g) for biases;
+    weight_decay = 0 is plain Adam, update for update."""
+    wd = 0.3
+    params = {"W": jnp.full((2, 3), 2.0), "b": jnp.full(3, 2.0)}
+    grads = {"W": jnp.full((2, 3), 0.1), "b": jnp.full(3, 0.1)}
+    for schedule in ("constant", "cosine"):
+        cfg = _config(n_steps=4, lr_schedule=schedule, weight_decay=wd)
+        opt = train.make_optimizer(cfg)
+        state, p = opt.init(params), params
+        for k in range(4):
+            lr_k = cfg.learning_rate * (1.0 if schedule == "constant" else (1 + np.cos(np.pi * k / 4)) / 2)
+            upd, state = opt.update(grads, state, p)
+            np.testing.assert_allclose(np.asarray(upd["W"]), -lr_k * (1.0 + wd * np.asarray(p["W"])), rtol=1e-4)
+            np.testing.assert_allclose(np.asarray(upd["b"]), np.full(3, -lr_k), rtol=1e-4)
+            p = optax.apply_updates(p, upd)
+    plain = train.make_optimizer(_config(n_steps=4))
+    no_decay = train.make_optimizer(_config(n_steps=4, weight_decay=0.0))
+    assert_trees_close(plain.update(grads, plain.init(params), params)[0],
+                       no_decay.update(grads, no_decay.init(params), params)[0], rtol=0, atol=0)
+    for bad in (-1e-3, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="weight_decay"):
+            _config(weight_decay=bad)
 
 
 def test_auto_conditioning_switched_off_under_vmap_is_teacher_forcing():
