@@ -55,9 +55,22 @@ def key_of(cell: dict[str, Any]) -> tuple:
     return (cell.get("protocol", "random"), cell["scene"], cell["variant"], cell["n_demos"], setting(cell))
 
 
+def dataset_hash(cell: dict[str, Any]) -> str:
+    """The hash of the demonstrations a cell was trained on ('' where its results do not say)."""
+    return str((cell.get("demos") or {}).get("hash", ""))
+
+
 def cell_id(cell: dict[str, Any]) -> tuple:
-    """`key_of` and the device: one measurement (the same configuration on a CPU and a GPU are two)."""
-    return key_of(cell) + (str(cell.get("device")),)
+    """`key_of`, the device and the dataset's hash: one measurement (the same configuration on a
+    CPU and a GPU, or on two draws of its demonstrations, are two)."""
+    return key_of(cell) + (str(cell.get("device")), dataset_hash(cell))
+
+
+def block_tag(cell: dict[str, Any], cells: list[dict[str, Any]]) -> str:
+    """The dataset's hash where another cell of the same configuration and device was trained on
+    other demonstrations (their table blocks are then told apart by it), else ''."""
+    twins = {dataset_hash(c) for c in cells if cell_id(c)[:-1] == cell_id(cell)[:-1]}
+    return dataset_hash(cell) if len(twins) > 1 else ""
 
 
 def setting(cell: dict[str, Any]) -> str:
@@ -124,16 +137,19 @@ def gather(folders: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[tuple, 
 def markdown(cells: list[dict[str, Any]]) -> str:
     lines = []
     shown = [s for s in envs.TASKS if any(c["scene"] == s for c in cells)]
-    blocks = sorted({(c.get("protocol", "random"), c["n_demos"], setting(c), c.get("device")) for c in cells},
-                    key=lambda b: (b[0] != "paper", b[1], b[2], str(b[3])))
-    for proto, n, train, device in blocks:
-        lines += [f"**Protocol {proto}, {n} demonstrations per scene, {train}, {device}.** Cells: pooled success "
+    tags = {cell_id(c): block_tag(c, cells) for c in cells}
+    blocks = sorted({(c.get("protocol", "random"), c["n_demos"], setting(c), c.get("device"), tags[cell_id(c)])
+                     for c in cells}, key=lambda b: (b[0] != "paper", b[1], b[2], str(b[3]), b[4]))
+    for proto, n, train, device, tag in blocks:
+        data = f", dataset {tag}" if tag else ""
+        lines += [f"**Protocol {proto}, {n} demonstrations per scene, {train}, {device}{data}.** Cells: pooled success "
                   "[95% Wilson] {95% bootstrap over seeds and episodes} (per seed); the paper's rate after the slash.",
                   "", "| variant | " + " | ".join(shown) + " |", "|---|" + "---|" * len(shown)]
         for v in scenes.VARIANTS:
             row = []
             for s in shown:
-                c = next((c for c in cells if key_of(c) == (proto, s, v, n, train) and c.get("device") == device), None)
+                c = next((c for c in cells if key_of(c) == (proto, s, v, n, train) and c.get("device") == device
+                          and tags[cell_id(c)] == tag), None)
                 paper = PAPER[v][envs.TASKS.index(s)]
                 if c is None:
                     row.append(f"– / {paper}%")
@@ -149,8 +165,8 @@ def markdown(cells: list[dict[str, Any]]) -> str:
     staged = [c for c in cells if c.get("stages")]
     if staged:
         lines += ["Task stages (`envs.stages.task_stages`):", "",
-                  "| protocol | scene | variant | demos | training | device | " + " | ".join(stages.STAGES) + " |",
-                  "|---|---|---|---|---|---|" + "---|" * len(stages.STAGES)]
+                  "| protocol | scene | variant | demos | training | device | dataset | " + " | ".join(stages.STAGES) + " |",
+                  "|---|---|---|---|---|---|---|" + "---|" * len(stages.STAGES)]
         for c in sorted(staged, key=cell_id):
             lines.append(f"| {' | '.join(str(x) for x in cell_id(c))} | "
                          + " | ".join(f"{100 * c['stages'][k]:.1f}%" for k in stages.STAGES) + " |")
@@ -158,8 +174,8 @@ def markdown(cells: list[dict[str, Any]]) -> str:
     if split:
         lines += ["", "Success by what the episode asked for (`envs.stages.episode_conditions`; the "
                   "cells whose results hold it):", "",
-                  "| protocol | scene | variant | demos | training | device | success by condition |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| protocol | scene | variant | demos | training | device | dataset | success by condition |",
+                  "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {' | '.join(str(x) for x in cell_id(c))} | {stages.success_by_line(c['success_by'])} |"
                   for c in sorted(split, key=cell_id)]
     return "\n".join(lines) + "\n"
@@ -277,7 +293,7 @@ def run(config: Config) -> dict[str, Any]:
                 rows = np.isclose(ex["lr_scale"], c.get("lr_scale", 1.0))
                 ex = {k: v[rows] if k in ("ee_pos", "goal", "gripper", "phi", "qpos") else v for k, v in ex.items()}
             written.append(plot_adaptation(
-                ex["ee_pos"], ex["goal"], out / f"adaptation_{scene}_{proto}_n{n}_{setting_tag(c)}.png",
+                ex["ee_pos"], ex["goal"], out / f"adaptation_{scene}_{proto}_n{n}_{setting_tag(c)}{block_tag(c, cells) and '_'}{block_tag(c, cells)}.png",
                 title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos, {train}): gripper path",
                 longest_demo=c["longest_demo"], gripper=ex.get("gripper")))
     print(markdown(cells))

@@ -45,6 +45,29 @@ def test_table_gathers_cells_and_refuses_duplicates(tmp_path):
         paper_table.Config(runs=())
 
 
+def test_one_configuration_on_two_datasets_is_two_cells(tmp_path):
+    """The same cell trained on two draws of its demonstrations: both kept, each block named by
+    its dataset's hash; the same dataset twice is still refused."""
+    one = dict(_cell("random", "pick_place", "ac_lstm_mdn", 200, [1.0, 1.0]), demos={"hash": "aaaa"})
+    other = dict(_cell("random", "pick_place", "ac_lstm_mdn", 200, [0.0, 0.0], seed=1), demos={"hash": "bbbb"})
+    alone = dict(_cell("random", "stack", "ac_lstm_mdn", 200, [0.7, 0.7]), demos={"hash": "cccc"})
+    _write(tmp_path / "a" / "sweep-1", [one, alone])
+    _write(tmp_path / "b" / "sweep-2", [other])
+    out = tmp_path / "out"
+    assert paper_table.run(paper_table.Config(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))["cells"] == 3
+    md = (out / "paper_table.md").read_text()
+    heads = [line for line in md.splitlines() if line.startswith("**Protocol random")]
+    assert len(heads) == 3 and sum(", dataset aaaa." in h for h in heads) == 1 and sum(", dataset bbbb." in h for h in heads) == 1
+    assert sum(h.startswith("**Protocol random, 200 demonstrations per scene, 3x8 LSTM, ? steps, lr nan, 1 x test.**")
+               for h in heads) == 1  # the stack cell has no twin: its block is not tagged
+    blocks = md.split("**Protocol")
+    assert "| 100.0%" in next(b for b in blocks if "dataset aaaa." in b)
+    assert "| 0.0%" in next(b for b in blocks if "dataset bbbb." in b)
+    _write(tmp_path / "c" / "sweep-3", [dict(other)])
+    with pytest.raises(ValueError, match="both"):
+        paper_table.run(paper_table.Config(runs=(str(tmp_path / "b"), str(tmp_path / "c")), out=str(out)))
+
+
 def test_setting_names_what_a_cell_was_trained_with():
     base = {"hidden": 64, "n_steps": 2000, "learning_rate": 3e-3, "lr_schedule": "cosine", "hold_steps": 52}
     cell = {"hyper": base, "held_to": 160}
@@ -62,6 +85,9 @@ def test_setting_names_what_a_cell_was_trained_with():
     assert paper_table.setting({"hyper": floor, "held_to": 160, "variant": "ac_lstm_mdn"}).endswith(
         "held to 160 steps, sigma >= 0.03, beta-NLL 1")
     assert paper_table.setting({"hyper": floor, "held_to": 160, "variant": "ac_lstm"}) == paper_table.setting(cell)
+    assert paper_table.setting({"hyper": dict(base, weight_decay=0.5), "held_to": 160}) == (
+        "3x64 LSTM, 2000 steps, lr 0.003, cosine, weight decay 0.5, held to 160 steps")
+    assert paper_table.setting({"hyper": dict(base, weight_decay=0.0), "held_to": 160}) == paper_table.setting(cell)
     # a cell from before the one-horizon hold
     assert paper_table.setting({"hyper": base}).endswith("held +52 steps")
 
