@@ -129,6 +129,9 @@ class Config:
         for name in ("n_episodes", "batch", "n_iter", "n_init"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        for name in ("n_expert", "n_plot"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
         if self.seed == self.demo_seed and not (self.pick_place_demos and self.stack_demos):
             raise ValueError(f"seed: the evaluation seed must differ from the demonstrations' (demo_seed = "
                              f"{self.demo_seed}), got {self.seed}")
@@ -263,12 +266,14 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
                                                lqt_r=config.lqt_r, n_keep=config.n_plot, replan=replan,
                                                progress=(lambda k, t=task: bar.update(t, completed=k)) if bar else None)
         secs[method] = time.perf_counter() - t0
-    init = scene_planner.initial_conditions(env, keys[:config.n_plot])
-    reset = jax.jit(jax.vmap(env.reset))(keys[:config.n_plot])  # the target each episode's moves to, if it does
-    goal_0, goal_1 = np.asarray(reset.info["goal_0"]), np.asarray(reset.info["goal_1"])
-    moves = np.asarray(reset.info["change_armed"]) & (np.linalg.norm(goal_1 - goal_0, axis=1) > 1e-3)  # stack's goal stays
-    moved = np.where(moves[:, None], goal_1, np.nan)
-    png = plot_paths(out / f"{scene}_paths.png", scene, init, evals, config.n_plot, moved)
+    png = None
+    if config.n_plot > 0:
+        init = scene_planner.initial_conditions(env, keys[:config.n_plot])
+        reset = jax.jit(jax.vmap(env.reset))(keys[:config.n_plot])  # the target each episode's moves to, if it does
+        goal_0, goal_1 = np.asarray(reset.info["goal_0"]), np.asarray(reset.info["goal_1"])
+        moves = np.asarray(reset.info["change_armed"]) & (np.linalg.norm(goal_1 - goal_0, axis=1) > 1e-3)  # stack's goal stays
+        moved = np.where(moves[:, None], goal_1, np.nan)
+        png = plot_paths(out / f"{scene}_paths.png", scene, init, evals, config.n_plot, moved)
     n_same = min(config.n_expert, config.n_episodes)
     res = {
         "protocol": env.config.protocol,
@@ -293,7 +298,7 @@ def run_scene(config: Config, scene: str, out: Path, bar=None) -> dict[str, Any]
         "backend": env.impl, "eval_seconds": secs,
         **{method: summarize(ev) for method, ev in evals.items()},
         "plan_closer_than_independent": bool(np.mean(evals["plan"].final_dist) < np.mean(evals["independent"].final_dist)),
-        "plot": str(png), "skills_file": str(skills_path),
+        "plot": None if png is None else str(png), "skills_file": str(skills_path),
     }
     if "expert" in evals:
         res["plan_on_expert_episodes"] = summarize(Evaluation(evals["plan"].success[:n_same],

@@ -321,6 +321,8 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
         raise ValueError(f"reset_keys: expected >= 1 keys, got {n}")
     if model is None and method != "expert":
         raise ValueError(f"model: method {method!r} needs the learned skills, got None")
+    if n_keep < 0:
+        raise ValueError(f"n_keep: expected >= 0 episodes to keep, got {n_keep}")
     replan = env.config.goal_change_prob > 0 if replan is None else bool(replan)
     succ, dist, modes, ees, paths, replanned, steps, stages = [], [], [], [], [], [], [], []
     for lo in range(0, n, batch):
@@ -352,7 +354,7 @@ def evaluate(env: envs.Env, model: SceneModel | None, reset_keys: jax.Array, met
         modes.append(mode[:m])
         replanned.append(rp[:m])
         steps.append(rstep[:m])
-        if sum(len(e) for e in ees) < n_keep:
+        if not ees or sum(len(e) for e in ees) < n_keep:
             ees.append(np.asarray(ep.ee_pos[:n_keep]))
             if path.size:
                 paths.append(path[:n_keep])

@@ -52,6 +52,10 @@ def test_bad_config_is_a_value_error():
         hsmm_scenes.Config(protocol="fig3")
     with pytest.raises(ValueError, match="goal_change_prob"):
         hsmm_scenes.Config(goal_change_prob=1.5)
+    with pytest.raises(ValueError, match="n_plot"):
+        hsmm_scenes.Config(n_plot=-1)
+    with pytest.raises(ValueError, match="n_expert"):
+        hsmm_scenes.Config(n_expert=-2)
 
 
 def test_demonstrations_are_checked_before_any_generation(tmp_path):

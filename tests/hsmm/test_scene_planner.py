@@ -83,7 +83,8 @@ def test_evaluation_stages_follow_the_episodes(tiny):
     grasped and carried there."""
     from envs.stages import STAGES
 
-    ev = scene_planner.evaluate(tiny["env"], tiny["model"], tiny["keys"], "plan", batch=2, replan=False)
+    ev = scene_planner.evaluate(tiny["env"], tiny["model"], tiny["keys"], "plan", batch=2, replan=False, n_keep=0)
+    assert ev.ee_pos.shape[0] == 0 and ev.path.shape[0] == 0  # no episode kept for a plot
     assert set(STAGES) <= set(ev.stages) and all(v.shape == (2,) for v in ev.stages.values())
     for before, after in zip(STAGES, STAGES[1:]):
         assert np.all(ev.stages[before] | ~ev.stages[after]), (before, after)
@@ -193,6 +194,8 @@ def test_bad_input_is_a_value_error(tiny):
         scene_planner.evaluate(tiny["env"], tiny["model"], tiny["keys"][:0])
     with pytest.raises(ValueError, match="method"):
         scene_planner.evaluate(tiny["env"], tiny["model"], tiny["keys"], method="viterbi")
+    with pytest.raises(ValueError, match="n_keep"):
+        scene_planner.evaluate(tiny["env"], tiny["model"], tiny["keys"], n_keep=-1)
     with pytest.raises(ValueError, match="method"):
         scene_planner.plan_batch(tiny["model"], tiny["env"], tiny["init"], method="expert")
     with pytest.raises(ValueError, match="method"):
