@@ -216,6 +216,9 @@ def study(argv=None) -> dict[str, Any]:
                    help="with --speed: time the expert's closed loop too, not only the sweep")
     p.add_argument("--speed-only", type=parse_bool, default=False,
                    help="time the scenes only (implies --speed), no fidelity; writes physics_budget_<device>_speed.json")
+    p.add_argument("--backend", default="auto", choices=("auto", "jax", "warp"),
+                   help="MJX backend of the fidelity and hsmm rows (auto: Warp on CPUs, JAX on GPUs); the speed rows "
+                        "always run the JAX backend. Other than auto, the file's name ends in it")
     p.add_argument("--out", default=str(OUT))
     a = p.parse_args(argv)
     if a.episodes < 1 or a.replay < 1 or a.batch < 1 or a.hsmm_episodes < 0 or a.hsmm_batch < 1:
@@ -228,7 +231,9 @@ def study(argv=None) -> dict[str, Any]:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].split()[1].lower()
-    path = out / f"physics_budget_{tag}{'_speed' if a.speed_only else ''}.json"
+    backend = "" if a.backend == "auto" else f"_{a.backend}"
+    path = out / f"physics_budget_{tag}{backend}{'_speed' if a.speed_only else ''}.json"
+    impl = {} if a.backend == "auto" else {"impl": a.backend}
     res: dict[str, Any] = {"device": dev, "args": vars(a), "candidates": previous_candidates(path, dev)}
     skills = {scene: reference_skills(scene) for scene in a.scenes} if a.hsmm_episodes and not a.speed_only else {}
     clock = time.perf_counter()
@@ -243,11 +248,12 @@ def study(argv=None) -> dict[str, Any]:
         res["candidates"][name] = row = {"overrides": ov, "args": vars(a),
                                          "scenes": kept_scenes(res["candidates"].get(name), ov, a.scenes)}
         for scene in a.scenes:
-            row["scenes"][scene] = r = {} if a.speed_only else fidelity(scene, ov, a.episodes, a.replay, a.batch, a.seed)
+            row["scenes"][scene] = r = {} if a.speed_only else fidelity(scene, {**ov, **impl}, a.episodes, a.replay,
+                                                                        a.batch, a.seed)
             if not a.speed_only:
                 saved(f"{name}, {scene}, fidelity")
             if skills:
-                r["hsmm_plan_success"] = hsmm_success(scene, ov, skills[scene], a.hsmm_episodes,
+                r["hsmm_plan_success"] = hsmm_success(scene, {**ov, **impl}, skills[scene], a.hsmm_episodes,
                                                       min(a.hsmm_batch, a.hsmm_episodes), a.seed)
                 saved(f"{name}, {scene}, hsmm plan")
             if a.speed:

@@ -86,3 +86,28 @@ def test_impossible_counts_are_an_error_before_any_simulation(capsys):
         with pytest.raises(SystemExit):
             physics_budget.study([flag, "0"])
         assert flag in capsys.readouterr().err
+
+
+def test_a_backend_other_than_auto_reaches_the_scenes_and_names_its_file(tmp_path, monkeypatch):
+    """`--backend jax` builds the fidelity rows' scenes with impl="jax" on top of each candidate's
+    overrides, writes `physics_budget_<device>_jax.json` and leaves the auto file alone."""
+    import json
+
+    seen = []
+
+    def fake_fidelity(scene, overrides, episodes, replay, batch, seed):
+        seen.append((scene, overrides))
+        return {"expert_success": {"rate": 1.0, "ci95": [1.0, 1.0]},
+                "gap_to_c_mujoco": {"block_m_median": 0.0, "block_m_max": 0.0, "arm_rad_median": 0.0},
+                "c_solver_iterations": {"mean_per_step": 1.0, "batch_max_per_step": 1.0}}
+
+    monkeypatch.setattr(physics_budget, "fidelity", fake_fidelity)
+    auto_file = tmp_path / "physics_budget_cpu.json"
+    auto_file.write_text('{"kept": true}')
+    physics_budget.study(["--scenes", "stack", "--candidates", "reference", "solver limits", "--backend", "jax",
+                          "--out", str(tmp_path)])
+    assert seen == [("stack", {**physics_budget.CANDIDATES[c], "impl": "jax"}) for c in ("reference", "solver limits")]
+    assert auto_file.read_text() == '{"kept": true}'
+    saved = json.loads((tmp_path / "physics_budget_cpu_jax.json").read_text())
+    assert saved["args"]["backend"] == "jax" and set(saved["candidates"]) == {"reference", "solver limits"}
+    assert physics_budget.study_env("stack", 2, {"impl": "jax"}).impl == "jax"
