@@ -292,8 +292,9 @@ def run(config: Config) -> dict[str, Any]:
             if "lr_scale" in ex:  # one row per sweep point of the run: this cell's learning rate
                 rows = np.isclose(ex["lr_scale"], c.get("lr_scale", 1.0))
                 ex = {k: v[rows] if k in ("ee_pos", "goal", "gripper", "phi", "qpos") else v for k, v in ex.items()}
+            tag = block_tag(c, cells)
             written.append(plot_adaptation(
-                ex["ee_pos"], ex["goal"], out / f"adaptation_{scene}_{proto}_n{n}_{setting_tag(c)}{block_tag(c, cells) and '_'}{block_tag(c, cells)}.png",
+                ex["ee_pos"], ex["goal"], out / f"adaptation_{scene}_{proto}_n{n}_{setting_tag(c)}{'_' + tag if tag else ''}.png",
                 title=f"{scene}, {proto} protocol, auto-conditioned LSTM-MDN ({n} demos, {train}): gripper path",
                 longest_demo=c["longest_demo"], gripper=ex.get("gripper")))
     print(markdown(cells))
