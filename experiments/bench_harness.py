@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -92,6 +93,46 @@ def time_fn(
         "sizes": dict(sizes or {}),
         **extra,
     }
+
+
+# HLO instructions that launch no work of their own (views, tuples, the loop's own bookkeeping)
+_FREE_OPS = frozenset({"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "call",
+                       "conditional", "opt-barrier", "after-all", "partition-id", "replica-id"})
+
+
+def loop_bodies(hlo_text: str) -> list[dict[str, Any]]:
+    """The while loops of an optimised HLO module (`jit(f).lower(x).compile().as_text()`): for each,
+    its body's name, the trip count XLA knows (None if it does not) and the instructions of the
+    body that do work, by opcode (fusions, custom calls, copies, ...; a kernel each on a GPU).
+
+    A `lax.scan` becomes one while loop; a nested scan adds one loop per level, its instructions
+    counted in its own body and not in the parent's."""
+    comps: dict[str, list[str]] = {}
+    name = None
+    for line in hlo_text.splitlines():
+        head = re.match(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s+\(.*\{\s*$", line)
+        if head:
+            name = head.group(1)
+            comps[name] = []
+        elif line.startswith("}"):
+            name = None
+        elif name is not None and "=" in line:
+            comps[name].append(line)
+    loops = []
+    for body_lines in comps.values():
+        for line in body_lines:
+            m = re.search(r"\swhile\(.*body=%?([\w.\-]+)", line)
+            if not m:
+                continue
+            trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+            ops: dict[str, int] = {}
+            for inst in comps.get(m.group(1), []):
+                op = re.search(r"\s([a-z][a-z0-9\-]*)\(", inst.split("=", 1)[1])
+                if op and op.group(1) not in _FREE_OPS:
+                    ops[op.group(1)] = ops.get(op.group(1), 0) + 1
+            loops.append({"body": m.group(1), "trip_count": int(trip.group(1)) if trip else None,
+                          "ops": sum(ops.values()), "by_opcode": dict(sorted(ops.items()))})
+    return loops
 
 
 def add_ratio(record: dict[str, Any], baseline: dict[str, Any], key: str = "speedup_vs_baseline") -> dict[str, Any]:

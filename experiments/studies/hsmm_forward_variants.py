@@ -24,7 +24,8 @@ Every variant computes `hsmm.forward`'s log alpha and log occupancy of B sequenc
   exp(log p): one exponential per state and step instead of two per message. Inexact where a
   weight or message falls below float32's range while it matters; its gap to float64 is recorded.
 
-Each record has the median time (compile apart), the largest |difference| (absolute, and
+Each record has the median time (compile apart), the work instructions of each loop step
+(`bench_harness.loop_bodies`; `--hlo-dir` writes the optimised HLO), the largest |difference| (absolute, and
 relative to max(1, |value|)) of the finite log alpha / occupancy entries to float64
 (`bench_hsmm.numpy_forward_vectorised`, on 8 of the sequences), and the ratio to the ring
 (Viterbi: viterbi_ring) in the same run. Writes
@@ -205,8 +206,12 @@ def _max_gap(a: np.ndarray, b: np.ndarray, relative: bool = False) -> float:
 
 
 def run(batch: int = 4096, variants: Sequence[str] = VARIANTS + VITERBI_VARIANTS, size=bench_hsmm.GPU_SIZE, n_runs: int = 10,
-        out_dir: Path = OUT_DIR) -> list[dict[str, Any]]:
-    """Time each variant at `batch` sequences and compare it to float64; write the JSON after each."""
+        out_dir: Path = OUT_DIR, hlo_dir: Path | None = None) -> list[dict[str, Any]]:
+    """Time each variant at `batch` sequences and compare it to float64; write the JSON after each.
+
+    Each record also lists the compiled program's loops (`bench_harness.loop_bodies`: the work
+    instructions of each scan step's body, a kernel launch each on a GPU); with `hlo_dir` the
+    optimised HLO of each variant is written there too."""
     bad = [v for v in variants if v not in VARIANTS + VITERBI_VARIANTS]
     if bad:
         raise ValueError(f"variants: expected some of {VARIANTS + VITERBI_VARIANTS}, got {bad}")
@@ -228,6 +233,11 @@ def run(batch: int = 4096, variants: Sequence[str] = VARIANTS + VITERBI_VARIANTS
         fn = jax.jit(jax.vmap(functools.partial(variant_forward, name, jp)))
         rec = bench_harness.time_fn(f"forward {name}", fn, x, n_runs=n_runs, n_warmup=2,
                                     sizes=dict(T=T, K=K, D=D, B=batch), variant=name)
+        hlo = fn.lower(x).compile().as_text()
+        rec["loops"] = bench_harness.loop_bodies(hlo)
+        if hlo_dir is not None:
+            hlo_dir.mkdir(parents=True, exist_ok=True)
+            (hlo_dir / f"{name}_{jax.default_backend()}.hlo.txt").write_text(hlo)
         alpha, occ = (np.asarray(a[:8]) for a in fn(x))
         ref = [r[: len(alpha)] for r in refs["viterbi" if name in VITERBI_VARIANTS else "forward"]]
         rec["max_gap_to_float64"] = {"log_alpha": _max_gap(alpha, ref[0]), "log_occupancy": _max_gap(occ, ref[1]),
@@ -239,7 +249,8 @@ def run(batch: int = 4096, variants: Sequence[str] = VARIANTS + VITERBI_VARIANTS
             bench_harness.add_ratio(rec, base, key="speedup_vs_ring")
         records.append(rec)
         print(f"{name}: {1e3 * rec['median_s']:.2f} ms (compile {rec['compile_s']:.1f} s), "
-              f"gap {rec['max_gap_to_float64']}, speedup {rec.get('speedup_vs_ring', 1.0):.2f}", flush=True)
+              f"gap {rec['max_gap_to_float64']}, speedup {rec.get('speedup_vs_ring', 1.0):.2f}, "
+              f"work per loop step {[(lp['trip_count'], lp['ops']) for lp in rec['loops']]}", flush=True)
         write_json_atomic(path, {"study": "hsmm_forward_variants", "device": bench_harness.device_info(),
                                  "records": records})
     print(f"wrote {path}")
@@ -252,10 +263,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS + VITERBI_VARIANTS))
     parser.add_argument("--runs", type=int, default=10)
     parser.add_argument("--out", type=Path, default=OUT_DIR)
+    parser.add_argument("--hlo-dir", type=Path, default=None, help="write each variant's optimised HLO here")
     args = parser.parse_args(argv)
     if args.batch < 1:
         raise ValueError(f"--batch: expected >= 1, got {args.batch}")
-    run(args.batch, args.variants, n_runs=args.runs, out_dir=args.out)
+    run(args.batch, args.variants, n_runs=args.runs, out_dir=args.out, hlo_dir=args.hlo_dir)
 
 
 if __name__ == "__main__":

@@ -185,3 +185,29 @@ def test_chunked_cpu_plans_are_the_plans_of_the_whole_batch(tmp_path, monkeypatc
     # planned for the wrong episodes would differ by the episodes' spread, far more
     np.testing.assert_allclose(np.asarray(acts), whole, atol=1e-4)
     assert np.abs(whole[1:] - whole[:1]).max() > 1e-2
+
+
+def test_loop_bodies_finds_each_scan_with_its_trip_count_and_work():
+    """One loop per scan level, the trip counts of the scans, work in every body, none without a
+    scan; a body that computes more separate reductions has at least as many work instructions."""
+    from jax import lax
+
+    def one(x):
+        return lax.scan(lambda c, xt: (c + jnp.max(xt), None), 0.0, x)[0]
+
+    def three(x):
+        return lax.scan(lambda c, xt: (c + jnp.max(xt) * jnp.sum(jnp.exp(xt - c)) + jnp.min(xt), None), 0.0, x)[0]
+
+    def nested(x):
+        inner = lambda c, xt: (c * 2 + jnp.sum(xt), None)
+        return lax.scan(lambda c, xs: (lax.scan(inner, c, xs)[0], None), 0.0, x)[0]
+
+    hlo = lambda f, x: jax.jit(f).lower(x).compile().as_text()
+    x = jnp.ones((7, 5, 3))
+    (l1,) = bench_harness.loop_bodies(hlo(one, x))
+    (l3,) = bench_harness.loop_bodies(hlo(three, x))
+    assert l1["trip_count"] == l3["trip_count"] == 7
+    assert 1 <= l1["ops"] <= l3["ops"] and l1["ops"] == sum(l1["by_opcode"].values())
+    loops = bench_harness.loop_bodies(hlo(nested, x))
+    assert sorted(lp["trip_count"] for lp in loops) == [5, 7] and all(lp["ops"] >= 1 for lp in loops)
+    assert bench_harness.loop_bodies(hlo(lambda x: jnp.sum(x * 2), x)) == []
