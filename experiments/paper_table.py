@@ -241,7 +241,7 @@ def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 5.8))
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
     ticks = set()
     markers = "osD^vP"
     for i, ((proto, scene, variant, train, device), cs) in enumerate(sorted(groups.items())):
@@ -260,10 +260,11 @@ def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     ax.set_xlabel("demonstrations")
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 102)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below the axes: no point hidden
     ax.set_title("armdn: success vs demonstrations (95% bootstrap over seeds and episodes)", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    # below the axes and their label (no point hidden); the saved figure grows to hold it
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
 
