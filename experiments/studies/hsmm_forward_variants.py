@@ -18,7 +18,8 @@ Every variant computes `hsmm.forward`'s log alpha and log occupancy of B sequenc
   kernel pass with x64 on).
 * "blocked_8", "blocked_16", "blocked_32": `hsmm.kernels`' blocked layout with blocks of 8, 16
   (the kernels' `BLOCK`) and 32 steps: the older messages reduced once per block, the steps
-  carrying [K, L]; "viterbi_blocked": the max-product pass in it (blocks of 16);
+  carrying [K, L]; "blocked_online_8", "blocked_online_16": the same with the one-pass
+  log-sum-exp of "ring_online"; "viterbi_blocked": the max-product pass in it (blocks of 16);
 * "linear": the shifted recursion in the linear domain, messages [K, D] scaled per state
   (sigma_k: M(k, d) = sigma_k * M_lin(k, d), max_d M_lin = 1 after each step), duration weights
   exp(log p): one exponential per state and step instead of two per message. Inexact where a
@@ -52,7 +53,7 @@ from lfd_common.io import write_json_atomic
 
 OUT_DIR = Path(__file__).resolve().parents[1] / "results" / "studies"
 VARIANTS = ("ring", "ring_dk", "ring_online", "shifted", "shifted_dk", "blocked_8", "blocked_16", "blocked_32",
-            "linear")
+            "blocked_online_8", "blocked_online_16", "linear")
 # Viterbi's max-product pass (delta_t(k) before the backtracking), in the two ring layouts and blocked.
 VITERBI_VARIANTS = ("viterbi_ring", "viterbi_ring_dk", "viterbi_blocked")
 
@@ -181,7 +182,8 @@ def variant_forward(name: str, params: hsmm.HSMMParams, log_lik: jax.Array) -> t
     elif name == "ring_online":
         red, _, c, _ = kernels._ring_scan(p, weights, _lse_online)
     elif name.startswith("blocked_"):
-        red, _, c, _ = kernels._blocked_scan(p, weights, kernels._lse, block=int(name.split("_")[1]))
+        reduce = _lse_online if "_online_" in name else kernels._lse
+        red, _, c, _ = kernels._blocked_scan(p, weights, reduce, block=int(name.rsplit("_", 1)[1]))
     elif name == "shifted_dk":
         red, c = _shifted_dk(p, weights)
     elif name == "linear":
