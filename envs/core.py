@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -61,6 +62,15 @@ NO_CHANGE = 2**30  # goal-change step of an episode whose goal never changes
 def default_impl() -> str:
     """'warp' on CPUs (MJX's JAX backend is ~100x slower there), 'jax' on accelerators."""
     return "warp" if jax.default_backend() == "cpu" else "jax"
+
+
+# Shown when an env runs MJX's JAX backend on a CPU (`Env.__init__`).
+JAX_ON_CPU_WARNING = (
+    "MJX's JAX backend on a CPU: about 100x slower than its Warp backend (which impl='auto' picks "
+    "on CPUs), and on a 2-core machine (jaxlib 0.10.2) a vmapped batch of 100 stacking episodes "
+    "has hung for good: XLA ran two of MJX's batched Cholesky factorisations at once, "
+    "each waiting for helper tasks on the intra-op thread pool whose two threads they occupy. "
+    "Keep such batches small or use impl='warp'.")
 
 
 def resolve_impl(impl: str) -> str:
@@ -285,6 +295,8 @@ class Env:
         validate_config(config)
         self.config = config
         self.impl = resolve_impl(config.impl)
+        if self.impl == "jax" and jax.default_backend() == "cpu":
+            warnings.warn(JAX_ON_CPU_WARNING, RuntimeWarning, stacklevel=2)
         m = apply_physics(sawyer.load_model(self.name), config)
         if self.impl == "warp":
             quiet_warp()  # before put_model, which initialises Warp

@@ -95,3 +95,16 @@ def test_backend_matches_c_mujoco(impl, amplitude, tol):
     print(f"{impl} amplitude {amplitude}: max |qpos| error arm+fingers {err_arm:.2e}, block position {err_block:.2e}")
     assert err_arm < tol
     assert err_block < tol
+
+
+def test_the_jax_backend_on_a_cpu_warns_and_warp_does_not():
+    """The JAX backend on a CPU names its speed and the thread-pool hang seen there; Warp is quiet."""
+    import warnings
+
+    import envs
+
+    with pytest.warns(RuntimeWarning, match="intra-op thread pool"):
+        envs.make("reach", impl="jax")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        envs.make("reach", impl="warp")
