@@ -218,7 +218,8 @@ def study(argv=None) -> dict[str, Any]:
                    help="time the scenes only (implies --speed), no fidelity; writes physics_budget_<device>_speed.json")
     p.add_argument("--backend", default="auto", choices=("auto", "jax", "warp"),
                    help="MJX backend of the fidelity and hsmm rows (auto: Warp on CPUs, JAX on GPUs); the speed rows "
-                        "always run the JAX backend. Other than auto, the file's name ends in it")
+                        "always run the JAX backend. Other than auto, the file's name ends in it. JAX on a "
+                        "2-core CPU: keep --batch small (10 ran; 100 hung, `envs.core.JAX_ON_CPU_WARNING`)")
     p.add_argument("--out", default=str(OUT))
     a = p.parse_args(argv)
     if a.episodes < 1 or a.replay < 1 or a.batch < 1 or a.hsmm_episodes < 0 or a.hsmm_batch < 1:
