@@ -16,8 +16,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import solve_triangular
-
+from lfd_common import linalg
 from lfd_common.validate import check_array, check_int
 
 LOG_2PI = float(np.log(2.0 * np.pi))
@@ -60,13 +59,13 @@ def log_pdf(x: jax.Array, mean: jax.Array, cov: jax.Array) -> jax.Array:
     Returns:
       scalar log-density.
     """
-    chol = jnp.linalg.cholesky(cov)
+    chol = linalg.cholesky(cov)
     return log_pdf_chol(x, mean, chol)
 
 
 def log_pdf_chol(x: jax.Array, mean: jax.Array, chol: jax.Array) -> jax.Array:
     """log N(x | mu, L L^T) given the lower Cholesky factor L [d, d]."""
-    z = solve_triangular(chol, x - mean, lower=True)
+    z = linalg.solve_triangular(chol, x - mean, lower=True)
     d = x.shape[-1]
     return -0.5 * jnp.sum(z * z) - jnp.sum(jnp.log(jnp.diagonal(chol))) - 0.5 * d * LOG_2PI
 
@@ -76,7 +75,7 @@ def log_pdf_many(x: jax.Array, mean: jax.Array, cov: jax.Array) -> jax.Array:
 
     One Cholesky per component (not per pair).
     """
-    chol = jnp.linalg.cholesky(cov)
+    chol = linalg.cholesky(cov)
 
     def one(m, c):
         return jax.vmap(lambda xt: log_pdf_chol(xt, m, c))(x)
@@ -96,10 +95,10 @@ def kl(mean0: jax.Array, cov0: jax.Array, mean1: jax.Array, cov1: jax.Array) -> 
     Returns:
       scalar >= 0.
     """
-    l0 = jnp.linalg.cholesky(cov0)
-    l1 = jnp.linalg.cholesky(cov1)
-    m = solve_triangular(l1, l0, lower=True)  # L1^-1 L0: tr(S1^-1 S0) = ||M||_F^2
-    z = solve_triangular(l1, mean1 - mean0, lower=True)
+    l0 = linalg.cholesky(cov0)
+    l1 = linalg.cholesky(cov1)
+    m = linalg.solve_triangular(l1, l0, lower=True)  # L1^-1 L0: tr(S1^-1 S0) = ||M||_F^2
+    z = linalg.solve_triangular(l1, mean1 - mean0, lower=True)
     d = mean0.shape[-1]
     logdet = 2.0 * (jnp.sum(jnp.log(jnp.diagonal(l1))) - jnp.sum(jnp.log(jnp.diagonal(l0))))
     return 0.5 * (jnp.sum(m * m) + jnp.sum(z * z) - d + logdet)
@@ -116,15 +115,12 @@ def product(means: jax.Array, covs: jax.Array) -> Gaussian:
     Returns:
       Gaussian(mean [d], cov [d, d]).
     """
-    d = means.shape[-1]
-    eye = jnp.eye(d, dtype=means.dtype)
-    chols = jnp.linalg.cholesky(covs)
-    precs = jax.vmap(lambda c: jax.scipy.linalg.cho_solve((c, True), eye))(chols)
+    precs = linalg.spd_inverse(covs)
     prec = jnp.sum(precs, axis=0)
     eta = jnp.sum(jnp.einsum("pij,pj->pi", precs, means), axis=0)
-    lp = jnp.linalg.cholesky(_sym(prec))
-    cov = jax.scipy.linalg.cho_solve((lp, True), eye)
-    mean = jax.scipy.linalg.cho_solve((lp, True), eta)
+    lp = linalg.cholesky(prec)
+    cov = linalg.cho_solve(lp, jnp.eye(means.shape[-1], dtype=means.dtype))
+    mean = linalg.cho_solve(lp, eta)
     return Gaussian(mean, _sym(cov))
 
 
@@ -139,9 +135,8 @@ def to_frame(x: jax.Array, A: jax.Array, b: jax.Array) -> jax.Array:
     Returns:
       [..., d] local points (a linear solve, no explicit inverse).
     """
-    lu = jax.scipy.linalg.lu_factor(A)
     flat = (x - b).reshape(-1, x.shape[-1]).T
-    return jax.scipy.linalg.lu_solve(lu, flat).T.reshape(x.shape)
+    return linalg.solve(A, flat).T.reshape(x.shape)
 
 
 def from_frame(mean: jax.Array, cov: jax.Array, A: jax.Array, b: jax.Array) -> Gaussian:

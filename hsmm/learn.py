@@ -27,6 +27,7 @@ from jax.scipy.special import logsumexp
 from hsmm import gaussian, tpgmm
 from hsmm.inference import duration_logpmf, forward, posterior
 from hsmm.kernels import HSMMParams
+from lfd_common import linalg
 from lfd_common.masks import valid_mask
 from lfd_common.validate import check_int, check_positive
 
@@ -314,7 +315,7 @@ def _inv_softplus(y):
 def _to_unconstrained(skill: Skill, reg: float, min_std: float) -> _Unconstrained:
     d = skill.emissions.means.shape[-1]
     cov = skill.emissions.covs - reg * jnp.eye(d, dtype=skill.emissions.covs.dtype)
-    L = jnp.linalg.cholesky(0.5 * (cov + jnp.swapaxes(cov, -1, -2)) + 1e-9 * jnp.eye(d))
+    L = linalg.cholesky(cov + 1e-9 * jnp.eye(d))
     diag = jnp.diagonal(L, axis1=-2, axis2=-1)
     raw = L - jnp.einsum("...i,ij->...ij", diag, jnp.eye(d)) + jnp.einsum("...i,ij->...ij", _inv_softplus(diag),
                                                                              jnp.eye(d))

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lfd_common import linalg
 from lfd_common.validate import check_array, check_int, check_positive
 
 
@@ -79,11 +80,7 @@ def integrator(d: int, order: int, dt: float, dtype=jnp.float32) -> Integrator:
 
 
 def _precisions(covs: jax.Array) -> jax.Array:
-    d = covs.shape[-1]
-    eye = jnp.eye(d, dtype=covs.dtype)
-    chol = jnp.linalg.cholesky(covs)
-    q = jax.vmap(lambda c: jax.scipy.linalg.cho_solve((c, True), eye))(chol)
-    return 0.5 * (q + jnp.swapaxes(q, -1, -2))
+    return linalg.spd_inverse(covs)
 
 
 @functools.partial(jax.jit, static_argnames=("order", "dt"))
@@ -105,9 +102,10 @@ def track_precision(means: jax.Array, precisions: jax.Array, x0: jax.Array, *, o
     def backward(carry, inp):
         P, p = carry
         Qt, qt = inp
+        # [K, k] = Gm^-1 [B^T P A, B^T p] in one solve; Gm = R + B^T P B is symmetric positive definite
         Gm = R + B.T @ P @ B
-        K = jnp.linalg.solve(Gm, B.T @ P @ A)
-        k = jnp.linalg.solve(Gm, B.T @ p)
+        Kk = linalg.spd_solve(Gm, jnp.concatenate([B.T @ P @ A, (B.T @ p)[:, None]], axis=1))
+        K, k = Kk[:, :-1], Kk[:, -1]
         Acl = A - B @ K
         P_new = Qt + A.T @ P @ Acl
         P_new = 0.5 * (P_new + P_new.T)

@@ -22,6 +22,7 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from hsmm import gaussian
+from lfd_common import linalg
 from lfd_common.masks import valid_mask
 from lfd_common.validate import check_array, check_int, check_positive
 
@@ -280,5 +281,5 @@ def sample(key: jax.Array, params: TPGMMParams, frames: gaussian.Frames, n: int)
     k1, k2 = jax.random.split(key)
     comp = jax.random.categorical(k1, params.log_weights, shape=(n,))
     z = jax.random.normal(k2, (n, params.means.shape[-1]), params.means.dtype)
-    chol = jnp.linalg.cholesky(world.cov)[comp]
+    chol = linalg.cholesky(world.cov)[comp]
     return world.mean[comp] + jnp.einsum("nij,nj->ni", chol, z), comp

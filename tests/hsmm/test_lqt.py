@@ -100,3 +100,27 @@ def test_bad_input():
         lqt.track(means, covs, order=0)
     with pytest.raises(ValueError, match="at least 2"):
         lqt.track(means[:1], covs[:1])
+
+
+def test_batched_lqt_and_gaussians_hold_no_custom_call():
+    """The batched LQT and Gaussian maps lower to plain XLA ops (`lfd_common.linalg`): jaxlib's
+    batched LAPACK calls, several at once on a 2-core CPU, hung the planner at 250 episodes."""
+    import jax
+
+    from hsmm import gaussian
+
+    rng = np.random.default_rng(0)
+    m = rng.normal(size=(250, 30, 5, 5))
+    covs = jnp.asarray(m @ np.swapaxes(m, -1, -2) + 5 * np.eye(5), jnp.float32)
+    means = jnp.asarray(rng.normal(size=(250, 30, 5)), jnp.float32)
+    frames_A = jnp.asarray(rng.normal(size=(250, 5, 5)) + 3 * np.eye(5), jnp.float32)
+
+    def program(means, covs, A):
+        y = jax.vmap(lambda mu, c: lqt.track(mu, c).y)(means, covs)
+        prod = jax.vmap(lambda mu, c: gaussian.product(mu[:3], c[:3]).mean)(means, covs)
+        local = jax.vmap(lambda x, a: gaussian.to_frame(x, a, x[0]))(means, A)
+        lp = jax.vmap(lambda x, mu, c: gaussian.log_pdf_many(x, mu[:4], c[:4]))(means, means, covs)
+        kl = jax.vmap(lambda mu, c: gaussian.kl(mu[0], c[0], mu[1], c[1]))(means, covs)
+        return y, prod, local, lp, kl
+
+    assert "custom_call" not in jax.jit(program).lower(means, covs, frames_A).as_text()
