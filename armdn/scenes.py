@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -33,6 +34,7 @@ from armdn import model, train
 from armdn.unroll import UnrollConfig
 from envs import data, sawyer
 from envs.data import PER_STEP
+from lfd_common.io import savez_atomic
 from lfd_common.sharding import run_sweep
 
 VARIANTS: dict[str, tuple[str, bool]] = {  # name -> (head, auto-conditioned)
@@ -275,27 +277,91 @@ def merge_programs(progs: Sequence[GroupProgram]) -> list[list[int]]:
     return list(groups.values())
 
 
-def train_programs(progs: Sequence[GroupProgram], mesh=None) -> list[train.TrainResult]:
+def train_programs(progs: Sequence[GroupProgram], mesh=None, *, chunk_steps: int = 0, resume_dir=None,
+                   progress=None) -> list[train.TrainResult]:
     """Train programs of one `program_key` as one jit(vmap(train)) sharded over the devices
     (`lfd_common.sharding.run_sweep`), each point on its own program's data (one program alone:
     the data shared). Returns each program's TrainResult (leading point axis, numpy); each equals
-    the program trained alone."""
+    the program trained alone.
+
+    With `chunk_steps` > 0 or a `resume_dir`, the steps run in chunks of `chunk_steps` (all of
+    them in one without), and after each chunk the state and metrics so far are written to
+    `resume_dir/program_<digest>.npz` (the digest of the config, points and data): a later call
+    with the same programs continues from the last chunk written, and the result equals the
+    uninterrupted run's up to float rounding (a scan of another length compiles apart).
+    progress(done_steps, n_steps) is called after each chunk.
+    """
     if not progs:
         raise ValueError("progs: expected at least one program")
     if len({program_key(p) for p in progs}) != 1:
         raise ValueError("progs: expected programs of one config and data shape (`merge_programs` groups them)")
-    fn = train.make_train(progs[0].config)
+    if chunk_steps < 0:
+        raise ValueError(f"chunk_steps: expected >= 0, got {chunk_steps}")
+    config = progs[0].config
     if len(progs) == 1:
-        return [run_sweep(fn, *progs[0].args, in_axes=progs[0].in_axes, mesh=mesh)]
-    sizes = [len(p.points) for p in progs]
-    per_point = [train.TrainData(*(None if x is None else np.broadcast_to(np.asarray(x), (n,) + x.shape)
-                                   for x in p.args[1])) for p, n in zip(progs, sizes)]
-    data = jax.tree.map(lambda *xs: np.concatenate(xs), *per_point)
-    keys = jnp.concatenate([p.args[0] for p in progs])
-    scales, self_fed = (np.concatenate([p.args[i] for p in progs]) for i in (2, 3))
-    res = run_sweep(fn, keys, data, scales, self_fed, in_axes=(0, 0, 0, 0), mesh=mesh)
-    bounds = np.cumsum([0] + sizes)
+        args, in_axes = progs[0].args, progs[0].in_axes
+    else:
+        sizes = [len(p.points) for p in progs]
+        per_point = [train.TrainData(*(None if x is None else np.broadcast_to(np.asarray(x), (n,) + x.shape)
+                                       for x in p.args[1])) for p, n in zip(progs, sizes)]
+        data = jax.tree.map(lambda *xs: np.concatenate(xs), *per_point)
+        keys = jnp.concatenate([p.args[0] for p in progs])
+        scales, self_fed = (np.concatenate([p.args[i] for p in progs]) for i in (2, 3))
+        args, in_axes = (keys, data, scales, self_fed), (0, 0, 0, 0)
+    if chunk_steps == 0 and resume_dir is None:
+        res = run_sweep(train.make_train(config), *args, in_axes=in_axes, mesh=mesh)
+    else:
+        path = None if resume_dir is None else Path(resume_dir) / f"program_{_program_digest(config, args)}.npz"
+        res = _train_in_chunks(config, args, in_axes, mesh, chunk_steps or config.n_steps, path, progress)
+    if len(progs) == 1:
+        return [res]
+    bounds = np.cumsum([0] + [len(p.points) for p in progs])
     return [jax.tree.map(lambda x: x[a:b], res) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def _program_digest(config: train.TrainConfig, args: tuple) -> str:
+    """16 hex digits naming one program: its config and every array of its arguments."""
+    h = hashlib.sha256(repr(config).encode())
+    for leaf in jax.tree.leaves(args):
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        x = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{x.dtype}{x.shape}".encode())
+        h.update(x.tobytes())
+    return h.hexdigest()[:16]
+
+
+def _train_in_chunks(config, args, in_axes, mesh, chunk_steps, path, progress) -> train.TrainResult:
+    state = run_sweep(train.make_init(config), *args, in_axes=in_axes, mesh=mesh)
+    leaves, treedef = jax.tree.flatten(state)
+    metrics: dict[str, list[np.ndarray]] = {}
+    if path is not None and path.is_file():
+        try:
+            with np.load(path) as z:
+                saved = [z[f"state_{i}"] for i in range(len(leaves))]
+                metrics = {k[len("metric_"):]: [z[k]] for k in z.files if k.startswith("metric_")}
+        except (OSError, ValueError, KeyError, EOFError) as e:
+            raise ValueError(f"{path}: not a readable training checkpoint of this program ({e}); "
+                             "delete it to train from the start") from None
+        if [x.shape for x in saved] != [np.shape(x) for x in leaves]:
+            raise ValueError(f"{path}: holds a state of other shapes than this program's; delete it to train "
+                             "from the start")
+        state = jax.tree.unflatten(treedef, saved)
+    done = int(np.asarray(state.step).reshape(-1)[0])
+    while done < config.n_steps or not metrics:  # (n_steps = 0: one empty chunk gives the metrics' names)
+        k = min(chunk_steps, config.n_steps - done)
+        out = run_sweep(train.make_train_chunk(config, k), state, *args, in_axes=(0,) + tuple(in_axes), mesh=mesh)
+        state, done = out.state, done + k
+        for name, m in out.metrics.items():
+            metrics.setdefault(name, []).append(np.asarray(m))
+        if path is not None:
+            arrays = {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
+            arrays.update({f"metric_{n}": np.concatenate(v, axis=1) for n, v in metrics.items()})
+            path.parent.mkdir(parents=True, exist_ok=True)
+            savez_atomic(path, arrays)
+        if progress is not None:
+            progress(done, config.n_steps)
+    return train.TrainResult(state, {name: np.concatenate(v, axis=1) for name, v in metrics.items()})
 
 
 def train_group(group: Sequence[str], scene: str, data: train.TrainData, seeds: Sequence[int],

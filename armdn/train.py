@@ -426,6 +426,31 @@ def make_train(config: TrainConfig):
     return train
 
 
+@functools.lru_cache(maxsize=32)
+def make_init(config: TrainConfig):
+    """init(key, data, lr_scale=1, self_fed=True) -> TrainState: the state `make_train(config)`
+    starts from (the same arguments, so one `in_axes` serves both)."""
+
+    def init(key: jax.Array, data: TrainData, lr_scale=1.0, self_fed=True) -> TrainState:
+        check_array("data.states", data.states, (None, None, config.model.state_dim))
+        return init_state(split_key(key)[0], data, config)
+
+    return init
+
+
+@functools.lru_cache(maxsize=32)
+def make_train_chunk(config: TrainConfig, n_steps: int):
+    """chunk(state, key, data, lr_scale=1, self_fed=True) -> TrainResult: the next `n_steps`
+    steps of `make_train(config)(key, data, lr_scale, self_fed)` from `state` (`make_init`'s, or
+    an earlier chunk's). Chunks that add up to config.n_steps give the run of `make_train`."""
+    run = make_train_steps(config, n_steps)
+
+    def chunk(state: TrainState, key: jax.Array, data: TrainData, lr_scale=1.0, self_fed=True) -> TrainResult:
+        return run(state, data, split_key(key)[1], lr_scale, self_fed)
+
+    return chunk
+
+
 def resume(config: TrainConfig, state: TrainState, data: TrainData, key: jax.Array, n_steps: int,
            lr_scale: float = 1.0) -> TrainResult:
     """Continue a run of `make_train(config)(key, data, lr_scale)` from `state` (e.g. restored)

@@ -87,6 +87,12 @@ class Config:
     hold_to: int = dataclasses.field(default=Hyper.hold_to, metadata={
         "help": "if > 0, training sequences held at their final state to this many steps instead (at least the "
                 "longest demonstration); one horizon for every scene, so that their programs merge"})
+    chunk_steps: int = dataclasses.field(default=0, metadata={
+        "help": "train in chunks of this many steps, the state written after each into --resume-dir (0: one "
+                "chunk, or the whole run without --resume-dir)"})
+    resume_dir: str = dataclasses.field(default="", metadata={
+        "help": "folder of training checkpoints, one file per program: a sweep stopped mid-training and run again "
+                "with the same flags continues from its last chunk (armdn.scenes.train_programs)"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
     eval_batch: int = dataclasses.field(default=334, metadata={"help": "episodes simulated together"})
     eval_seed: int = dataclasses.field(default=1000, metadata={"help": "seed of the evaluation episodes"})
@@ -107,6 +113,8 @@ class Config:
         for p in self.protocols:
             if p not in ("random", "paper"):
                 raise ValueError(f"protocols: expected some of ('random', 'paper'), got {p!r}")
+        if self.chunk_steps < 0:
+            raise ValueError(f"chunk_steps: expected >= 0, got {self.chunk_steps}")
         if not self.scenes or not self.variants or not self.lr_scales or not self.protocols or not self.n_demos:
             raise ValueError("scenes, variants, lr_scales, protocols, n_demos: expected at least one each")
         if any(not 1 <= n <= scenes.MAX_DEMOS for n in self.n_demos):
@@ -312,7 +320,10 @@ def run(config: Config) -> dict[str, Any]:
             task = progress.add_task(f"{' + '.join(names)}: training {sum(len(j['program'].points) for j in mine)} models",
                                      total=None)
             t0 = time.perf_counter()
-            trained_all = scenes.train_programs([j["program"] for j in mine], mesh=sweep_mesh())
+            trained_all = scenes.train_programs(
+                [j["program"] for j in mine], mesh=sweep_mesh(), chunk_steps=config.chunk_steps,
+                resume_dir=config.resume_dir or None,
+                progress=lambda done, total, t=task: progress.update(t, completed=done, total=total))
             train_s = time.perf_counter() - t0
             for job, trained in zip(mine, trained_all):
                 protocol, scene, n_demos, demos, group, gcfg, gname = (job[k] for k in (

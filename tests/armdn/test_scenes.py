@@ -1,5 +1,6 @@
 """armdn in the scenes (armdn.scenes): variants, head groups, and the train / eval / sweep / plot commands."""
 
+import dataclasses
 import json
 
 import jax
@@ -38,6 +39,8 @@ def test_configs_reject_bad_input(tmp_path):
         sweep.Config(lr_scales=(0.0,))
     with pytest.raises(ValueError, match="weight_decay"):
         sweep.Config(weight_decay=-0.1)
+    with pytest.raises(ValueError, match="chunk_steps"):
+        sweep.Config(chunk_steps=-5)
     with pytest.raises(ValueError, match="demos"):
         experiments.train.Config(demos=str(tmp_path / "missing.npz"))
     with pytest.raises(ValueError, match="run"):
@@ -261,3 +264,48 @@ def test_phi_jacobian_is_minus_the_end_effector_jacobian_of_c_mujoco(reach_demos
     np.testing.assert_array_equal(pj[0, 1, 0:3], 0.0)                 # closed around it: carried
     np.testing.assert_allclose(pj[0, :, 3:6], jac[0, :2], atol=1e-5)  # the target stays put
     np.testing.assert_array_equal(pj[..., 6:, :], 0.0)
+
+
+def test_programs_trained_in_chunks_resume_and_equal_the_uninterrupted_run(tmp_path):
+    """Chunks of 3 steps of a 7-step merged program, stopped after the first chunk and called
+    again, continue from the written state and end where the one-program run ends."""
+    a = _sequences(4, 12, [9, 7, 9, 8], 0)
+    b = _sequences(4, 11, [11, 10, 6, 11], 1)
+    hyp_a = scenes.Hyper(hidden=8, n_components=2, n_steps=7, batch_size=2, hold_steps=5, feedback="sample",
+                         lr_schedule="cosine")
+    hyp_b = dataclasses.replace(hyp_a, hold_steps=3)
+    group = ("lstm_mdn", "ac_lstm_mdn")
+    progs = [scenes.group_program(group, "pick_place", a, [0, 1], (1.0,), hyp_a),
+             scenes.group_program(group, "stack", b, [2], (1.0, 0.5), hyp_b)]
+    whole = scenes.train_programs(progs)
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def stop_after_first(done, total):
+        seen.append((done, total))
+        raise Stop
+
+    with pytest.raises(Stop):
+        scenes.train_programs(progs, chunk_steps=3, resume_dir=tmp_path, progress=stop_after_first)
+    assert seen == [(3, 7)] and len(list(tmp_path.glob("program_*.npz"))) == 1
+    steps = []
+    resumed = scenes.train_programs(progs, chunk_steps=3, resume_dir=tmp_path, progress=lambda d, t: steps.append(d))
+    assert steps == [6, 7]  # the first chunk was not run again
+    for w, r in zip(whole, resumed):
+        np.testing.assert_allclose(np.asarray(r.metrics["loss"]), np.asarray(w.metrics["loss"]), rtol=1e-5)
+        assert_trees_close(r.state, w.state, rtol=1e-4, atol=1e-6)
+    again = scenes.train_programs(progs, chunk_steps=3, resume_dir=tmp_path, progress=lambda d, t: steps.append(-1))
+    assert steps == [6, 7]  # complete: nothing trains
+    np.testing.assert_array_equal(np.asarray(again[0].metrics["loss"]), np.asarray(resumed[0].metrics["loss"]))
+    # another program (other seeds) does not read this one's file; a corrupt file is named
+    other = [scenes.group_program(group, "pick_place", a, [5], (1.0,), hyp_a)]
+    assert scenes.train_programs(other, chunk_steps=7, resume_dir=tmp_path)[0].metrics["loss"].shape == (2, 7)
+    for f in tmp_path.glob("program_*.npz"):
+        f.write_bytes(b"not an npz")
+    with pytest.raises(ValueError, match="delete it"):
+        scenes.train_programs(progs, chunk_steps=3, resume_dir=tmp_path)
+    with pytest.raises(ValueError, match="chunk_steps"):
+        scenes.train_programs(progs, chunk_steps=-1)

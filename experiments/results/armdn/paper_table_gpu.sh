@@ -24,7 +24,9 @@
 # in table/). CELLS_FILE: the cells one per line (# comments), when CELLS is not set. JOBS: at most
 # this many cells at once (default all). LIMIT=0: no time limit (the lent machine stops a command
 # at 10 minutes; a user's machine need not). Deterministic GPU ops (XLA_FLAGS) so a rerun gives the
-# same table.
+# same table. RESUME=<steps>: each cell trains in chunks of that many steps, its state written
+# after each into /tmp/resume/<cell tag> (a warm lent machine keeps /tmp between calls): a cell
+# stopped at LIMIT continues from its last chunk when the same command runs again there.
 # Time on an H200, to size LIMIT: a 3x256 cell of 200 pick_place demonstrations trains its 3 seeds
 # in about 220 s, each reading of 3 x 1000 episodes takes 40-65 s, a SIDE=500 side-by-side about
 # 135 s; making 500 demonstrations here takes about 60 s (paper_table.md, the time section).
@@ -78,7 +80,8 @@ for c in $CELLS; do
   { timeout "$left" python3 -m experiments sweep --protocols ${p//+/ } --scenes ${s//+/ } --variants ${v//,/ } --seeds "$SEEDS" \
       --n-demos "$n" --hidden "$w" --n-steps "$k" --batch-size "$b" --learning-rate "$r" --lr-scales $LRS --lr-schedule "$SCHEDULE" \
       --hold-steps "$h" --episodes "$EPISODES" --eval-batch "$EPISODES" \
-      --demos-dir "$D" --out "$R/$tag" $extra > "$L/sweep_$tag.log" 2>&1
+      --demos-dir "$D" --out "$R/$tag" $extra \
+      $([ -n "${RESUME:-}" ] && echo "--chunk-steps $RESUME --resume-dir /tmp/resume/$tag") > "$L/sweep_$tag.log" 2>&1
     [ $? -eq 124 ] && echo "cell $tag: stopped at the script's time limit ($left s left when it started)" | tee -a "$L/sweep_$tag.log"
   } &
 done
