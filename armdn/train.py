@@ -416,12 +416,10 @@ def make_train(config: TrainConfig):
     lr_scale) together, and `in_axes=(0, None, 0, 0)` also auto-conditioning on / off (v > 0):
     a self_fed=False point trains as `dataclasses.replace(config, unroll=v=0)` does. One function
     per config (cached), so that jitted sweeps of it compile once."""
-    run = make_train_steps(config, config.n_steps)
+    init, chunk = make_init(config), make_train_chunk(config, config.n_steps)
 
     def train(key: jax.Array, data: TrainData, lr_scale=1.0, self_fed=True) -> TrainResult:
-        check_array("data.states", data.states, (None, None, config.model.state_dim))
-        k_init, k_loop = split_key(key)
-        return run(init_state(k_init, data, config), data, k_loop, lr_scale, self_fed)
+        return chunk(init(key, data, lr_scale, self_fed), key, data, lr_scale, self_fed)
 
     return train
 

@@ -79,10 +79,6 @@ def integrator(d: int, order: int, dt: float, dtype=jnp.float32) -> Integrator:
                       jnp.asarray(np.kron(C1, eye), dtype))
 
 
-def _precisions(covs: jax.Array) -> jax.Array:
-    return linalg.spd_inverse(covs)
-
-
 @functools.partial(jax.jit, static_argnames=("order", "dt"))
 def track_precision(means: jax.Array, precisions: jax.Array, x0: jax.Array, *, order: int = 2,
                     dt: float = 0.01, r: float | jax.Array = 1e-3) -> LQTResult:
@@ -156,4 +152,4 @@ def track(means, covs, x0=None, *, order: int = 2, dt: float = 0.01, r: float = 
     else:
         check_array("x0", x0, (n_state,))
         x0 = jnp.asarray(x0, means.dtype)
-    return track_precision(means, _precisions(covs), x0, order=order, dt=float(dt), r=r)
+    return track_precision(means, linalg.spd_inverse(covs), x0, order=order, dt=float(dt), r=r)
