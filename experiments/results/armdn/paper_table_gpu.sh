@@ -29,7 +29,9 @@
 # stopped at LIMIT continues from its last chunk when the same command runs again there.
 # Time on an H200, to size LIMIT: a 3x256 cell of 200 pick_place demonstrations trains its 3 seeds
 # in about 220 s, each reading of 3 x 1000 episodes takes 40-65 s, a SIDE=500 side-by-side about
-# 135 s; making 500 demonstrations here takes about 60 s (paper_table.md, the time section).
+# 135 s; making 500 demonstrations here takes about 60 s (paper_table.md, the time section). With
+# stop-gradient=false,phi-input=fed the same cell trains longer than one 10-minute call: RESUME=1000
+# and the command twice (on an H100 the first call trained it in under 477 s, the second evaluated).
 set -u
 OUT=${OUT:-/tmp/out}
 LIMIT=${LIMIT:-540}            # seconds for the whole script (cells still running are stopped)
