@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -285,8 +286,9 @@ def train_programs(progs: Sequence[GroupProgram], mesh=None, *, chunk_steps: int
     the program trained alone.
 
     With `chunk_steps` > 0 or a `resume_dir`, the steps run in chunks of `chunk_steps` (all of
-    them in one without), and after each chunk the state and metrics so far are written to
-    `resume_dir/program_<digest>.npz` (the digest of the config, points and data): a later call
+    them in one without), and after each chunk the state, the metrics and the training seconds
+    so far (`checkpoint_train_s`) are written to `resume_dir/program_<digest>.npz` (the digest of
+    the config, points and data): a later call
     with the same programs continues from the last chunk written, and the result equals the
     uninterrupted run's up to float rounding (a scan of another length compiles apart).
     progress(done_steps, n_steps) is called after each chunk.
@@ -297,26 +299,48 @@ def train_programs(progs: Sequence[GroupProgram], mesh=None, *, chunk_steps: int
         raise ValueError("progs: expected programs of one config and data shape (`merge_programs` groups them)")
     if chunk_steps < 0:
         raise ValueError(f"chunk_steps: expected >= 0, got {chunk_steps}")
-    config = progs[0].config
-    if len(progs) == 1:
-        args, in_axes = progs[0].args, progs[0].in_axes
-    else:
-        sizes = [len(p.points) for p in progs]
-        per_point = [train.TrainData(*(None if x is None else np.broadcast_to(np.asarray(x), (n,) + x.shape)
-                                       for x in p.args[1])) for p, n in zip(progs, sizes)]
-        data = jax.tree.map(lambda *xs: np.concatenate(xs), *per_point)
-        keys = jnp.concatenate([p.args[0] for p in progs])
-        scales, self_fed = (np.concatenate([p.args[i] for p in progs]) for i in (2, 3))
-        args, in_axes = (keys, data, scales, self_fed), (0, 0, 0, 0)
+    config, args, in_axes = _merged_args(progs)
     if chunk_steps == 0 and resume_dir is None:
         res = run_sweep(train.make_train(config), *args, in_axes=in_axes, mesh=mesh)
     else:
-        path = None if resume_dir is None else Path(resume_dir) / f"program_{_program_digest(config, args)}.npz"
+        path = None if resume_dir is None else _checkpoint_path(config, args, resume_dir)
         res = _train_in_chunks(config, args, in_axes, mesh, chunk_steps or config.n_steps, path, progress)
     if len(progs) == 1:
         return [res]
     bounds = np.cumsum([0] + [len(p.points) for p in progs])
     return [jax.tree.map(lambda x: x[a:b], res) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def checkpoint_train_s(progs: Sequence[GroupProgram], resume_dir) -> float | None:
+    """Seconds of training that the checkpoint of `train_programs(progs, resume_dir=resume_dir)`
+    records, summed over every call that trained a chunk of it (a sweep stopped and resumed
+    reports its whole training time); None where there is no such file or it predates the count."""
+    path = _checkpoint_path(*_merged_args(progs)[:2], resume_dir)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            return float(z["train_s"]) if "train_s" in z.files else None
+    except (OSError, ValueError, EOFError) as e:
+        raise ValueError(f"{path}: not a readable training checkpoint ({e}); delete it to train from the start") from None
+
+
+def _merged_args(progs: Sequence[GroupProgram]) -> tuple[train.TrainConfig, tuple, tuple]:
+    """(config, arguments, in_axes) of the one jit(vmap(train)) that trains `progs` together."""
+    config = progs[0].config
+    if len(progs) == 1:
+        return config, progs[0].args, progs[0].in_axes
+    sizes = [len(p.points) for p in progs]
+    per_point = [train.TrainData(*(None if x is None else np.broadcast_to(np.asarray(x), (n,) + x.shape)
+                                   for x in p.args[1])) for p, n in zip(progs, sizes)]
+    data = jax.tree.map(lambda *xs: np.concatenate(xs), *per_point)
+    keys = jnp.concatenate([p.args[0] for p in progs])
+    scales, self_fed = (np.concatenate([p.args[i] for p in progs]) for i in (2, 3))
+    return config, (keys, data, scales, self_fed), (0, 0, 0, 0)
+
+
+def _checkpoint_path(config: train.TrainConfig, args: tuple, resume_dir) -> Path:
+    return Path(resume_dir) / f"program_{_program_digest(config, args)}.npz"
 
 
 def _program_digest(config: train.TrainConfig, args: tuple) -> str:
@@ -332,14 +356,17 @@ def _program_digest(config: train.TrainConfig, args: tuple) -> str:
 
 
 def _train_in_chunks(config, args, in_axes, mesh, chunk_steps, path, progress) -> train.TrainResult:
+    t0 = time.perf_counter()
     state = run_sweep(train.make_init(config), *args, in_axes=in_axes, mesh=mesh)
     leaves, treedef = jax.tree.flatten(state)
     metrics: dict[str, list[np.ndarray]] = {}
+    earlier_s = 0.0  # training seconds of the calls before this one
     if path is not None and path.is_file():
         try:
             with np.load(path) as z:
                 saved = [z[f"state_{i}"] for i in range(len(leaves))]
                 metrics = {k[len("metric_"):]: [z[k]] for k in z.files if k.startswith("metric_")}
+                earlier_s = float(z["train_s"]) if "train_s" in z.files else 0.0
         except (OSError, ValueError, KeyError, EOFError) as e:
             raise ValueError(f"{path}: not a readable training checkpoint of this program ({e}); "
                              "delete it to train from the start") from None
@@ -357,6 +384,7 @@ def _train_in_chunks(config, args, in_axes, mesh, chunk_steps, path, progress) -
         if path is not None:
             arrays = {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
             arrays.update({f"metric_{n}": np.concatenate(v, axis=1) for n, v in metrics.items()})
+            arrays["train_s"] = np.float64(earlier_s + time.perf_counter() - t0)
             path.parent.mkdir(parents=True, exist_ok=True)
             savez_atomic(path, arrays)
         if progress is not None:

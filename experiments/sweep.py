@@ -92,7 +92,8 @@ class Config:
                 "chunk, or the whole run without --resume-dir)"})
     resume_dir: str = dataclasses.field(default="", metadata={
         "help": "folder of training checkpoints, one file per program: a sweep stopped mid-training and run again "
-                "with the same flags continues from its last chunk (armdn.scenes.train_programs)"})
+                "with the same flags continues from its last chunk, and its train_s counts every call's training "
+                "(armdn.scenes.train_programs)"})
     episodes: int = dataclasses.field(default=334, metadata={"help": "evaluation episodes per trained model"})
     eval_batch: int = dataclasses.field(default=334, metadata={"help": "episodes simulated together"})
     eval_seed: int = dataclasses.field(default=1000, metadata={"help": "seed of the evaluation episodes"})
@@ -325,6 +326,8 @@ def run(config: Config) -> dict[str, Any]:
                 resume_dir=config.resume_dir or None,
                 progress=lambda done, total, t=task: progress.update(t, completed=done, total=total))
             train_s = time.perf_counter() - t0
+            if config.resume_dir:  # a resumed program: the seconds of every call that trained it
+                train_s = scenes.checkpoint_train_s([j["program"] for j in mine], config.resume_dir) or train_s
             for job, trained in zip(mine, trained_all):
                 protocol, scene, n_demos, demos, group, gcfg, gname = (job[k] for k in (
                     "protocol", "scene", "n_demos", "demos", "group", "gcfg", "name"))

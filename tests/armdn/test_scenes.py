@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import time
 
 import jax
 import numpy as np
@@ -209,6 +210,32 @@ def test_a_sweep_stopped_between_readings_keeps_the_first(reach_demos, tmp_path,
 
 
 @pytest.mark.slow
+def test_a_resumed_sweep_reports_the_training_seconds_of_every_call(reach_demos, tmp_path, monkeypatch):
+    """A sweep with --resume-dir stopped in its evaluation and run again trains nothing more, and
+    its cell's train_s is the checkpoint's count of the first call's training, not the second's."""
+    real_evaluate = sweep.evaluation.evaluate
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt  # as a time limit would stop it
+
+    monkeypatch.setattr(sweep.evaluation, "evaluate", stop)
+    resume = tmp_path / "resume"
+    cfg = sweep.Config(scenes=("reach",), variants=("ac_lstm_mdn",), seeds=1, demos_dir=str(reach_demos), n_demos=(4,),
+                       hidden=8, n_components=2, n_steps=2, chunk_steps=1, resume_dir=str(resume), episodes=2,
+                       eval_batch=2, out=str(tmp_path / "out"))
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run(cfg)
+    (ckpt,) = resume.glob("program_*.npz")
+    with np.load(ckpt) as z:
+        first_s = float(z["train_s"])
+    monkeypatch.setattr(sweep.evaluation, "evaluate", real_evaluate)
+    (cell,) = sweep.run(cfg)["cells"]
+    with np.load(ckpt) as z:
+        assert float(z["train_s"]) == first_s  # nothing trained again
+    assert cell["train_s"] == pytest.approx(first_s) and first_s > 0
+
+
+@pytest.mark.slow
 def test_train_then_eval_commands(reach_demos, tmp_path):
     m = experiments.train.run(experiments.train.Config(scene="reach", variant="lstm", demos=str(reach_demos / "reach.npz"), n_demos=3, seeds=2,
                                                        hidden=8, n_steps=3, out=str(tmp_path)))
@@ -291,9 +318,15 @@ def test_programs_trained_in_chunks_resume_and_equal_the_uninterrupted_run(tmp_p
     with pytest.raises(Stop):
         scenes.train_programs(progs, chunk_steps=3, resume_dir=tmp_path, progress=stop_after_first)
     assert seen == [(3, 7)] and len(list(tmp_path.glob("program_*.npz"))) == 1
+    first_s = scenes.checkpoint_train_s(progs, tmp_path)
+    assert first_s > 0 and scenes.checkpoint_train_s(progs, tmp_path / "elsewhere") is None
     steps = []
+    t0 = time.perf_counter()
     resumed = scenes.train_programs(progs, chunk_steps=3, resume_dir=tmp_path, progress=lambda d, t: steps.append(d))
+    second_s = time.perf_counter() - t0
     assert steps == [6, 7]  # the first chunk was not run again
+    # the recorded seconds are both calls' training: the first call's plus at most the second's
+    assert first_s < scenes.checkpoint_train_s(progs, tmp_path) <= first_s + second_s
     for w, r in zip(whole, resumed):
         np.testing.assert_allclose(np.asarray(r.metrics["loss"]), np.asarray(w.metrics["loss"]), rtol=1e-5)
         assert_trees_close(r.state, w.state, rtol=1e-4, atol=1e-6)
