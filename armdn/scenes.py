@@ -316,13 +316,18 @@ def checkpoint_train_s(progs: Sequence[GroupProgram], resume_dir) -> float | Non
     records, summed over every call that trained a chunk of it (a sweep stopped and resumed
     reports its whole training time); None where there is no such file or it predates the count."""
     path = _checkpoint_path(*_merged_args(progs)[:2], resume_dir)
-    if not path.is_file():
-        return None
+    saved = _read_checkpoint(path) if path.is_file() else {}
+    return float(saved["train_s"]) if "train_s" in saved else None
+
+
+def _read_checkpoint(path: Path) -> dict[str, np.ndarray]:
+    """Every array of a `train_programs` checkpoint file; a ValueError naming it if unreadable."""
     try:
         with np.load(path) as z:
-            return float(z["train_s"]) if "train_s" in z.files else None
+            return {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError) as e:
-        raise ValueError(f"{path}: not a readable training checkpoint ({e}); delete it to train from the start") from None
+        raise ValueError(f"{path}: not a readable training checkpoint of this program ({e}); "
+                         "delete it to train from the start") from None
 
 
 def _merged_args(progs: Sequence[GroupProgram]) -> tuple[train.TrainConfig, tuple, tuple]:
@@ -362,15 +367,11 @@ def _train_in_chunks(config, args, in_axes, mesh, chunk_steps, path, progress) -
     metrics: dict[str, list[np.ndarray]] = {}
     earlier_s = 0.0  # training seconds of the calls before this one
     if path is not None and path.is_file():
-        try:
-            with np.load(path) as z:
-                saved = [z[f"state_{i}"] for i in range(len(leaves))]
-                metrics = {k[len("metric_"):]: [z[k]] for k in z.files if k.startswith("metric_")}
-                earlier_s = float(z["train_s"]) if "train_s" in z.files else 0.0
-        except (OSError, ValueError, KeyError, EOFError) as e:
-            raise ValueError(f"{path}: not a readable training checkpoint of this program ({e}); "
-                             "delete it to train from the start") from None
-        if [x.shape for x in saved] != [np.shape(x) for x in leaves]:
+        arrays = _read_checkpoint(path)
+        saved = [arrays.get(f"state_{i}") for i in range(len(leaves))]
+        metrics = {k[len("metric_"):]: [v] for k, v in arrays.items() if k.startswith("metric_")}
+        earlier_s = float(arrays.get("train_s", 0.0))
+        if [np.shape(x) for x in saved] != [np.shape(x) for x in leaves] or any(x is None for x in saved):
             raise ValueError(f"{path}: holds a state of other shapes than this program's; delete it to train "
                              "from the start")
         state = jax.tree.unflatten(treedef, saved)

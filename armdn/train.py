@@ -453,8 +453,7 @@ def resume(config: TrainConfig, state: TrainState, data: TrainData, key: jax.Arr
            lr_scale: float = 1.0) -> TrainResult:
     """Continue a run of `make_train(config)(key, data, lr_scale)` from `state` (e.g. restored)
     for `n_steps` more steps; the result equals the uninterrupted run's at the same step."""
-    _, k_loop = split_key(key)
-    return jax.jit(make_train_steps(config, n_steps))(state, data, k_loop, lr_scale)
+    return jax.jit(make_train_chunk(config, n_steps))(state, key, data, lr_scale)
 
 
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:
