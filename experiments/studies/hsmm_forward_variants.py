@@ -29,7 +29,12 @@ Each record has the median time (compile apart), the work instructions of each l
 (`bench_harness.loop_bodies`; `--hlo-dir` writes the optimised HLO), the largest |difference| (absolute, and
 relative to max(1, |value|)) of the finite log alpha / occupancy entries to float64
 (`bench_hsmm.numpy_forward_vectorised`, on 8 of the sequences), and the ratio to the ring
-(Viterbi: viterbi_ring) in the same run. Writes
+(Viterbi: viterbi_ring) in the same run. `--options` compiles every variant under each of
+`OPTION_SETS` (XLA compiler options passed to `jax.jit`, so all of them run in one process):
+"default", "graphs" (XLA's command buffers, CUDA graphs on a GPU, for every run of kernels, not
+only runs of five or more) and "graphs_while" (the same with the scan's while loop and its
+conditionals inside the graph, so a whole recursion is one graph launch); each record then also
+has the ratio to the same variant under "default". Writes
 experiments/results/studies/hsmm_forward_variants_<device>.json after each variant.
 """
 
@@ -56,6 +61,15 @@ VARIANTS = ("ring", "ring_dk", "ring_online", "shifted", "shifted_dk", "blocked_
             "blocked_online_8", "blocked_online_16", "linear")
 # Viterbi's max-product pass (delta_t(k) before the backtracking), in the two ring layouts and blocked.
 VITERBI_VARIANTS = ("viterbi_ring", "viterbi_ring_dk", "viterbi_blocked")
+# XLA compiler options per jit: command buffers (CUDA graphs) for every run of thunks ("graphs"),
+# and around the while loops and conditionals too ("graphs_while"). Ignored on a CPU.
+_GRAPH_THUNKS = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN"
+OPTION_SETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "graphs": {"xla_gpu_enable_command_buffer": _GRAPH_THUNKS, "xla_gpu_graph_min_graph_size": 1},
+    "graphs_while": {"xla_gpu_enable_command_buffer": _GRAPH_THUNKS + ",WHILE,CONDITIONAL",
+                     "xla_gpu_graph_min_graph_size": 1},
+}
 
 
 def _lse_online(x: jax.Array, axis: int) -> jax.Array:
@@ -208,15 +222,20 @@ def _max_gap(a: np.ndarray, b: np.ndarray, relative: bool = False) -> float:
 
 
 def run(batch: int = 4096, variants: Sequence[str] = VARIANTS + VITERBI_VARIANTS, size=bench_hsmm.GPU_SIZE, n_runs: int = 10,
-        out_dir: Path = OUT_DIR, hlo_dir: Path | None = None) -> list[dict[str, Any]]:
+        out_dir: Path = OUT_DIR, hlo_dir: Path | None = None,
+        options: Sequence[str] = ("default",)) -> list[dict[str, Any]]:
     """Time each variant at `batch` sequences and compare it to float64; write the JSON after each.
 
     Each record also lists the compiled program's loops (`bench_harness.loop_bodies`: the work
     instructions of each scan step's body, a kernel launch each on a GPU); with `hlo_dir` the
-    optimised HLO of each variant is written there too."""
+    optimised HLO of each variant is written there too. Every variant is compiled under each
+    of `options` (names of `OPTION_SETS`), in that order."""
     bad = [v for v in variants if v not in VARIANTS + VITERBI_VARIANTS]
     if bad:
         raise ValueError(f"variants: expected some of {VARIANTS + VITERBI_VARIANTS}, got {bad}")
+    bad = [o for o in options if o not in OPTION_SETS]
+    if bad or not options:
+        raise ValueError(f"options: expected one or more of {tuple(OPTION_SETS)}, got {list(options)}")
     T, K, D = size
     params, _ = bench_hsmm.make_problem(T, K, D)
     rng = np.random.default_rng(1)
@@ -231,27 +250,34 @@ def run(batch: int = 4096, variants: Sequence[str] = VARIANTS + VITERBI_VARIANTS
                 functools.partial(variant_forward, "viterbi_ring", p64)))(jnp.asarray(lls, jnp.float64))]
     path = out_dir / f"hsmm_forward_variants_{jax.default_backend()}.json"
     records: list[dict[str, Any]] = []
-    for name in variants:
-        fn = jax.jit(jax.vmap(functools.partial(variant_forward, name, jp)))
-        rec = bench_harness.time_fn(f"forward {name}", fn, x, n_runs=n_runs, n_warmup=2,
-                                    sizes=dict(T=T, K=K, D=D, B=batch), variant=name)
+    for opt, name in ((o, v) for o in options for v in variants):
+        fn = jax.jit(jax.vmap(functools.partial(variant_forward, name, jp)), compiler_options=OPTION_SETS[opt])
+        label = name if opt == "default" else f"{name} [{opt}]"
+        rec = bench_harness.time_fn(f"forward {label}", fn, x, n_runs=n_runs, n_warmup=2,
+                                    sizes=dict(T=T, K=K, D=D, B=batch), variant=name, options=opt,
+                                    compiler_options=OPTION_SETS[opt])
         hlo = fn.lower(x).compile().as_text()
         rec["loops"] = bench_harness.loop_bodies(hlo)
         if hlo_dir is not None:
             hlo_dir.mkdir(parents=True, exist_ok=True)
-            (hlo_dir / f"{name}_{jax.default_backend()}.hlo.txt").write_text(hlo)
+            suffix = "" if opt == "default" else f"_{opt}"
+            (hlo_dir / f"{name}{suffix}_{jax.default_backend()}.hlo.txt").write_text(hlo)
         alpha, occ = (np.asarray(a[:8]) for a in fn(x))
         ref = [r[: len(alpha)] for r in refs["viterbi" if name in VITERBI_VARIANTS else "forward"]]
         rec["max_gap_to_float64"] = {"log_alpha": _max_gap(alpha, ref[0]), "log_occupancy": _max_gap(occ, ref[1]),
                                      "log_alpha_relative": _max_gap(alpha, ref[0], True),
                                      "log_occupancy_relative": _max_gap(occ, ref[1], True)}
-        base = next((r for r in records if r["variant"] == ("viterbi_ring" if name in VITERBI_VARIANTS else "ring")),
-                    None)
+        ring = "viterbi_ring" if name in VITERBI_VARIANTS else "ring"
+        base = next((r for r in records if r["variant"] == ring and r["options"] == options[0]), None)
         if base is not None:
             bench_harness.add_ratio(rec, base, key="speedup_vs_ring")
+        same = next((r for r in records if r["variant"] == name and r["options"] == "default"), None)
+        if opt != "default" and same is not None:
+            bench_harness.add_ratio(rec, same, key="speedup_vs_default_options")
         records.append(rec)
-        print(f"{name}: {1e3 * rec['median_s']:.2f} ms (compile {rec['compile_s']:.1f} s), "
-              f"gap {rec['max_gap_to_float64']}, speedup {rec.get('speedup_vs_ring', 1.0):.2f}, "
+        print(f"{label}: {1e3 * rec['median_s']:.2f} ms (compile {rec['compile_s']:.1f} s), "
+              f"gap {rec['max_gap_to_float64']}, speedup vs ring {rec.get('speedup_vs_ring', 1.0):.2f}, "
+              f"vs default options {rec.get('speedup_vs_default_options', 1.0):.2f}, "
               f"work per loop step {[(lp['trip_count'], lp['ops']) for lp in rec['loops']]}", flush=True)
         write_json_atomic(path, {"study": "hsmm_forward_variants", "device": bench_harness.device_info(),
                                  "records": records})
@@ -266,10 +292,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--runs", type=int, default=10)
     parser.add_argument("--out", type=Path, default=OUT_DIR)
     parser.add_argument("--hlo-dir", type=Path, default=None, help="write each variant's optimised HLO here")
+    parser.add_argument("--options", nargs="+", default=["default"], choices=list(OPTION_SETS),
+                        help="XLA compiler option sets to compile every variant under (OPTION_SETS)")
     args = parser.parse_args(argv)
     if args.batch < 1:
         raise ValueError(f"--batch: expected >= 1, got {args.batch}")
-    run(args.batch, args.variants, n_runs=args.runs, out_dir=args.out, hlo_dir=args.hlo_dir)
+    run(args.batch, args.variants, n_runs=args.runs, out_dir=args.out, hlo_dir=args.hlo_dir, options=args.options)
 
 
 if __name__ == "__main__":

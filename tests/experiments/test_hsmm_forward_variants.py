@@ -37,3 +37,26 @@ def test_variant_matches_explicit_recursion(name):
 def test_unknown_variant_is_a_value_error():
     with pytest.raises(ValueError, match="variant"):
         study.run(batch=1, variants=["nope"])
+
+
+def test_unknown_option_set_is_a_value_error():
+    with pytest.raises(ValueError, match="options"):
+        study.run(batch=1, variants=["ring"], options=["fast"])
+
+
+def test_option_sets_compile_the_same_recursion(tmp_path):
+    """Every option set's program gives the same numbers (the options change how kernels are
+    launched, not what they compute), each record names its set and has its ratio to the
+    default set, and the JSON keeps them all."""
+    records = study.run(batch=2, variants=["ring", "blocked_8"], size=(24, 3, 5), n_runs=1, out_dir=tmp_path,
+                        options=["default", "graphs", "graphs_while"])
+    assert [(r["variant"], r["options"]) for r in records] == [
+        (v, o) for o in ("default", "graphs", "graphs_while") for v in ("ring", "blocked_8")]
+    for r in records:
+        assert np.isfinite(r["median_s"]) and r["median_s"] > 0
+        if r["options"] != "default":
+            assert r["speedup_vs_default_options"] > 0
+            same = next(d for d in records if d["variant"] == r["variant"] and d["options"] == "default")
+            assert r["max_gap_to_float64"] == same["max_gap_to_float64"]
+    saved = (tmp_path / "hsmm_forward_variants_cpu.json").read_text()
+    assert saved.count('"options"') == len(records)
