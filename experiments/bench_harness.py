@@ -31,10 +31,12 @@ RECORD_FIELDS = ("name", "device", "compile_s", "median_s", "min_s", "max_s", "i
 
 
 def device_info() -> dict[str, Any]:
-    """What ran the benchmark: JAX backend, device kind and count, host CPU, versions."""
+    """What ran the benchmark: JAX backend, device kind and count, host CPU, versions, and the
+    default matmul precision of float32 (None: the platform's, TF32 on recent NVIDIA GPUs)."""
     dev = jax.devices()[0]
     return {
         "backend": jax.default_backend(),
+        "default_matmul_precision": jax.config.jax_default_matmul_precision,
         "device_kind": dev.device_kind,
         "device_count": jax.device_count(),
         "cpu": platform.processor() or platform.machine(),

@@ -176,14 +176,16 @@ def kept_scenes(previous: dict[str, Any] | None, overrides: dict[str, Any], scen
 
 
 def previous_candidates(path: Path, device: dict[str, Any]) -> dict[str, Any]:
-    """The candidates of an earlier run in `path` on the same kind of device, each with the
-    arguments it ran with (a rerun replaces the candidates it names and keeps the others); {}
-    when there is no such file or it cannot be read."""
+    """The candidates of an earlier run in `path` on the same kind of device under the same
+    default matmul precision, each with the arguments it ran with (a rerun replaces the
+    candidates it names and keeps the others); {} when there is no such file or it cannot be read."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
-    if doc.get("device", {}).get("device_kind") != device["device_kind"]:
+    before = doc.get("device", {})
+    if (before.get("device_kind") != device["device_kind"]
+            or before.get("default_matmul_precision") != device.get("default_matmul_precision")):
         return {}
     return {name: {**row, "args": row.get("args", doc.get("args"))} for name, row in doc.get("candidates", {}).items()}
 

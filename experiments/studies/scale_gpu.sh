@@ -4,7 +4,10 @@
 # (`experiments.bench_hsmm --suite gpu`), then the physics budget of the contact scenes
 # (`experiments.studies.physics_budget --speed true`) for the candidates in CANDIDATES, and the
 # armdn training program's time against the models it trains (`experiments.studies.program_batching`,
-# STUDIES=programs), until LIMIT seconds have passed. Each study writes its JSON after every case, so a run stopped at the
+# STUDIES=programs), and the fidelity of CANDIDATES under the platform's float32 matmuls (TF32 on
+# these GPUs) and under full float32 (`JAX_DEFAULT_MATMUL_PRECISION=highest`), each candidate
+# under both before the next, into $OUT/default and $OUT/highest (STUDIES=precision), until
+# LIMIT seconds have passed. Each study writes its JSON after every case, so a run stopped at the
 # limit keeps what it finished; the JSONs and logs go to $OUT (default /tmp/out).
 #
 #   CANDIDATES="reference|solver limits" SCENES="pick_place" bash experiments/studies/scale_gpu.sh
@@ -39,6 +42,16 @@ for s in $STUDIES; do
         --episodes "$EPISODES" --batch "$EPISODES" --hsmm-episodes "$HSMM_EPISODES" --hsmm-batch "$EPISODES" --speed true $PHYSICS_ARGS --out "$OUT" \
         > "$OUT/physics_budget.log" 2>&1
       echo "physics_budget rc $?"; grep -v "^ *$" "$OUT/physics_budget.log" | tail -8 ;;
+    precision)
+      IFS='|' read -r -a cands <<< "$CANDIDATES"
+      for c in "${cands[@]}"; do for p in default highest; do
+        mkdir -p "$OUT/$p"
+        ( [ "$p" = highest ] && export JAX_DEFAULT_MATMUL_PRECISION=highest
+          timeout "$(left)" python3 -m experiments.studies.physics_budget --scenes $SCENES --candidates "$c" \
+            --episodes "$EPISODES" --batch "$EPISODES" --hsmm-episodes 0 --speed false $PHYSICS_ARGS --out "$OUT/$p" \
+            >> "$OUT/$p/physics_budget.log" 2>&1 )
+        echo "physics_budget, $c, $p matmul precision: rc $?"; grep -v "^ *$" "$OUT/$p/physics_budget.log" | tail -4
+      done; done ;;
     programs) timeout "$(left)" python3 -m experiments.studies.program_batching --hidden ${PROGRAM_HIDDEN:-256} \
         --out "$OUT" 2>&1 | tee "$OUT/program_batching.log" ;;
     *) echo "unknown study $s" ;;

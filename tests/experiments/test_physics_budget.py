@@ -25,7 +25,8 @@ def test_gap_to_c_mujoco_is_small_for_the_reference_and_grows_with_the_time_step
 
 def test_a_rerun_keeps_the_candidates_it_does_not_name(tmp_path):
     """An earlier file's candidates come back with the arguments they ran with; a file from
-    another kind of device, or one that cannot be read, gives none."""
+    another kind of device or another default matmul precision, or one that cannot be read,
+    gives none."""
     import json
 
     path = tmp_path / "physics_budget_cpu.json"
@@ -35,6 +36,7 @@ def test_a_rerun_keeps_the_candidates_it_does_not_name(tmp_path):
     kept = physics_budget.previous_candidates(path, device)
     assert kept == {"reference": {"overrides": {}, "scenes": {}, "args": {"episodes": 200}}}
     assert physics_budget.previous_candidates(path, {"device_kind": "NVIDIA H100 80GB HBM3"}) == {}
+    assert physics_budget.previous_candidates(path, {**device, "default_matmul_precision": "highest"}) == {}
     path.write_text("{not json")
     assert physics_budget.previous_candidates(path, device) == {}
 
