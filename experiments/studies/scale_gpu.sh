@@ -15,7 +15,8 @@
 # CANDIDATES are `physics_budget.CANDIDATES` names separated by |; STUDIES (default
 # "hsmm bench physics") picks the studies; EPISODES (1000) and HSMM_EPISODES (1000) the fidelity runs;
 # PHYSICS_ARGS more flags of the physics study, e.g. "--speed-only true --speed-batches 8192";
-# HSMM_VARIANTS the forward formulations to time (default: all of the study's).
+# HSMM_VARIANTS the forward formulations to time (default: all of the study's); HSMM_OPTIONS the
+# XLA compiler option sets to time each under (`hsmm_forward_variants.OPTION_SETS`, default "default").
 set -u
 OUT=${OUT:-/tmp/out}
 LIMIT=${LIMIT:-570}
@@ -33,6 +34,7 @@ left() { echo $(( LIMIT - ($(date +%s) - start) )); }
 for s in $STUDIES; do
   case $s in
     hsmm) timeout "$(left)" python3 -m experiments.studies.hsmm_forward_variants ${HSMM_VARIANTS:+--variants $HSMM_VARIANTS} \
+        ${HSMM_OPTIONS:+--options $HSMM_OPTIONS} \
         --out "$OUT" 2>&1 | tee "$OUT/hsmm_forward_variants.log" ;;
     bench) timeout "$(left)" python3 -m experiments.bench_hsmm --suite gpu --out "$OUT" > "$OUT/bench_hsmm.log" 2>&1
       echo "bench_hsmm rc $?"; grep -E "^\| (forward|viterbi|posterior)" "$OUT/bench_hsmm.log" | cut -c1-160 ;;
