@@ -18,6 +18,7 @@ ranges) + 1 gripper command in [0, 1] (0 open, 1 closed). Each `step` holds the 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import warnings
@@ -55,6 +56,8 @@ PHYSICS = {
                 "joint_friction": 0.0},
 }
 GOAL_CHANGE_TRIGGERS = ("time", "lift")
+# EnvConfig.matmul_precision: "default" leaves JAX's setting alone; the others are jax.lax.Precision names.
+MATMUL_PRECISIONS = ("default", "high", "highest")
 ACTION_DIM = 8
 NO_CHANGE = 2**30  # goal-change step of an episode whose goal never changes
 
@@ -162,6 +165,11 @@ class EnvConfig:
         limit, line-search iteration limit and tolerance (0: the model file's 5, 8 and 1e-8).
       joint_friction: scale of the joints' dry friction (frictionloss; 1: the model file's,
         0: none, which also drops its constraint rows from the solver).
+      matmul_precision: the float32 matrix-product precision of the physics (MJX's steps and
+        forward passes are traced under `jax.default_matmul_precision` of it, which sets the
+        products that name no precision of their own): "default", the platform's (TF32 tensor
+        cores on recent NVIDIA GPUs, full float32 on CPUs), or another of `MATMUL_PRECISIONS`,
+        e.g. "highest" for full float32 on a GPU too.
       The physics settings default to the model file's, which every result of the project uses;
       the others are for measuring what the physics costs (`experiments.studies.physics_budget`).
     """
@@ -183,6 +191,7 @@ class EnvConfig:
     ls_iterations: int = 0
     solver_tolerance: float = 0.0
     joint_friction: float = 1.0
+    matmul_precision: str = "default"
 
     @property
     def n_substeps(self) -> int:
@@ -217,6 +226,8 @@ def validate_config(config: EnvConfig) -> None:
         raise ValueError(f"solver_tolerance: expected a finite value >= 0 (0: the model file's), got {config.solver_tolerance}")
     if not (np.isfinite(config.joint_friction) and config.joint_friction >= 0):
         raise ValueError(f"joint_friction: expected a finite scale >= 0, got {config.joint_friction}")
+    if config.matmul_precision not in MATMUL_PRECISIONS:
+        raise ValueError(f"matmul_precision: expected one of {MATMUL_PRECISIONS}, got {config.matmul_precision!r}")
     if config.max_batch < 1 or config.naconmax < 0 or config.njmax < 0:
         raise ValueError(f"max_batch, naconmax, njmax: expected >= 1, >= 0, >= 0, got "
                          f"{config.max_batch}, {config.naconmax}, {config.njmax}")
@@ -330,10 +341,16 @@ class Env:
         f = sawyer.FINGER_OPEN * (1.0 - g)
         return jnp.concatenate([q, jnp.stack([f, f])]).astype(jnp.float32)
 
+    def _precision(self):
+        """The context MJX is traced in: `config.matmul_precision` for its float32 products."""
+        p = self.config.matmul_precision
+        return contextlib.nullcontext() if p == "default" else jax.default_matmul_precision(p)
+
     def physics(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
         """Hold `ctrl` for `n_substeps` MJX steps."""
         data = data.replace(ctrl=ctrl)
-        return jax.lax.fori_loop(0, self.config.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        with self._precision():
+            return jax.lax.fori_loop(0, self.config.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
 
     def current_goal(self, info: dict[str, Any], step: jax.Array) -> jax.Array:
         return jnp.where(step >= info["change_step"], info["goal_1"], info["goal_0"])
@@ -401,7 +418,8 @@ class Env:
         info = dict(info, step=jnp.zeros((), jnp.int32), gripper_cmd=jnp.zeros((), jnp.float32))
         info["goal"] = self.current_goal(info, info["step"])
         data = data.replace(mocap_pos=data.mocap_pos.at[0].set(info["goal"]))
-        data = mjx.forward(self.mjx_model, data)
+        with self._precision():
+            data = mjx.forward(self.mjx_model, data)
         return self._finish(data, info, done=jnp.zeros((), bool))
 
     def step(self, state: State, action: jax.Array) -> State:

@@ -4,8 +4,8 @@
     python -m experiments.studies.physics_budget --episodes 1000 --speed true                 # a GPU
 
 For each candidate physics setting (`CANDIDATES`: `envs.EnvConfig`'s sim_dt, solver_iterations,
-ls_iterations, solver_tolerance and joint_friction; "reference" is the model file's, which every
-result of the project uses) and scene it measures:
+ls_iterations, solver_tolerance, joint_friction and matmul_precision; "reference" is the model
+file's, which every result of the project uses) and scene it measures:
 
 * fidelity: the scripted expert's success on `--episodes` episodes of the random protocol
   (target change on; Wilson interval), and the state difference to C MuJoCo: the first
@@ -73,6 +73,10 @@ CANDIDATES: dict[str, dict[str, Any]] = {
                                          "joint_friction": 0.0},
     "3 physics steps, solver limits, no joint friction": envs.PHYSICS["fast"],
     "2 physics steps, solver limits, no joint friction": envs.PHYSICS["fastest"],
+    # The same physics with its matrix products in full float32 (on a GPU, instead of TF32).
+    "full float32 matmuls": {"matmul_precision": "highest"},
+    "2 physics steps, solver limits, no joint friction, full float32 matmuls": {**envs.PHYSICS["fastest"],
+                                                                                "matmul_precision": "highest"},
 }
 
 

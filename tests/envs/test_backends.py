@@ -108,3 +108,34 @@ def test_the_jax_backend_on_a_cpu_warns_and_warp_does_not():
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         envs.make("reach", impl="warp")
+
+
+def _dot_precisions(hlo: str) -> set[str]:
+    """The precision settings of the dot products in lowered StableHLO text."""
+    import re
+
+    dots = [line for line in hlo.splitlines() if "stablehlo.dot_general" in line]
+    assert dots, "expected the physics to contain matrix products"
+    return {m for line in dots for m in (re.findall(r"precision = \[([^\]]*)\]", line) or ["none given"])}
+
+
+def test_matmul_precision_sets_the_precision_of_every_product_of_the_physics():
+    """With matmul_precision="highest" every dot product of MJX's JAX step and forward pass in
+    the reach scene is lowered at HIGHEST (full float32 on a GPU as on a CPU); by default they
+    are lowered at DEFAULT, which leaves the choice to the platform (TF32 on recent NVIDIA
+    GPUs); other values are refused."""
+    import warnings
+
+    import envs
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the JAX backend on a CPU
+        plain = envs.make("reach", impl="jax")
+        full = envs.make("reach", impl="jax", matmul_precision="highest")
+    state = full.reset(jax.random.key(0))
+    action = jnp.zeros((8,), jnp.float32)
+    for env, want in ((plain, {"DEFAULT, DEFAULT"}), (full, {"HIGHEST, HIGHEST"})):
+        assert _dot_precisions(jax.jit(env.step).lower(state, action).as_text()) == want
+        assert _dot_precisions(jax.jit(env.reset).lower(jax.random.key(0)).as_text()) == want
+    with pytest.raises(ValueError, match="matmul_precision"):
+        envs.make("reach", matmul_precision="tf32")
