@@ -1,0 +1,95 @@
+"""Study: the hsmm plan's side grasps in stacking under MJX's two backends, on one machine.
+
+    python -m experiments.studies.hsmm_side_grasp_backends --episodes 10     # this CPU, ~15 min
+
+On the GPU (MJX's JAX backend) the plan keeps about half of its stacking side grasps, on the
+CPU (MJX's Warp backend) nearly all of them. This study runs the same skills in the same
+episodes under both backends on one device, so that the backend is the only difference: the
+skills are learned once from `--demos` successful random-protocol demonstrations (the default
+backend's physics, `hsmm.scenes.learn_skills`), then planned and executed
+(`hsmm.scene_planner.evaluate`) in `--episodes` stacking episodes that all ask for a side grasp
+(`p_side=1`), the episodes of split(key(seed + 1), n), once per backend in `--backends`.
+Records per backend the success (Wilson), the task stages (`envs.stages`), and the seconds;
+writes experiments/results/studies/hsmm_side_grasp_backends_<device>.json after each backend.
+MJX's JAX backend on a 2-core CPU: keep `--batch` at 10 or below (`envs.core.JAX_ON_CPU_WARNING`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+import envs
+from envs import core, data, stages
+from experiments import bench_harness
+from hsmm import scene_planner
+from hsmm import scenes as hsmm_scenes
+from lfd_common import stats
+from lfd_common.io import write_json_atomic
+
+OUT_DIR = Path(__file__).resolve().parents[1] / "results" / "studies"
+BACKENDS = ("warp", "jax")
+
+
+def side_grasp_env(impl: str, batch: int) -> envs.Env:
+    """The stacking scene of the random protocol with every episode asking for a side grasp."""
+    return envs.make("stack", protocol="random", impl=impl, p_side=1.0, max_batch=batch)
+
+
+def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
+        backends: Sequence[str] = BACKENDS, out_dir: Path = OUT_DIR) -> dict[str, Any]:
+    """Learn the skills once, evaluate them under each backend; the document written."""
+    if episodes < 1 or batch < 1 or n_demos < 2:
+        raise ValueError(f"episodes, batch, n_demos: expected >= 1, >= 1, >= 2, got {episodes}, {batch}, {n_demos}")
+    bad = [b for b in backends if b not in BACKENDS]
+    if bad or not backends:
+        raise ValueError(f"backends: expected one or more of {BACKENDS}, got {list(backends)}")
+    t0 = time.perf_counter()
+    demos, _ = data.generate("stack", n_demos, protocol="random", seed=seed, batch=n_demos, only_success=True,
+                             goal_change_prob=-1.0)
+    skills = hsmm_scenes.learn_skills("stack", demos)
+    dev = bench_harness.device_info()
+    doc: dict[str, Any] = {"study": "hsmm_side_grasp_backends", "device": dev,
+                           "args": {"episodes": episodes, "batch": batch, "n_demos": n_demos, "seed": seed},
+                           "skills": {"n_demos": n_demos, "demo_backend": core.default_impl(),
+                                      "side_demos": int(np.sum(np.asarray(demos.grasp_mode) == 1)),
+                                      "seconds": time.perf_counter() - t0},
+                           "episodes": f"split(key({seed + 1}), {episodes}), every one a side grasp",
+                           "backends": {}}
+    path = out_dir / f"hsmm_side_grasp_backends_{'cpu' if dev['backend'] == 'cpu' else dev['device_kind'].split()[-1].lower()}.json"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    keys = jax.random.split(jax.random.key(seed + 1), episodes)
+    for impl in backends:
+        t = time.perf_counter()
+        ev = scene_planner.evaluate(side_grasp_env(impl, batch), skills, keys, "plan", batch=batch)
+        doc["backends"][impl] = {"success": stats.success_summary(ev.success),
+                                 "stages": stages.stage_summary(ev.stages),
+                                 "planned_modes": np.bincount(np.asarray(ev.mode), minlength=2).tolist(),
+                                 "seconds": time.perf_counter() - t}
+        print(f"{impl}: side grasps {100 * np.mean(ev.success):.1f}% of {episodes} "
+              f"({time.perf_counter() - t:.0f} s); {stages.stage_line(doc['backends'][impl]['stages'])}", flush=True)
+        write_json_atomic(path, doc)
+    print(f"wrote {path}")
+    return doc
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--batch", type=int, default=10)
+    p.add_argument("--demos", type=int, default=50, help="demonstrations the skills learn from")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS))
+    p.add_argument("--out", type=Path, default=OUT_DIR)
+    a = p.parse_args(argv)
+    run(a.episodes, a.batch, a.demos, a.seed, a.backends, a.out)
+
+
+if __name__ == "__main__":
+    main()
