@@ -8,7 +8,9 @@ episodes under both backends on one device, so that the backend is the only diff
 skills are learned once from `--demos` successful random-protocol demonstrations (the default
 backend's physics, `hsmm.scenes.learn_skills`), then planned and executed
 (`hsmm.scene_planner.evaluate`) in `--episodes` stacking episodes that all ask for a side grasp
-(`p_side=1`), the episodes of split(key(seed + 1), n), once per backend in `--backends`.
+(`p_side=1`), the episodes of split(key(seed + 1), n), once per backend in `--backends` and
+physics product precision in `--precisions` (`envs.EnvConfig.matmul_precision`; on a GPU
+"default" is TF32, "highest" full float32).
 Records per backend the success (Wilson), the task stages (`envs.stages`), and the seconds;
 writes experiments/results/studies/hsmm_side_grasp_backends_<device>.json after each backend.
 MJX's JAX backend on a 2-core CPU: keep `--batch` at 10 or below (`envs.core.JAX_ON_CPU_WARNING`).
@@ -37,19 +39,25 @@ OUT_DIR = Path(__file__).resolve().parents[1] / "results" / "studies"
 BACKENDS = ("warp", "jax")
 
 
-def side_grasp_env(impl: str, batch: int) -> envs.Env:
+def side_grasp_env(impl: str, batch: int, matmul_precision: str = "default") -> envs.Env:
     """The stacking scene of the random protocol with every episode asking for a side grasp."""
-    return envs.make("stack", protocol="random", impl=impl, p_side=1.0, max_batch=batch)
+    return envs.make("stack", protocol="random", impl=impl, p_side=1.0, max_batch=batch,
+                     matmul_precision=matmul_precision)
 
 
 def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
-        backends: Sequence[str] = BACKENDS, out_dir: Path = OUT_DIR) -> dict[str, Any]:
-    """Learn the skills once, evaluate them under each backend; the document written."""
+        backends: Sequence[str] = BACKENDS, out_dir: Path = OUT_DIR,
+        precisions: Sequence[str] = ("default",)) -> dict[str, Any]:
+    """Learn the skills once, evaluate them under each backend and each of `precisions` (the
+    physics' `envs.EnvConfig.matmul_precision`); the document written."""
     if episodes < 1 or batch < 1 or n_demos < 2:
         raise ValueError(f"episodes, batch, n_demos: expected >= 1, >= 1, >= 2, got {episodes}, {batch}, {n_demos}")
     bad = [b for b in backends if b not in BACKENDS]
     if bad or not backends:
         raise ValueError(f"backends: expected one or more of {BACKENDS}, got {list(backends)}")
+    bad = [q for q in precisions if q not in core.MATMUL_PRECISIONS]
+    if bad or not precisions:
+        raise ValueError(f"precisions: expected one or more of {core.MATMUL_PRECISIONS}, got {list(precisions)}")
     t0 = time.perf_counter()
     demos, _ = data.generate("stack", n_demos, protocol="random", seed=seed, batch=n_demos, only_success=True,
                              goal_change_prob=-1.0)
@@ -65,15 +73,17 @@ def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
     path = out_dir / f"hsmm_side_grasp_backends_{'cpu' if dev['backend'] == 'cpu' else dev['device_kind'].split()[-1].lower()}.json"
     out_dir.mkdir(parents=True, exist_ok=True)
     keys = jax.random.split(jax.random.key(seed + 1), episodes)
-    for impl in backends:
+    for impl, precision in ((i, q) for i in backends for q in precisions):
+        name = impl if precision == "default" else f"{impl}, {precision} matmul precision"
         t = time.perf_counter()
-        ev = scene_planner.evaluate(side_grasp_env(impl, batch), skills, keys, "plan", batch=batch)
-        doc["backends"][impl] = {"success": stats.success_summary(ev.success),
+        ev = scene_planner.evaluate(side_grasp_env(impl, batch, precision), skills, keys, "plan", batch=batch)
+        doc["backends"][name] = {"impl": impl, "matmul_precision": precision,
+                                 "success": stats.success_summary(ev.success),
                                  "stages": stages.stage_summary(ev.stages),
                                  "planned_modes": np.bincount(np.asarray(ev.mode), minlength=2).tolist(),
                                  "seconds": time.perf_counter() - t}
-        print(f"{impl}: side grasps {100 * np.mean(ev.success):.1f}% of {episodes} "
-              f"({time.perf_counter() - t:.0f} s); {stages.stage_line(doc['backends'][impl]['stages'])}", flush=True)
+        print(f"{name}: side grasps {100 * np.mean(ev.success):.1f}% of {episodes} "
+              f"({time.perf_counter() - t:.0f} s); {stages.stage_line(doc['backends'][name]['stages'])}", flush=True)
         write_json_atomic(path, doc)
     print(f"wrote {path}")
     return doc
@@ -86,9 +96,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--demos", type=int, default=50, help="demonstrations the skills learn from")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS))
+    p.add_argument("--precisions", nargs="+", default=["default"], choices=list(core.MATMUL_PRECISIONS),
+                   help="the physics' float32 product precisions to run each backend under")
     p.add_argument("--out", type=Path, default=OUT_DIR)
     a = p.parse_args(argv)
-    run(a.episodes, a.batch, a.demos, a.seed, a.backends, a.out)
+    run(a.episodes, a.batch, a.demos, a.seed, a.backends, a.out, a.precisions)
 
 
 if __name__ == "__main__":

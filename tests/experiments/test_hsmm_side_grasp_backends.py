@@ -17,7 +17,8 @@ def test_every_episode_of_the_study_asks_for_a_side_grasp():
 
 
 @pytest.mark.parametrize("kwargs, match", [({"episodes": 0}, "episodes"), ({"n_demos": 1}, "n_demos"),
-                                           ({"backends": ["cuda"]}, "backends"), ({"backends": []}, "backends")])
+                                           ({"backends": ["cuda"]}, "backends"), ({"backends": []}, "backends"),
+                                           ({"precisions": ["tf32"]}, "precisions")])
 def test_bad_arguments_are_value_errors_before_any_work(kwargs, match, tmp_path):
     with pytest.raises(ValueError, match=match):
         study.run(out_dir=tmp_path, **kwargs)
