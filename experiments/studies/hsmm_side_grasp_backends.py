@@ -70,7 +70,8 @@ def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
                                       "seconds": time.perf_counter() - t0},
                            "episodes": f"split(key({seed + 1}), {episodes}), every one a side grasp",
                            "backends": {}}
-    path = out_dir / f"hsmm_side_grasp_backends_{'cpu' if dev['backend'] == 'cpu' else dev['device_kind'].split()[-1].lower()}.json"
+    chip = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].split()[1].lower()  # "NVIDIA H100 ..." -> h100
+    path = out_dir / f"hsmm_side_grasp_backends_{chip}.json"
     out_dir.mkdir(parents=True, exist_ok=True)
     keys = jax.random.split(jax.random.key(seed + 1), episodes)
     for impl, precision in ((i, q) for i in backends for q in precisions):
