@@ -10,7 +10,7 @@ backend's physics, `hsmm.scenes.learn_skills`), then planned and executed
 (`hsmm.scene_planner.evaluate`) in `--episodes` stacking episodes that all ask for a side grasp
 (`p_side=1`), the episodes of split(key(seed + 1), n), once per backend in `--backends` and
 physics product precision in `--precisions` (`envs.EnvConfig.matmul_precision`; on a GPU
-"default" is TF32, "highest" full float32).
+"default" is TF32, "highest" full float32) and solver limit in `--iterations`.
 Records per backend the success (Wilson), the task stages (`envs.stages`), and the seconds;
 writes experiments/results/studies/hsmm_side_grasp_backends_<device>.json after each backend.
 MJX's JAX backend on a 2-core CPU: keep `--batch` at 10 or below (`envs.core.JAX_ON_CPU_WARNING`).
@@ -39,17 +39,19 @@ OUT_DIR = Path(__file__).resolve().parents[1] / "results" / "studies"
 BACKENDS = ("warp", "jax")
 
 
-def side_grasp_env(impl: str, batch: int, matmul_precision: str = "default") -> envs.Env:
-    """The stacking scene of the random protocol with every episode asking for a side grasp."""
+def side_grasp_env(impl: str, batch: int, matmul_precision: str = "default", iterations: int = 0) -> envs.Env:
+    """The stacking scene of the random protocol with every episode asking for a side grasp;
+    `iterations` > 0 sets the solver's iteration and line-search limits (0: the model file's)."""
     return envs.make("stack", protocol="random", impl=impl, p_side=1.0, max_batch=batch,
-                     matmul_precision=matmul_precision)
+                     matmul_precision=matmul_precision, solver_iterations=iterations, ls_iterations=iterations)
 
 
 def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
         backends: Sequence[str] = BACKENDS, out_dir: Path = OUT_DIR,
-        precisions: Sequence[str] = ("default",)) -> dict[str, Any]:
-    """Learn the skills once, evaluate them under each backend and each of `precisions` (the
-    physics' `envs.EnvConfig.matmul_precision`); the document written."""
+        precisions: Sequence[str] = ("default",), iterations: Sequence[int] = (0,)) -> dict[str, Any]:
+    """Learn the skills once, evaluate them under each backend, each of `precisions` (the
+    physics' `envs.EnvConfig.matmul_precision`) and each of the solver's `iterations` limits
+    (also its line-search limit; 0: the model file's 5 and 8); the document written."""
     if episodes < 1 or batch < 1 or n_demos < 2:
         raise ValueError(f"episodes, batch, n_demos: expected >= 1, >= 1, >= 2, got {episodes}, {batch}, {n_demos}")
     bad = [b for b in backends if b not in BACKENDS]
@@ -58,6 +60,8 @@ def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
     bad = [q for q in precisions if q not in core.MATMUL_PRECISIONS]
     if bad or not precisions:
         raise ValueError(f"precisions: expected one or more of {core.MATMUL_PRECISIONS}, got {list(precisions)}")
+    if not iterations or any(not isinstance(n, int) or n < 0 for n in iterations):
+        raise ValueError(f"iterations: expected one or more integers >= 0, got {list(iterations)}")
     t0 = time.perf_counter()
     demos, _ = data.generate("stack", n_demos, protocol="random", seed=seed, batch=n_demos, only_success=True,
                              goal_change_prob=-1.0)
@@ -74,11 +78,12 @@ def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
     path = out_dir / f"hsmm_side_grasp_backends_{chip}.json"
     out_dir.mkdir(parents=True, exist_ok=True)
     keys = jax.random.split(jax.random.key(seed + 1), episodes)
-    for impl, precision in ((i, q) for i in backends for q in precisions):
-        name = impl if precision == "default" else f"{impl}, {precision} matmul precision"
+    for impl, precision, n in ((i, q, n) for i in backends for q in precisions for n in iterations):
+        name = (impl + ("" if precision == "default" else f", {precision} matmul precision")
+                + ("" if not n else f", {n} solver and line-search iterations"))
         t = time.perf_counter()
-        ev = scene_planner.evaluate(side_grasp_env(impl, batch, precision), skills, keys, "plan", batch=batch)
-        doc["backends"][name] = {"impl": impl, "matmul_precision": precision,
+        ev = scene_planner.evaluate(side_grasp_env(impl, batch, precision, n), skills, keys, "plan", batch=batch)
+        doc["backends"][name] = {"impl": impl, "matmul_precision": precision, "solver_iterations": n,
                                  "success": stats.success_summary(ev.success),
                                  "stages": stages.stage_summary(ev.stages),
                                  "planned_modes": np.bincount(np.asarray(ev.mode), minlength=2).tolist(),
@@ -99,9 +104,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS))
     p.add_argument("--precisions", nargs="+", default=["default"], choices=list(core.MATMUL_PRECISIONS),
                    help="the physics' float32 product precisions to run each backend under")
+    p.add_argument("--iterations", nargs="+", type=int, default=[0],
+                   help="the solver's iteration and line-search limits to run each backend under (0: the model file's)")
     p.add_argument("--out", type=Path, default=OUT_DIR)
     a = p.parse_args(argv)
-    run(a.episodes, a.batch, a.demos, a.seed, a.backends, a.out, a.precisions)
+    run(a.episodes, a.batch, a.demos, a.seed, a.backends, a.out, a.precisions, a.iterations)
 
 
 if __name__ == "__main__":

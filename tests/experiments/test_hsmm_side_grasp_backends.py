@@ -18,7 +18,7 @@ def test_every_episode_of_the_study_asks_for_a_side_grasp():
 
 @pytest.mark.parametrize("kwargs, match", [({"episodes": 0}, "episodes"), ({"n_demos": 1}, "n_demos"),
                                            ({"backends": ["cuda"]}, "backends"), ({"backends": []}, "backends"),
-                                           ({"precisions": ["tf32"]}, "precisions")])
+                                           ({"precisions": ["tf32"]}, "precisions"), ({"iterations": [-1]}, "iterations")])
 def test_bad_arguments_are_value_errors_before_any_work(kwargs, match, tmp_path):
     with pytest.raises(ValueError, match=match):
         study.run(out_dir=tmp_path, **kwargs)
