@@ -169,7 +169,8 @@ class EnvConfig:
         forward passes are traced under `jax.default_matmul_precision` of it, which sets the
         products that name no precision of their own): "default", the platform's (TF32 tensor
         cores on recent NVIDIA GPUs, full float32 on CPUs), or another of `MATMUL_PRECISIONS`,
-        e.g. "highest" for full float32 on a GPU too.
+        e.g. "highest" for full float32 on a GPU too. The JAX backend's alone: Warp's kernels
+        make no XLA products.
       The physics settings default to the model file's, which every result of the project uses;
       the others are for measuring what the physics costs (`experiments.studies.physics_budget`).
     """

@@ -46,6 +46,16 @@ def device_info() -> dict[str, Any]:
     }
 
 
+def device_tag(info: dict[str, Any] | None = None) -> str:
+    """A file-name part for the device of `info` (default: this process's): "cpu", or the
+    chip of a GPU's kind in lower case ("NVIDIA H100 80GB HBM3" -> "h100")."""
+    info = device_info() if info is None else info
+    if info["backend"] == "cpu":
+        return "cpu"
+    words = info["device_kind"].replace("NVIDIA", "").split()
+    return re.sub(r"[^a-z0-9]+", "", words[0].lower()) if words else info["backend"]
+
+
 def time_fn(
     name: str,
     fn: Callable[..., Any],

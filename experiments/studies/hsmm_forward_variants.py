@@ -33,8 +33,8 @@ relative to max(1, |value|)) of the finite log alpha / occupancy entries to floa
 `OPTION_SETS` (XLA compiler options passed to `jax.jit`, so all of them run in one process):
 "default", "graphs" (XLA's command buffers, CUDA graphs on a GPU, for every run of kernels, not
 only runs of five or more) and "graphs_while" (the same with the scan's while loop and its
-conditionals inside the graph, so a whole recursion is one graph launch); each record then also
-has the ratio to the same variant under "default". Writes
+conditionals inside the graph, so a whole recursion is one graph launch); "default" is always
+compiled first, and each record of another set has the ratio to its variant under it. Writes
 experiments/results/studies/hsmm_forward_variants_<device>.json after each variant.
 """
 
@@ -228,14 +228,17 @@ def run(batch: int = 4096, variants: Sequence[str] = VARIANTS + VITERBI_VARIANTS
 
     Each record also lists the compiled program's loops (`bench_harness.loop_bodies`: the work
     instructions of each scan step's body, a kernel launch each on a GPU); with `hlo_dir` the
-    optimised HLO of each variant is written there too. Every variant is compiled under each
-    of `options` (names of `OPTION_SETS`), in that order."""
+    optimised HLO of each variant is written there too. Every variant is compiled under
+    "default" and each other set of `options` (names of `OPTION_SETS`), "default" first: each
+    record's `speedup_vs_ring` is against the ring under its own set, `speedup_vs_default_options`
+    against its variant under "default"."""
     bad = [v for v in variants if v not in VARIANTS + VITERBI_VARIANTS]
     if bad:
         raise ValueError(f"variants: expected some of {VARIANTS + VITERBI_VARIANTS}, got {bad}")
     bad = [o for o in options if o not in OPTION_SETS]
     if bad or not options:
         raise ValueError(f"options: expected one or more of {tuple(OPTION_SETS)}, got {list(options)}")
+    options = ["default"] + [o for o in dict.fromkeys(options) if o != "default"]  # the baseline first
     T, K, D = size
     params, _ = bench_hsmm.make_problem(T, K, D)
     rng = np.random.default_rng(1)
@@ -268,7 +271,7 @@ def run(batch: int = 4096, variants: Sequence[str] = VARIANTS + VITERBI_VARIANTS
                                      "log_alpha_relative": _max_gap(alpha, ref[0], True),
                                      "log_occupancy_relative": _max_gap(occ, ref[1], True)}
         ring = "viterbi_ring" if name in VITERBI_VARIANTS else "ring"
-        base = next((r for r in records if r["variant"] == ring and r["options"] == options[0]), None)
+        base = next((r for r in records if r["variant"] == ring and r["options"] == opt), None)
         if base is not None:
             bench_harness.add_ratio(rec, base, key="speedup_vs_ring")
         same = next((r for r in records if r["variant"] == name and r["options"] == "default"), None)

@@ -11,8 +11,9 @@ backend's physics, `hsmm.scenes.learn_skills`), then planned and executed
 (`p_side=1`), the episodes of split(key(seed + 1), n), once per backend in `--backends` and
 physics product precision in `--precisions` (`envs.EnvConfig.matmul_precision`; on a GPU
 "default" is TF32, "highest" full float32) and solver limit in `--iterations`.
-Records per backend the success (Wilson), the task stages (`envs.stages`), and the seconds;
-writes experiments/results/studies/hsmm_side_grasp_backends_<device>.json after each backend.
+Records per condition (`conditions`) the success (Wilson), the task stages (`envs.stages`)
+and the seconds; writes experiments/results/studies/hsmm_side_grasp_backends_<device>.json
+after each condition.
 MJX's JAX backend on a 2-core CPU: keep `--batch` at 10 or below (`envs.core.JAX_ON_CPU_WARNING`).
 """
 
@@ -46,14 +47,26 @@ def side_grasp_env(impl: str, batch: int, matmul_precision: str = "default", ite
                      matmul_precision=matmul_precision, solver_iterations=iterations, ls_iterations=iterations)
 
 
+def conditions(backends: Sequence[str], precisions: Sequence[str], iterations: Sequence[int]) -> list[tuple[str, str, int]]:
+    """(impl, matmul precision, solver iterations) to run, each once and in order: every
+    backend under every precision and limit, but Warp only at "default" (its kernels make no
+    XLA products, so a precision would repeat its run)."""
+    out = [(i, q, n) for i in backends for q in precisions for n in iterations if i == "jax" or q == "default"]
+    return list(dict.fromkeys(out))
+
+
 def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
         backends: Sequence[str] = BACKENDS, out_dir: Path = OUT_DIR,
         precisions: Sequence[str] = ("default",), iterations: Sequence[int] = (0,)) -> dict[str, Any]:
-    """Learn the skills once, evaluate them under each backend, each of `precisions` (the
-    physics' `envs.EnvConfig.matmul_precision`) and each of the solver's `iterations` limits
-    (also its line-search limit; 0: the model file's 5 and 8); the document written."""
-    if episodes < 1 or batch < 1 or n_demos < 2:
-        raise ValueError(f"episodes, batch, n_demos: expected >= 1, >= 1, >= 2, got {episodes}, {batch}, {n_demos}")
+    """Learn the skills once, evaluate them under each of `conditions` (the backends, the
+    physics' `envs.EnvConfig.matmul_precision` and the solver's iteration limit, also its
+    line-search limit; 0: the model file's 5 and 8); the document written after each."""
+    if episodes < 1:
+        raise ValueError(f"episodes: expected >= 1, got {episodes}")
+    if batch < 1:
+        raise ValueError(f"batch: expected >= 1, got {batch}")
+    if n_demos < 2:
+        raise ValueError(f"n_demos: expected >= 2 demonstrations, got {n_demos}")
     bad = [b for b in backends if b not in BACKENDS]
     if bad or not backends:
         raise ValueError(f"backends: expected one or more of {BACKENDS}, got {list(backends)}")
@@ -62,23 +75,24 @@ def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
         raise ValueError(f"precisions: expected one or more of {core.MATMUL_PRECISIONS}, got {list(precisions)}")
     if not iterations or any(not isinstance(n, int) or n < 0 for n in iterations):
         raise ValueError(f"iterations: expected one or more integers >= 0, got {list(iterations)}")
-    t0 = time.perf_counter()
-    demos, _ = data.generate("stack", n_demos, protocol="random", seed=seed, batch=n_demos, only_success=True,
-                             goal_change_prob=-1.0)
-    skills = hsmm_scenes.learn_skills("stack", demos)
     dev = bench_harness.device_info()
+    path = out_dir / f"hsmm_side_grasp_backends_{bench_harness.device_tag(dev)}.json"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    todo = conditions(backends, precisions, iterations)
+    t0 = time.perf_counter()
+    demos, _ = data.generate("stack", n_demos, protocol="random", seed=seed, batch=n_demos, only_success=True)
+    skills = hsmm_scenes.learn_skills("stack", demos)
     doc: dict[str, Any] = {"study": "hsmm_side_grasp_backends", "device": dev,
-                           "args": {"episodes": episodes, "batch": batch, "n_demos": n_demos, "seed": seed},
+                           "args": {"episodes": episodes, "batch": batch, "n_demos": n_demos, "seed": seed,
+                                    "backends": list(backends), "precisions": list(precisions),
+                                    "iterations": list(iterations)},
                            "skills": {"n_demos": n_demos, "demo_backend": core.default_impl(),
-                                      "side_demos": int(np.sum(np.asarray(demos.grasp_mode) == 1)),
+                                      "side_demos": int(np.sum(np.asarray(demos.grasp_mode) == core.SIDE)),
                                       "seconds": time.perf_counter() - t0},
                            "episodes": f"split(key({seed + 1}), {episodes}), every one a side grasp",
                            "backends": {}}
-    chip = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].split()[1].lower()  # "NVIDIA H100 ..." -> h100
-    path = out_dir / f"hsmm_side_grasp_backends_{chip}.json"
-    out_dir.mkdir(parents=True, exist_ok=True)
     keys = jax.random.split(jax.random.key(seed + 1), episodes)
-    for impl, precision, n in ((i, q, n) for i in backends for q in precisions for n in iterations):
+    for impl, precision, n in todo:
         name = (impl + ("" if precision == "default" else f", {precision} matmul precision")
                 + ("" if not n else f", {n} solver and line-search iterations"))
         t = time.perf_counter()

@@ -50,7 +50,7 @@ from envs import data, expert, sawyer
 from envs.core import apply_physics
 from experiments import logs
 from experiments.bench_envs import bench_mjx
-from experiments.bench_harness import device_info, time_fn
+from experiments.bench_harness import device_info, device_tag, time_fn
 from experiments.cli import parse_bool
 from experiments.studies.solver_iterations import ctrl_of
 from hsmm import scene_planner
@@ -181,8 +181,9 @@ def kept_scenes(previous: dict[str, Any] | None, overrides: dict[str, Any], scen
 
 def previous_candidates(path: Path, device: dict[str, Any]) -> dict[str, Any]:
     """The candidates of an earlier run in `path` on the same kind of device under the same
-    default matmul precision, each with the arguments it ran with (a rerun replaces the
-    candidates it names and keeps the others); {} when there is no such file or it cannot be read."""
+    default matmul precision (a file that names none ran under JAX's default, None), each with
+    the arguments it ran with (a rerun replaces the candidates it names and keeps the others);
+    {} when there is no such file or it cannot be read."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -237,7 +238,7 @@ def study(argv=None) -> dict[str, Any]:
     dev = device_info()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].split()[1].lower()
+    tag = device_tag(dev)
     backend = "" if a.backend == "auto" else f"_{a.backend}"
     path = out / f"physics_budget_{tag}{backend}{'_speed' if a.speed_only else ''}.json"
     impl = {} if a.backend == "auto" else {"impl": a.backend}

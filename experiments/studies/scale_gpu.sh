@@ -47,6 +47,7 @@ for s in $STUDIES; do
     precision)
       IFS='|' read -r -a cands <<< "$CANDIDATES"
       for c in "${cands[@]}"; do for p in default highest; do
+        [ "$(left)" -gt 1 ] || { echo "physics_budget, $c, $p: no time left"; break 2; }
         mkdir -p "$OUT/$p"
         ( [ "$p" = highest ] && export JAX_DEFAULT_MATMUL_PRECISION=highest
           timeout "$(left)" python3 -m experiments.studies.physics_budget --scenes $SCENES --candidates "$c" \

@@ -211,3 +211,17 @@ def test_loop_bodies_finds_each_scan_with_its_trip_count_and_work():
     loops = bench_harness.loop_bodies(hlo(nested, x))
     assert sorted(lp["trip_count"] for lp in loops) == [5, 7] and all(lp["ops"] >= 1 for lp in loops)
     assert bench_harness.loop_bodies(hlo(lambda x: jnp.sum(x * 2), x)) == []
+
+
+def test_device_tag_names_the_chip_and_records_the_matmul_precision():
+    """File-name tags: "cpu", or a GPU's chip from its device kind; the device record names the
+    default matmul precision the process runs under."""
+    import jax
+
+    from experiments import bench_harness
+
+    assert bench_harness.device_tag({"backend": "gpu", "device_kind": "NVIDIA H100 80GB HBM3"}) == "h100"
+    assert bench_harness.device_tag({"backend": "gpu", "device_kind": "NVIDIA H200"}) == "h200"
+    assert bench_harness.device_tag({"backend": "cpu", "device_kind": "cpu"}) == "cpu"
+    with jax.default_matmul_precision("highest"):
+        assert bench_harness.device_info()["default_matmul_precision"] == "highest"

@@ -45,18 +45,24 @@ def test_unknown_option_set_is_a_value_error():
 
 
 def test_option_sets_compile_the_same_recursion(tmp_path):
-    """Every option set's program gives the same numbers (the options change how kernels are
-    launched, not what they compute), each record names its set and has its ratio to the
-    default set, and the JSON keeps them all."""
+    """Each option set is compiled with "default" first, each record names its set, its ratio to
+    the ring is taken under its own set and its ratio to its variant under "default", and the
+    JSON keeps every record. (On a CPU XLA ignores these GPU options, so the equal gaps here
+    check the bookkeeping; on a GPU they would check that the options change no result.)"""
+    import json
+
     records = study.run(batch=2, variants=["ring", "blocked_8"], size=(24, 3, 5), n_runs=1, out_dir=tmp_path,
-                        options=["default", "graphs", "graphs_while"])
-    assert [(r["variant"], r["options"]) for r in records] == [
-        (v, o) for o in ("default", "graphs", "graphs_while") for v in ("ring", "blocked_8")]
+                        options=["graphs_while", "graphs"])
+    order = [(v, o) for o in ("default", "graphs_while", "graphs") for v in ("ring", "blocked_8")]
+    assert [(r["variant"], r["options"]) for r in records] == order
     for r in records:
         assert np.isfinite(r["median_s"]) and r["median_s"] > 0
+        ring = next(d for d in records if d["variant"] == "ring" and d["options"] == r["options"])
+        if r is not ring:
+            assert r["speedup_vs_ring"] == pytest.approx(ring["median_s"] / r["median_s"])
         if r["options"] != "default":
-            assert r["speedup_vs_default_options"] > 0
             same = next(d for d in records if d["variant"] == r["variant"] and d["options"] == "default")
+            assert r["speedup_vs_default_options"] == pytest.approx(same["median_s"] / r["median_s"])
             assert r["max_gap_to_float64"] == same["max_gap_to_float64"]
-    saved = (tmp_path / "hsmm_forward_variants_cpu.json").read_text()
-    assert saved.count('"options"') == len(records)
+    saved = json.loads((tmp_path / "hsmm_forward_variants_cpu.json").read_text())
+    assert [(r["variant"], r["options"]) for r in saved["records"]] == order
