@@ -73,8 +73,7 @@ def run(hidden: Sequence[int] = (128, 256), points: Sequence[int] = (3, 6, 12, 2
     if steps < 1 or batch < 1 or time_steps < 2 or runs < 1:
         raise ValueError(f"steps, batch, time, runs: expected >= 1 (time >= 2), got {steps}, {batch}, {time_steps}, {runs}")
     dev = bench_harness.device_info()
-    name = "cpu" if dev["backend"] == "cpu" else dev["device_kind"].replace("NVIDIA ", "").split()[0].lower()
-    path = Path(out) / f"program_batching_{name}.json"
+    path = Path(out) / f"program_batching_{bench_harness.device_tag(dev)}.json"
     data = random_data(200, time_steps)
     records: list[dict[str, Any]] = []
     for h in hidden:
