@@ -307,7 +307,16 @@ def _ring_scan(p: _Prepared, weights: Array, reduce: Reduce, unroll: int | None 
     return _Scan(*(flat(x) for x in out), None)
 
 
-def _blocked_scan(p: _Prepared, weights: Array, reduce: Reduce, block: int = BLOCK, unroll: int | None = None) -> _Scan:
+def _block_windows(weights: Array, L: int) -> Array:
+    """windows[:, i, :, e - 1] = weights[:, :, e + i] ([n, L, K, D]): the weight of a segment e
+    steps old at a block's start, i + 1 steps into the block (durations beyond D: -inf)."""
+    n, K, D = weights.shape
+    padded = jnp.concatenate([weights, jnp.full((n, K, L), -jnp.inf, weights.dtype)], axis=2)
+    return jnp.stack([padded[:, :, i + 1:i + 1 + D] for i in range(L)], axis=1)
+
+
+def _blocked_scan(p: _Prepared, weights: Array, reduce: Reduce, block: int = BLOCK, unroll: int | None = None,
+                  window_reducer: Callable[[Array], Callable[[Array], Array]] | None = None) -> _Scan:
     """Segment recursion in blocks of L = min(block, D) steps, the older messages read once a block.
 
     With H(k, e) = M_{T0-1}(k, e) the messages at the start of a block T0..T0+L-1, a segment
@@ -318,19 +327,18 @@ def _blocked_scan(p: _Prepared, weights: Array, reduce: Reduce, block: int = BLO
     only the [K, L] messages of the segments that started inside the block (shifted as in
     `_shifted_scan`) and A; at the block's end H becomes those L messages followed by H + A,
     shifted by L slots. A sums at most L log-likelihoods, and no message is ever subtracted, so a
-    -inf log-likelihood needs no masking.
+    -inf log-likelihood needs no masking. `window_reducer(windows)` (windows [n, L, K, D] from
+    `_block_windows`) may give another map H [K, D] -> G [L, n, K] than `reduce` over e.
     """
     K, D = p.log_dur.shape
     T = p.ll.shape[0]
-    n = weights.shape[0]
     dtype = p.ll.dtype
     L = max(1, min(block, D))
     n_blocks = -(-T // L)
     ll = jnp.concatenate([p.ll, jnp.zeros((n_blocks * L - T, K), dtype)]).reshape(n_blocks, L, K)
-    # windows[:, i, :, e - 1] = weights[:, :, e + i]: the weight of a segment e steps old at the
-    # block's start, i + 1 steps into the block (durations beyond D: -inf)
-    padded = jnp.concatenate([weights, jnp.full((n, K, L), -jnp.inf, dtype)], axis=2)
-    windows = jnp.stack([padded[:, :, i + 1:i + 1 + D] for i in range(L)], axis=1)  # [n, L, K, D]
+    windows = _block_windows(weights, L)
+    reduce_windows = (window_reducer(windows) if window_reducer is not None
+                      else lambda H: jnp.swapaxes(reduce(H[None, None] + windows, 3), 0, 1))
     inner = weights[:, :, :L]
 
     def step(carry, xs):
@@ -346,7 +354,7 @@ def _blocked_scan(p: _Prepared, weights: Array, reduce: Reduce, block: int = BLO
 
     def block_step(carry, ll_b):
         H, start, c_prev = carry
-        G = jnp.swapaxes(reduce(H[None, None] + windows, 3), 0, 1)  # [L, n, K]
+        G = reduce_windows(H)  # [L, n, K]
         init = (jnp.full((K, L), -jnp.inf, dtype), jnp.zeros((K,), dtype), start, c_prev)
         (Q, A, start, c_prev), out = lax.scan(step, init, (ll_b, G), unroll=True)
         return (jnp.concatenate([Q, H[:, :D - L] + A[:, None]], axis=1), start, c_prev), out
