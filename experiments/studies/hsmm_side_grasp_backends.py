@@ -13,13 +13,17 @@ physics product precision in `--precisions` (`envs.EnvConfig.matmul_precision`; 
 "default" is TF32, "highest" full float32) and solver limit in `--iterations`.
 Records per condition (`conditions`) the success (Wilson), the task stages (`envs.stages`)
 and the seconds; writes experiments/results/studies/hsmm_side_grasp_backends_<device>.json
-after each condition.
+after each condition. `--save-skills <file>.npz` writes the skills learned here
+(`hsmm.scenes.save_model`), `--skills <file>.npz` runs skills learned elsewhere instead of
+learning any (e.g. on another machine: the skills become the same, so the device is the only
+difference); the document names the file and its SHA-256.
 MJX's JAX backend on a 2-core CPU: keep `--batch` at 10 or below (`envs.core.JAX_ON_CPU_WARNING`).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -57,10 +61,12 @@ def conditions(backends: Sequence[str], precisions: Sequence[str], iterations: S
 
 def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
         backends: Sequence[str] = BACKENDS, out_dir: Path = OUT_DIR,
-        precisions: Sequence[str] = ("default",), iterations: Sequence[int] = (0,)) -> dict[str, Any]:
-    """Learn the skills once, evaluate them under each of `conditions` (the backends, the
-    physics' `envs.EnvConfig.matmul_precision` and the solver's iteration limit, also its
-    line-search limit; 0: the model file's 5 and 8); the document written after each."""
+        precisions: Sequence[str] = ("default",), iterations: Sequence[int] = (0,),
+        skills_path: Path | None = None, save_skills: Path | None = None) -> dict[str, Any]:
+    """Learn the skills once (or read them from `skills_path`; `save_skills`: write them there),
+    evaluate them under each of `conditions` (the backends, the physics'
+    `envs.EnvConfig.matmul_precision` and the solver's iteration limit, also its line-search
+    limit; 0: the model file's 5 and 8); the document written after each."""
     if episodes < 1:
         raise ValueError(f"episodes: expected >= 1, got {episodes}")
     if batch < 1:
@@ -75,20 +81,39 @@ def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
         raise ValueError(f"precisions: expected one or more of {core.MATMUL_PRECISIONS}, got {list(precisions)}")
     if not iterations or any(not isinstance(n, int) or n < 0 for n in iterations):
         raise ValueError(f"iterations: expected one or more integers >= 0, got {list(iterations)}")
+    if save_skills is not None and Path(save_skills).suffix != ".npz":
+        raise ValueError(f"save_skills: expected a .npz file name, got {str(save_skills)!r}")
+    if skills_path is not None and save_skills is not None:
+        raise ValueError("skills_path, save_skills: give at most one (read skills or learn and write them)")
+    given = None
+    if skills_path is not None:
+        given = hsmm_scenes.load_model(skills_path)  # a ValueError naming the file if it is not one
+        if given.scene != "stack":
+            raise ValueError(f"skills_path: expected stacking skills, {skills_path} holds {given.scene!r} skills")
     dev = bench_harness.device_info()
     path = out_dir / f"hsmm_side_grasp_backends_{bench_harness.device_tag(dev)}.json"
     out_dir.mkdir(parents=True, exist_ok=True)
     todo = conditions(backends, precisions, iterations)
     t0 = time.perf_counter()
-    demos, _ = data.generate("stack", n_demos, protocol="random", seed=seed, batch=n_demos, only_success=True)
-    skills = hsmm_scenes.learn_skills("stack", demos)
+    if given is None:
+        demos, _ = data.generate("stack", n_demos, protocol="random", seed=seed, batch=n_demos, only_success=True)
+        skills = hsmm_scenes.learn_skills("stack", demos)
+        learned = {"n_demos": n_demos, "demo_backend": core.default_impl(),
+                   "side_demos": int(np.sum(np.asarray(demos.grasp_mode) == core.SIDE)),
+                   "seconds": time.perf_counter() - t0}
+        if save_skills is not None:
+            hsmm_scenes.save_model(save_skills, skills)
+            learned |= {"file": Path(save_skills).name, "sha256": file_sha256(save_skills)}
+    else:
+        skills = given
+        learned = {"file": Path(skills_path).name, "sha256": file_sha256(skills_path), "learned": "elsewhere"}
     doc: dict[str, Any] = {"study": "hsmm_side_grasp_backends", "device": dev,
                            "args": {"episodes": episodes, "batch": batch, "n_demos": n_demos, "seed": seed,
                                     "backends": list(backends), "precisions": list(precisions),
-                                    "iterations": list(iterations)},
-                           "skills": {"n_demos": n_demos, "demo_backend": core.default_impl(),
-                                      "side_demos": int(np.sum(np.asarray(demos.grasp_mode) == core.SIDE)),
-                                      "seconds": time.perf_counter() - t0},
+                                    "iterations": list(iterations),
+                                    "skills": None if skills_path is None else str(skills_path),
+                                    "save_skills": None if save_skills is None else str(save_skills)},
+                           "skills": learned,
                            "episodes": f"split(key({seed + 1}), {episodes}), every one a side grasp",
                            "backends": {}}
     keys = jax.random.split(jax.random.key(seed + 1), episodes)
@@ -109,6 +134,11 @@ def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
     return doc
 
 
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes, hex, so a document names exactly which skills it ran."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=10)
@@ -121,8 +151,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--iterations", nargs="+", type=int, default=[0],
                    help="the solver's iteration and line-search limits to run each backend under (0: the model file's)")
     p.add_argument("--out", type=Path, default=OUT_DIR)
+    p.add_argument("--skills", type=Path, default=None, help="run these skills (.npz, hsmm.scenes.save_model) instead of learning")
+    p.add_argument("--save-skills", type=Path, default=None, help="write the skills learned here to this .npz")
     a = p.parse_args(argv)
-    run(a.episodes, a.batch, a.demos, a.seed, a.backends, a.out, a.precisions, a.iterations)
+    run(a.episodes, a.batch, a.demos, a.seed, a.backends, a.out, a.precisions, a.iterations, a.skills, a.save_skills)
 
 
 if __name__ == "__main__":
