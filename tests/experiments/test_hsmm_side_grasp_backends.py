@@ -81,3 +81,33 @@ def test_given_skills_run_without_learning_and_the_document_names_their_file(tmp
     assert cond["success"]["n_episodes"] == 2 and cond["planned_modes"] == [0, 2]  # two side grasps planned
     saved = json.loads(next(tmp_path.glob("hsmm_side_grasp_backends_*.json")).read_text())
     assert saved["args"]["skills"] == str(SKILLS) and saved["skills"] == doc["skills"]
+
+
+def test_save_skills_writes_the_learned_skills_before_any_episode(tmp_path, monkeypatch):
+    """--save-skills: the skills the study learns are written (and read back the same) before
+    the first condition runs, so a run stopped later still leaves them for another machine."""
+    from types import SimpleNamespace
+
+    from hsmm import scenes
+
+    learned = scenes.load_model(SKILLS)
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kw):
+        raise Stop
+
+    monkeypatch.setattr(study.data, "generate",
+                        lambda *a, **kw: (SimpleNamespace(grasp_mode=np.array([core.SIDE, 0, core.SIDE])), None))
+    monkeypatch.setattr(study.hsmm_scenes, "learn_skills", lambda scene, demos: learned)
+    monkeypatch.setattr(study.scene_planner, "evaluate", stop)
+    out = tmp_path / "skills_here.npz"
+    with pytest.raises(Stop):
+        study.run(episodes=2, batch=2, backends=["warp"], out_dir=tmp_path, save_skills=out)
+    back = scenes.load_model(out)
+    assert back.scene == "stack" and len(back.skills) == len(learned.skills)
+    for a, b in zip(back.skills, learned.skills):
+        np.testing.assert_array_equal(np.asarray(a.emissions.means), np.asarray(b.emissions.means))
+        np.testing.assert_array_equal(np.asarray(a.log_trans), np.asarray(b.log_trans))
+    np.testing.assert_array_equal(back.grasp_rotation, learned.grasp_rotation)
