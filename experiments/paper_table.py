@@ -8,8 +8,9 @@ Gathers the cells of every `sweep` run folder under --runs (their results.json),
 mixes two runs of one configuration silently. Writes paper_table.json (every cell with its
 hyperparameters, protocol, demonstration count and dataset hash, per-seed rates, the pooled
 Wilson interval, the bootstrap interval over seeds and episodes, the task stages, the device),
-paper_table.md (the table as the paper lays it out: variants x scenes, one block per protocol
-and demonstration count; then the seconds of every training program and reading),
+paper_table.md (the table as the paper lays it out: variants x scenes, one block per protocol,
+demonstration count, training setting and device, each row naming the options only its variant
+takes, e.g. a mixture head's sigma floor; then the seconds of every training program and reading),
 success_vs_demos.png where a cell was run at several demonstration counts, and
 adaptation_<scene>_<protocol>.png (Fig. 3 style) for the auto-conditioned LSTM-MDN.
 """
@@ -74,14 +75,36 @@ def block_tag(cell: dict[str, Any], cells: list[dict[str, Any]]) -> str:
 
 
 def setting(cell: dict[str, Any]) -> str:
-    """'3x64 LSTM, 1500 steps, lr 0.001': the size, length, minibatch (', batch 64' where not 16)
-    and learning rate a cell was trained with, how its training sequences were held at rest
-    (', held to 360 steps': every one to the longest demonstration + `hold_steps`; cells made
-    before that rule held each one `hold_steps` past its own end: ', held +124 steps'), and how
-    its policy read the model when it was not the mixture mean (', sampled'), for a mixture head
-    a sigma floor or beta-NLL other than the defaults (', sigma >= 0.03', ', beta-NLL 1'), and, for the
-    auto-conditioned variants, the auto-conditioning options that differ from the defaults
-    (', feedback sample', ', gradient through feedback', ', phi from feedback')."""
+    """A cell's whole setting, '3x64 LSTM, 2000 steps, lr 0.001, cosine, held to 360 steps,
+    sigma >= 0.3, feedback sample': its training, its `variant_options`, then how its policy
+    read the model (`_setting_parts`)."""
+    base, opts, how = _setting_parts(cell)
+    return base + opts + how
+
+
+def training_setting(cell: dict[str, Any]) -> str:
+    """'3x64 LSTM, 2000 steps, lr 0.001, cosine, held to 360 steps': the part of `setting` that
+    every variant of one command shares (and how the policy read the model), one table block."""
+    base, _, how = _setting_parts(cell)
+    return base + how
+
+
+def variant_options(cell: dict[str, Any]) -> str:
+    """', sigma >= 0.3, feedback sample': the part of `setting` that only some variants take
+    (the mixture head's sigma floor and beta-NLL, the auto-conditioning options), '' if none."""
+    return _setting_parts(cell)[1]
+
+
+def _setting_parts(cell: dict[str, Any]) -> tuple[str, str, str]:
+    """(training, options, reading) of a cell, the parts of `setting`. Training: the size,
+    length, minibatch (', batch 64' where not 16) and learning rate a cell was trained with, and
+    how its training sequences were held at rest (', held to 360 steps': every one to the longest
+    demonstration + `hold_steps`; cells made before that rule held each one `hold_steps` past its
+    own end: ', held +124 steps'). Options: for a mixture head a sigma floor or beta-NLL other
+    than the defaults (', sigma >= 0.03', ', beta-NLL 1'), and, for the auto-conditioned
+    variants, the auto-conditioning options that differ from the defaults (', feedback sample',
+    ', gradient through feedback', ', phi from feedback'). Reading: how its policy read the model
+    when it was not the mixture mean (', sampled', ', mode')."""
     h = cell.get("hyper") or {}
     lr = h.get("learning_rate", float("nan")) * cell.get("lr_scale", 1.0)
     how = cell.get("eval_how", "mean")
@@ -99,8 +122,8 @@ def setting(cell: dict[str, Any]) -> str:
     head = "" if head_kind != "mdn" else (
         ("" if h.get("min_scale", default.min_scale) == default.min_scale else f", sigma >= {h['min_scale']:g}")
         + ("" if h.get("nll_beta", default.nll_beta) == default.nll_beta else f", beta-NLL {h['nll_beta']:g}"))
-    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{decay}{held}{head}{ac}"
-            + ("" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how]))
+    return (f"3x{h.get('hidden', '?')} LSTM, {h.get('n_steps', '?')} steps{batch}, lr {lr:.2g}{cos}{decay}{held}", head + ac,
+            "" if how == "mean" else {"sample": ", sampled", "mode": ", mode"}[how])
 
 
 def setting_tag(cell: dict[str, Any]) -> str:
@@ -138,29 +161,33 @@ def markdown(cells: list[dict[str, Any]]) -> str:
     lines = []
     shown = [s for s in envs.TASKS if any(c["scene"] == s for c in cells)]
     tags = {cell_id(c): block_tag(c, cells) for c in cells}
-    blocks = sorted({(c.get("protocol", "random"), c["n_demos"], setting(c), c.get("device"), tags[cell_id(c)])
-                     for c in cells}, key=lambda b: (b[0] != "paper", b[1], b[2], str(b[3]), b[4]))
-    for proto, n, train, device, tag in blocks:
+    block_of = {cell_id(c): (c.get("protocol", "random"), c["n_demos"], training_setting(c), c.get("device"),
+                             tags[cell_id(c)]) for c in cells}
+    blocks = sorted(set(block_of.values()), key=lambda b: (b[0] != "paper", b[1], b[2], str(b[3]), b[4]))
+    for block in blocks:
+        proto, n, train, device, tag = block
+        mine = [c for c in cells if block_of[cell_id(c)] == block]
         data = f", dataset {tag}" if tag else ""
         lines += [f"**Protocol {proto}, {n} demonstrations per scene, {train}, {device}{data}.** Cells: pooled success "
-                  "[95% Wilson] {95% bootstrap over seeds and episodes} (per seed); the paper's rate after the slash.",
+                  "[95% Wilson] {95% bootstrap over seeds and episodes} (per seed); the paper's rate after the slash; "
+                  "a variant's own options in brackets.",
                   "", "| variant | " + " | ".join(shown) + " |", "|---|" + "---|" * len(shown)]
         for v in scenes.VARIANTS:
-            row = []
-            for s in shown:
-                c = next((c for c in cells if key_of(c) == (proto, s, v, n, train) and c.get("device") == device
-                          and tags[cell_id(c)] == tag), None)
-                paper = PAPER[v][envs.TASKS.index(s)]
-                if c is None:
-                    row.append(f"– / {paper}%")
-                    continue
-                sr = c["success"]
-                boot = sr.get("ci95_seeds", [np.nan, np.nan])
-                row.append(f"{100 * sr['rate']:.1f}% [{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] "
-                           f"{{{100 * boot[0]:.1f}, {100 * boot[1]:.1f}}} ("
-                           + " / ".join(f"{100 * p:.0f}" for p in sr["per_seed"]) + f") / {paper}%")
-            if any(r[0] != "–" for r in row):
-                lines.append(f"| {v} | " + " | ".join(row) + " |")
+            for opts in sorted({variant_options(c) for c in mine if c["variant"] == v}):
+                row = []
+                for s in shown:
+                    c = next((c for c in mine if c["variant"] == v and c["scene"] == s and variant_options(c) == opts), None)
+                    paper = PAPER[v][envs.TASKS.index(s)]
+                    if c is None:
+                        row.append(f"– / {paper}%")
+                        continue
+                    sr = c["success"]
+                    boot = sr.get("ci95_seeds", [np.nan, np.nan])
+                    row.append(f"{100 * sr['rate']:.1f}% [{100 * sr['ci95'][0]:.1f}, {100 * sr['ci95'][1]:.1f}] "
+                               f"{{{100 * boot[0]:.1f}, {100 * boot[1]:.1f}}} ("
+                               + " / ".join(f"{100 * p:.0f}" for p in sr["per_seed"]) + f") / {paper}%")
+                label = v + (f" ({opts.removeprefix(', ')})" if opts else "")
+                lines.append(f"| {label} | " + " | ".join(row) + " |")
         lines.append("")
     staged = [c for c in cells if c.get("stages")]
     if staged:

@@ -133,3 +133,25 @@ def test_time_counts_each_training_program_once_and_each_reading_apart(tmp_path)
     md = (out / "paper_table.md").read_text()
     assert "| 1 x test | 2 | 150 | 29 | 179 |" in md  # 100 + 50 trained, 10 + 12 + 7 evaluated
     assert "| random | stack | ac_lstm, lstm | 200 |" in md and "mean 10, mode 12 |" in md
+
+
+def test_the_variants_of_one_command_share_a_block_with_their_own_options_in_their_rows(tmp_path):
+    """A sigma floor acts only on the mixture heads and the fed-back sample only on the
+    auto-conditioned variants: the four variants of one command still share one block, each row
+    naming the options it took; another floor of the same head is a row of its own."""
+    folder = tmp_path / "a" / "sweep-1"
+    folder.mkdir(parents=True)
+    hyper = {"hidden": 8, "min_scale": 0.3, "feedback": "sample"}
+    cells = [_cell("random", "stack", v, 200, [r], seed=i) for i, (v, r) in enumerate(
+        [("lstm", 0.1), ("ac_lstm", 0.2), ("lstm_mdn", 0.3), ("ac_lstm_mdn", 0.6)])]
+    (folder / "results.json").write_text(json.dumps({"device": "1 x test", "hyper": hyper, "cells": cells}))
+    _write(tmp_path / "b" / "sweep-2", [_cell("random", "stack", "ac_lstm_mdn", 200, [0.5], seed=9)])
+    out = tmp_path / "out"
+    paper_table.run(paper_table.Config(runs=(str(tmp_path / "a"), str(tmp_path / "b")), out=str(out)))
+    md = (out / "paper_table.md").read_text()
+    (block,) = [b for b in md.split("**Protocol")[1:] if b.startswith(" random")]
+    table = block.split("\n\n")[1]  # the block's header, its table, then the sections after it
+    rows = [line.split(" | ")[0].removeprefix("| ") for line in table.splitlines()[2:]]
+    assert rows == ["lstm", "ac_lstm (feedback sample)", "lstm_mdn (sigma >= 0.3)", "ac_lstm_mdn",
+                    "ac_lstm_mdn (sigma >= 0.3, feedback sample)"]
+    assert block.startswith(" random, 200 demonstrations per scene, 3x8 LSTM, ? steps, lr nan, 1 x test.**")
