@@ -7,7 +7,10 @@
 # STUDIES=programs), and the fidelity of CANDIDATES under the platform's float32 matmuls (TF32 on
 # these GPUs) and under full float32 (`JAX_DEFAULT_MATMUL_PRECISION=highest`), each candidate
 # under both before the next, into $OUT/default and $OUT/highest (STUDIES=precision), until
-# LIMIT seconds have passed. Each study writes its JSON after every case, so a run stopped at the
+# LIMIT seconds have passed; and the hsmm plan's stacking side grasps
+# (`experiments.studies.hsmm_side_grasp_backends`, STUDIES=sidegrasp, SIDE_EPISODES episodes,
+# default 500) with the skills it learns here (written to $OUT/side_grasp_skills_gpu.npz) and,
+# with SKILLS=<file>.npz, with skills learned on another machine. Each study writes its JSON after every case, so a run stopped at the
 # limit keeps what it finished; the JSONs and logs go to $OUT (default /tmp/out).
 #
 #   CANDIDATES="reference|solver limits" SCENES="pick_place" bash experiments/studies/scale_gpu.sh
@@ -55,6 +58,16 @@ for s in $STUDIES; do
             >> "$OUT/$p/physics_budget.log" 2>&1 )
         echo "physics_budget, $c, $p matmul precision: rc $?"; grep -v "^ *$" "$OUT/$p/physics_budget.log" | tail -4
       done; done ;;
+    sidegrasp)
+      n=${SIDE_EPISODES:-500}
+      timeout "$(left)" python3 -m experiments.studies.hsmm_side_grasp_backends --backends jax --episodes "$n" --batch "$n" \
+        --save-skills "$OUT/side_grasp_skills_gpu.npz" --out "$OUT/side_grasp_own" > "$OUT/side_grasp_own.log" 2>&1
+      echo "side grasps, the skills learned here: rc $?"; tail -2 "$OUT/side_grasp_own.log"
+      if [ -n "${SKILLS:-}" ] && [ "$(left)" -gt 1 ]; then
+        timeout "$(left)" python3 -m experiments.studies.hsmm_side_grasp_backends --backends jax --episodes "$n" --batch "$n" \
+          --skills "$SKILLS" --out "$OUT/side_grasp_given" > "$OUT/side_grasp_given.log" 2>&1
+        echo "side grasps, the skills of $SKILLS: rc $?"; tail -2 "$OUT/side_grasp_given.log"
+      fi ;;
     programs) timeout "$(left)" python3 -m experiments.studies.program_batching --hidden ${PROGRAM_HIDDEN:-256} \
         --out "$OUT" 2>&1 | tee "$OUT/program_batching.log" ;;
     *) echo "unknown study $s" ;;
