@@ -37,7 +37,6 @@ target still differs). The hsmm demonstrations are the first of armdn's, so one 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -54,7 +53,7 @@ from experiments.evaluate import restore_seeds
 from hsmm import scene_planner
 from hsmm import scenes as hsmm_scenes
 from lfd_common import stats
-from lfd_common.io import write_json_atomic
+from lfd_common.io import file_sha256, write_json_atomic
 
 EPISODE_TOL = 1e-4  # max |phi_eval(reset) - phi_demo(0)| below which two episodes are the same
 
@@ -98,15 +97,6 @@ class Config:
         if self.episodes < 1 or self.batch < 1 or self.horizon < 0:
             raise ValueError(f"episodes, batch: expected >= 1, horizon >= 0, got {self.episodes}, {self.batch}, "
                              f"{self.horizon}")
-
-
-def file_sha256(path: str | Path) -> str:
-    """sha256 (hex) of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def demos_record(demos, path: str = "") -> dict[str, Any]:

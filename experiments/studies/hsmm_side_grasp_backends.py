@@ -23,7 +23,6 @@ MJX's JAX backend on a 2-core CPU: keep `--batch` at 10 or below (`envs.core.JAX
 from __future__ import annotations
 
 import argparse
-import hashlib
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,7 +37,7 @@ from experiments import bench_harness
 from hsmm import scene_planner
 from hsmm import scenes as hsmm_scenes
 from lfd_common import stats
-from lfd_common.io import write_json_atomic
+from lfd_common.io import file_sha256, write_json_atomic
 
 OUT_DIR = Path(__file__).resolve().parents[1] / "results" / "studies"
 BACKENDS = ("warp", "jax")
@@ -132,11 +131,6 @@ def run(episodes: int = 10, batch: int = 10, n_demos: int = 50, seed: int = 0,
         write_json_atomic(path, doc)
     print(f"wrote {path}")
     return doc
-
-
-def file_sha256(path: str | Path) -> str:
-    """The SHA-256 of a file's bytes, hex, so a document names exactly which skills it ran."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def main(argv: Sequence[str] | None = None) -> None:
