@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from envs import sawyer
+from lfd_common.io import save_palette_png
 
 NO_GL_MESSAGE = ("offscreen rendering needs OpenGL through EGL or OSMesa: set MUJOCO_GL=egl (or osmesa) and "
                  "install libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6")
@@ -155,6 +156,6 @@ def plot_ee_path(ee_pos: np.ndarray, goal: np.ndarray, path: str | os.PathLike, 
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_palette_png(fig, path, dpi=110)
     plt.close(fig)
     return path

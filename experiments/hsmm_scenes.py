@@ -75,7 +75,7 @@ from experiments import demos as demos_cmd
 from experiments.cli import add_config_arguments, config_from_args
 from hsmm import scene_planner, scenes
 from hsmm.scene_planner import Evaluation
-from lfd_common.io import write_json_atomic
+from lfd_common.io import save_palette_png, write_json_atomic
 from lfd_common.stats import wilson_interval
 
 RESULTS = Path(__file__).resolve().parent / "results" / "hsmm_scenes"
@@ -233,7 +233,7 @@ def plot_paths(out: Path, scene: str, init: dict, evals: dict[str, Evaluation], 
     fig.suptitle(f"{scene}: executed gripper paths, top view (upper) and side view (lower)", fontsize=10)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
+    save_palette_png(fig, out, dpi=100)
     plt.close(fig)
     return out
 

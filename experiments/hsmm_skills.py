@@ -29,7 +29,7 @@ import numpy as np
 from experiments import bench_harness
 from hsmm import gaussian, learn, lqt, sequence
 from lfd_common import geometry
-from lfd_common.io import write_json_atomic
+from lfd_common.io import save_palette_png, write_json_atomic
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -255,7 +255,7 @@ def plot(out: Path, data, fits, results, task, start, goals):
     ax.set_aspect("equal")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    save_palette_png(fig, out, dpi=110)
     plt.close(fig)
 
 

@@ -31,7 +31,7 @@ from armdn import scenes
 from envs import stages
 from experiments import sweep
 from experiments.plot import plot_adaptation
-from lfd_common.io import write_json_atomic
+from lfd_common.io import save_palette_png, write_json_atomic
 
 PAPER = {"lstm": (80, 0, 0), "ac_lstm": (90, 50, 25), "lstm_mdn": (90, 60, 30), "ac_lstm_mdn": (100, 100, 80)}
 """Success rates (%) of the paper's Table (real Sawyer; reach, pick-and-place, stacking), Zhang et al. 2019."""
@@ -291,7 +291,7 @@ def plot_vs_demos(cells: list[dict[str, Any]], path: Path) -> Path | None:
     fig.tight_layout()
     # below the axes and their label (no point hidden); the saved figure grows to hold it
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    save_palette_png(fig, path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
 

@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import textwrap
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from experiments import sweep
-from lfd_common.io import write_atomic
+from lfd_common.io import save_palette_png
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,18 +103,6 @@ def plot_adaptation(ee_pos: np.ndarray, goal: np.ndarray, path: str | Path, *, t
     save_palette_png(fig, path, dpi=100 if S > 1 else 120)
     plt.close(fig)
     return Path(path)
-
-
-def save_palette_png(fig, path: str | Path, *, dpi: int) -> Path:
-    """Write `fig` as a PNG of at most 256 colours (Pillow's median-cut palette), written
-    atomically: line plots keep their look at about 40% of matplotlib's RGBA file size."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    buf.seek(0)
-    image = Image.open(buf).convert("RGB").quantize(colors=256)
-    return write_atomic(path, lambda f: image.save(f, format="png", optimize=True))
 
 
 def run(config: Config) -> dict[str, Any]:

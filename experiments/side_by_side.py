@@ -53,7 +53,7 @@ from experiments.evaluate import restore_seeds
 from hsmm import scene_planner
 from hsmm import scenes as hsmm_scenes
 from lfd_common import stats
-from lfd_common.io import file_sha256, write_json_atomic
+from lfd_common.io import file_sha256, save_palette_png, write_json_atomic
 
 EPISODE_TOL = 1e-4  # max |phi_eval(reset) - phi_demo(0)| below which two episodes are the same
 
@@ -216,7 +216,7 @@ def plot_side_by_side(res: dict[str, Any], path: Path) -> Path:
                  fontsize=9)
     ax.legend(fontsize=8, loc="upper center", ncols=len(methods), frameon=False)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_palette_png(fig, path, dpi=110)
     plt.close(fig)
     return path
 

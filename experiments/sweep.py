@@ -43,7 +43,7 @@ from armdn.checkpoint import save_checkpoint
 from envs import stages
 from experiments.runs import make_run_dir, train_metrics
 from lfd_common import stats
-from lfd_common.io import savez_atomic, write_json_atomic
+from lfd_common.io import save_palette_png, savez_atomic, write_json_atomic
 from lfd_common.sharding import is_main_process, maybe_initialize, sweep_mesh
 
 
@@ -280,7 +280,7 @@ def plot_success(results: dict[str, Any], path: Path) -> Path:
     ax.legend(fontsize=8, ncol=2)
     ax.set_title(f"armdn variants, {cells[0]['success']['n_episodes']} episodes per cell, 95% Wilson intervals", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_palette_png(fig, path, dpi=120)
     plt.close(fig)
     return path
 

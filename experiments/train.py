@@ -22,7 +22,7 @@ import envs
 from armdn import scenes
 from armdn.checkpoint import save_checkpoint
 from experiments.runs import make_run_dir, train_metrics
-from lfd_common.io import write_json_atomic
+from lfd_common.io import save_palette_png, write_json_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +97,7 @@ def plot_loss(loss: np.ndarray, path: Path, title: str) -> Path:
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_palette_png(fig, path, dpi=120)
     plt.close(fig)
     return path
 

@@ -27,6 +27,7 @@ from armdn import evaluation, scenes
 from armdn.checkpoint import restore_checkpoint
 from armdn.policy import make_policy, policy_params
 from envs import stages
+from lfd_common.io import save_palette_png
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "studies"
 
@@ -122,7 +123,7 @@ def main(argv=None) -> None:
     ax.legend(fontsize=7, loc="lower left")
     ax.set_title(f"{a.scene}: where the grasped block ends (G diag {fit['G'][0, 0]:.2f}, {fit['G'][1, 1]:.2f})", fontsize=9)
     fig.tight_layout()
-    fig.savefig(OUT / f"placement_{a.scene}.png", dpi=120)
+    save_palette_png(fig, OUT / f"placement_{a.scene}.png", dpi=120)
     plt.close(fig)
     print(f"wrote {OUT / f'placement_{a.scene}.txt'} and .png")
 

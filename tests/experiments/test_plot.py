@@ -10,7 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from experiments.plot import plot_adaptation, save_palette_png  # noqa: E402
+from experiments.plot import plot_adaptation  # noqa: E402
+from lfd_common.io import save_palette_png  # noqa: E402
 
 
 def _line_figure():
