@@ -59,7 +59,8 @@ GPU_BATCHES = {"forward": (1, 256, 4096), "viterbi": (1, 256, 4096), "posterior"
 # The goals at B = 4096 (seconds): forward, Viterbi and posterior.
 GPU_GOALS_S = {"forward": 0.025, "viterbi": 0.015, "posterior": 0.1}
 # The layout study: the forward and Viterbi kernels with each message layout and scan unroll.
-LAYOUTS = ("shifted", "ring", "blocked")
+# "blocked_product" only for the forward pass (a Viterbi runs it as "blocked").
+LAYOUTS = ("shifted", "ring", "blocked", "blocked_product")
 # The layout of the public forward / Viterbi rows (`hsmm.forward(..., layout=...)`; "auto", the
 # default callers get, is shifted on CPUs and the ring elsewhere); the posterior always shifts.
 PUBLIC_LAYOUT = "auto"
@@ -247,7 +248,8 @@ def _counts(name: str, T: int, K: int, D: int, B: int, dtype_bytes: int = 4,
 def _carry_bytes(layout: str, carry_io: int, D: int, K: int) -> float:
     """Carried message entries read and written per step and sequence, by layout (`_counts`)."""
     L = min(kernels.BLOCK, D)
-    return {"shifted": carry_io, "ring": D * K + K, "blocked": 2 * D * K / L + 2 * K * L}[layout]
+    blocked = 2 * D * K / L + 2 * K * L
+    return {"shifted": carry_io, "ring": D * K + K, "blocked": blocked, "blocked_product": blocked}[layout]
 
 
 def measure_ceilings(n: int = 1 << 27) -> dict[str, float]:
@@ -284,7 +286,8 @@ def _kernel(name: str, layout: str | None = None, unroll: int | None = None):
 def _layout_cases(unrolls: Sequence[int]):
     """(name, label, layout, unroll) of the layout study."""
     return [(name, f"{name} {layout} layout, unroll {u}", layout, u)
-            for name in ("forward", "viterbi") for layout in LAYOUTS for u in unrolls]
+            for name in ("forward", "viterbi") for layout in LAYOUTS for u in unrolls
+            if not (name == "viterbi" and layout == "blocked_product")]
 
 
 def run_gpu(n_runs: int = 10, size: tuple[int, int, int] = GPU_SIZE,

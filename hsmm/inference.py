@@ -116,15 +116,19 @@ def forward(params: HSMMParams, log_lik: Array, mask: Array | None = None,
         changes the speed, not the results: "shifted" (moved by one duration slot per step),
         "ring" (a ring buffer, one row written per step: fewer bytes moved, faster on GPUs),
         "blocked" (the older messages reduced once per block of 16 steps, the steps within a
-        block carrying [K, 16]) or "auto" (shifted on CPUs, the ring elsewhere, chosen when the
-        kernel is lowered).
+        block carrying [K, 16]), "blocked_product" (the same, each block's reduction of the
+        older messages one matrix product per state in the linear domain, max-shifted: half the
+        ring's time on a GPU; exact to rounding unless a state's every older segment lies more
+        than about 87 nats below the largest message plus the largest duration weight, where that
+        share reads -inf, `hsmm.kernels._window_product`) or "auto" (shifted on CPUs, the ring
+        elsewhere, chosen when the kernel is lowered).
 
     Returns:
       ForwardResult(log_alpha [T, K], log_occupancy [T, K], log_likelihood []).
 
     Raises:
       ValueError: on shapes that disagree, D < 1, a wrong mask, length outside [1, T], a layout
-        other than "auto", "shifted", "ring" or "blocked", or (for concrete arrays) probabilities that do
+        not in `hsmm.kernels.LAYOUTS`, or (for concrete arrays) probabilities that do
         not normalise, a finite diagonal of log_trans, NaN or +inf at observed steps of log_lik.
     """
     layout = check_layout(layout)
@@ -139,7 +143,8 @@ def viterbi(params: HSMMParams, log_lik: Array, mask: Array | None = None,
 
     With mask True only at 0 and length - 1 this is the modified Viterbi of the sequencing paper
     (observations only at the start and the goal): the jointly most probable state sequence.
-    Arguments as in `forward` (`layout`: "auto", "shifted", "ring" or "blocked", the same results); returns
+    Arguments as in `forward` (`layout`: one of `hsmm.kernels.LAYOUTS`, the same results;
+    "blocked_product" is "blocked" here, a max having no product form); returns
     ViterbiResult(states [T] int32, log_prob []).
     """
     layout = check_layout(layout)

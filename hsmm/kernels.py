@@ -26,7 +26,8 @@ How the recursions run (one `lax.scan` step per time step, O(K (D + K)) work eac
   log-likelihoods) and predecessor.
 * Layouts. The forward and Viterbi recursions run with the messages either shifted by one
   slot per step (`_shifted_scan`), in a ring buffer written one row per step (`_ring_scan`),
-  or in blocks of steps whose older messages are reduced once per block (`_blocked_scan`);
+  or in blocks of steps whose older messages are reduced once per block (`_blocked_scan`;
+  "blocked_product" takes the forward pass's block reduction as matrix products, `_window_product`);
   the `layout` argument of `forward` and `viterbi` picks one ("auto", the default: shifted on
   CPUs, the ring on GPUs); all give the same results (tested) and `experiments/bench_hsmm.py`
   times them.
@@ -52,7 +53,7 @@ Array = jax.Array
 _UNROLL = 2
 # How the forward and Viterbi kernels may lay out the in-progress segment messages (the `layout`
 # argument, see `_segment_scan`); the posterior always shifts (it keeps them).
-LAYOUTS = ("auto", "shifted", "ring", "blocked")
+LAYOUTS = ("auto", "shifted", "ring", "blocked", "blocked_product")
 # Steps per block of the "blocked" layout (`_blocked_scan`; at most D)
 BLOCK = 16
 
@@ -315,6 +316,28 @@ def _block_windows(weights: Array, L: int) -> Array:
     return jnp.stack([padded[:, :, i + 1:i + 1 + D] for i in range(L)], axis=1)
 
 
+def _window_product(windows: Array) -> Callable[[Array], Array]:
+    """The blocked layout's window reduction for sums as matrix products (windows [n, L, K, D]
+    from `_block_windows`): the map H [K, D] -> G [L, n, K],
+
+        G_i(k) = h_k + w_ik + log sum_e exp(H(k, e) - h_k) exp(w(k, e + i + 1) - w_ik),
+
+    h_k = max_e H(k, e), w_ik = the window's largest weight. The weights' exponentials are the
+    same for every block (and every sequence of a batch), so a block takes K D exponentials and
+    one [K, D] x [D, n L] product per state (full float32) instead of n L K D exponentials.
+    Exact to rounding, except where every term of a sum lies more than about 87 nats (float32's
+    smallest normal) below h_k + w_ik: that share of the older segments then reads -inf."""
+    top = _finite_or_zero(jnp.max(windows, axis=3))  # [n, L, K]
+    scaled = jnp.exp(windows - top[..., None])
+
+    def reduce_windows(H: Array) -> Array:
+        h = _finite_or_zero(jnp.max(H, axis=1))  # [K]
+        s = jnp.einsum("ke,nike->ink", jnp.exp(H - h[:, None]), scaled, precision=lax.Precision.HIGHEST)
+        return jnp.where(s > 0, h + jnp.swapaxes(top, 0, 1) + jnp.log(jnp.where(s > 0, s, 1)), -jnp.inf)
+
+    return reduce_windows
+
+
 def _blocked_scan(p: _Prepared, weights: Array, reduce: Reduce, block: int = BLOCK, unroll: int | None = None,
                   window_reducer: Callable[[Array], Callable[[Array], Array]] | None = None) -> _Scan:
     """Segment recursion in blocks of L = min(block, D) steps, the older messages read once a block.
@@ -376,7 +399,10 @@ def _segment_scan(p: _Prepared, weights: Array, reduce: Reduce, layout: str, unr
     `experiments/results/bench/hsmm_kernels_{cpu,gpu}.json`), chosen when the kernel is lowered."""
     scans = {"ring": lambda p, w: _ring_scan(p, w, reduce, unroll),
              "shifted": lambda p, w: _shifted_scan(p, w, reduce, unroll=unroll),
-             "blocked": lambda p, w: _blocked_scan(p, w, reduce, unroll=unroll)}
+             "blocked": lambda p, w: _blocked_scan(p, w, reduce, unroll=unroll),
+             # the window sums as products; a max (Viterbi) has no product form and stays exact
+             "blocked_product": lambda p, w: _blocked_scan(p, w, reduce, unroll=unroll,
+                                                           window_reducer=_window_product if reduce is _lse else None)}
     if layout == "auto":
         return lax.platform_dependent(p, weights, cpu=scans[auto_layout("cpu")], default=scans[auto_layout("gpu")])
     return scans[check_layout(layout)](p, weights)

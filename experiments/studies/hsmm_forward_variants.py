@@ -21,7 +21,8 @@ Every variant computes `hsmm.forward`'s log alpha and log occupancy of B sequenc
   carrying [K, L]; "blocked_online_8", "blocked_online_16": the same with the one-pass
   log-sum-exp of "ring_online"; "viterbi_blocked": the max-product pass in it (blocks of 16);
 * "blocked_matmul_8", "blocked_matmul_16", "blocked_matmul_32": the blocked layout with each
-  block's window reduction in the linear domain, G_i(k) = h_k + w_ik + log sum_e
+  block's window reduction in the linear domain (`hsmm.kernels._window_product`; at L = 16 the
+  kernels' layout "blocked_product"), G_i(k) = h_k + w_ik + log sum_e
   e^(H(k, e) - h_k) e^(weights(k, e + i + 1) - w_ik) (h_k = max_e H, w_ik the largest weight):
   one exponential per message and block, and the sum a matrix product per state,
   [B, D] x [D, n L], in full float32 (the weights are the same for every sequence). Inexact
@@ -182,20 +183,6 @@ def _linear(p: kernels._Prepared) -> tuple[jax.Array, jax.Array]:
     return red, c
 
 
-def _linear_windows(windows: jax.Array):
-    """The blocked layout's window reduction in the linear domain (see the module docstring):
-    windows [n, L, K, D] -> the map H [K, D] -> G [L, n, K]."""
-    top = kernels._finite_or_zero(jnp.max(windows, axis=3))  # [n, L, K]
-    scaled = jnp.exp(windows - top[..., None])
-
-    def reduce_windows(H: jax.Array) -> jax.Array:
-        h = kernels._finite_or_zero(jnp.max(H, axis=1))  # [K]
-        s = jnp.einsum("ke,nike->ink", jnp.exp(H - h[:, None]), scaled, precision=lax.Precision.HIGHEST)
-        return jnp.where(s > 0, h + jnp.swapaxes(top, 0, 1) + jnp.log(jnp.where(s > 0, s, 1)), -jnp.inf)
-
-    return reduce_windows
-
-
 def variant_forward(name: str, params: hsmm.HSMMParams, log_lik: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(log alpha [T, K], log occupancy [T, K]) of one complete sequence by variant `name`."""
     T = log_lik.shape[0]
@@ -219,7 +206,7 @@ def variant_forward(name: str, params: hsmm.HSMMParams, log_lik: jax.Array) -> t
         red, _, c, _ = kernels._ring_scan(p, weights, _lse_online)
     elif name.startswith("blocked_matmul_"):
         red, _, c, _ = kernels._blocked_scan(p, weights, kernels._lse, block=int(name.rsplit("_", 1)[1]),
-                                             window_reducer=_linear_windows)
+                                             window_reducer=kernels._window_product)
     elif name.startswith("blocked_"):
         reduce = _lse_online if "_online_" in name else kernels._lse
         red, _, c, _ = kernels._blocked_scan(p, weights, reduce, block=int(name.rsplit("_", 1)[1]))

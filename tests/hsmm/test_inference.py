@@ -531,5 +531,5 @@ def test_auto_layout_matches_every_layout(x64):
 @pytest.mark.parametrize("bad", ["Ring", "", None, 1])
 def test_unknown_layout_is_a_value_error_naming_it(fn, bad):
     p, ll = _valid()
-    with pytest.raises(ValueError, match=r"layout: expected one of \('auto', 'shifted', 'ring', 'blocked'\)"):
+    with pytest.raises(ValueError, match=r"layout: expected one of \('auto', 'shifted', 'ring', 'blocked', 'blocked_product'\)"):
         fn(p, ll, layout=bad)
