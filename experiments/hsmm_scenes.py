@@ -5,7 +5,7 @@ et al.) in the Sawyer scenes, with `experiments/hsmm_skills.py`'s structure:
 
 1. Demonstrations: an `envs.data` dataset per scene (`--pick-place-demos PATH`, `--stack-demos
    PATH`) or fresh ones from the scripted expert under the command's protocol
-   (`experiments.demos.generate`); at most 50.
+   (`experiments.demos.generate`); `--n-demos` of them (50 by default, at most 500).
 2. Skills, learned separately from the expert's phase labels (reach, grasp, transport, place,
    release), each a TP-HSMM (`hsmm.learn.fit`, k-means initialisation with restarts) over the
    task-space point xi = (p [3], g, s): p the commanded end-effector position (FK of the joint
@@ -75,6 +75,7 @@ from experiments import demos as demos_cmd
 from experiments.cli import add_config_arguments, config_from_args
 from hsmm import scene_planner, scenes
 from hsmm.scene_planner import Evaluation
+from hsmm.scenes import MAX_DEMOS, N_DEMOS
 from lfd_common.io import save_palette_png, write_json_atomic
 from lfd_common.stats import wilson_interval
 
@@ -93,7 +94,8 @@ class Config:
         "help": "scene protocol (envs.make) of the evaluation episodes and of generated demonstrations: random "
                 "(randomised poses and grasp modes) or paper (preset block, top grasps, target moved after the grasp)",
         "choices": ("random", "paper")})
-    n_demos: int = dataclasses.field(default=50, metadata={"help": "demonstrations per scene (at most 50)"})
+    n_demos: int = dataclasses.field(default=N_DEMOS, metadata={
+        "help": f"demonstrations per scene (at most {MAX_DEMOS})"})
     demo_seed: int = dataclasses.field(default=0, metadata={"help": "PRNG seed of generated demonstrations"})
     n_states: tuple[int, ...] = dataclasses.field(default=(10, 3, 6, 3, 6), metadata={
         "help": "HSMM states of reach, grasp, transport, place, release"})
@@ -122,8 +124,8 @@ class Config:
         bad = [s for s in self.scenes if s not in MANIPULATION]
         if not self.scenes or bad:
             raise ValueError(f"scenes: expected some of {MANIPULATION}, got {self.scenes!r}")
-        if not 1 <= self.n_demos <= 50:
-            raise ValueError(f"n_demos: expected 1..50, got {self.n_demos}")
+        if not 1 <= self.n_demos <= MAX_DEMOS:
+            raise ValueError(f"n_demos: expected 1..{MAX_DEMOS}, got {self.n_demos}")
         if len(self.n_states) != len(PHASE_NAMES) or min(self.n_states) < 2:
             raise ValueError(f"n_states: expected {len(PHASE_NAMES)} ints >= 2 ({PHASE_NAMES}), got {self.n_states}")
         for name in ("n_episodes", "batch", "n_iter", "n_init"):
@@ -151,13 +153,13 @@ class Config:
 # --------------------------------------------------------------------------- demonstrations
 
 
-def load_or_generate_demos(scene: str, path: str = "", n: int = 50, seed: int = 0, protocol: str = "random") -> data.Demos:
+def load_or_generate_demos(scene: str, path: str = "", n: int = N_DEMOS, seed: int = 0, protocol: str = "random") -> data.Demos:
     """The scene's demonstrations: the first n of the dataset at `path` (`hsmm.scenes.load_demos`)
     or, with no path, n fresh expert demonstrations under `protocol` (`experiments.demos.generate`,
     PRNG seed `seed`).
 
     Raises:
-      ValueError: unknown scene, a missing / invalid file, a dataset of another scene, n outside 1..50.
+      ValueError: unknown scene, a missing / invalid file, a dataset of another scene, n outside 1..MAX_DEMOS.
     """
     if path:
         return scenes.load_demos(scene, path, n)

@@ -11,7 +11,7 @@ in split(key(--seed), --episodes):
 
 - armdn: every seed of the `train` run folder (`--run`), closed loop (`armdn.evaluation.evaluate`
   with these reset keys; the prediction `--how`);
-- hsmm: skills learned here from the first `--hsmm-demos` (at most 50) of the same
+- hsmm: skills learned here from the first `--hsmm-demos` (50 by default, at most 500) of the same
   demonstrations the run was trained on (`hsmm.scenes.learn_skills`, `hsmm-scenes`' settings),
   or read from `--hsmm-skills`; the sequenced plan ("plan") and, with `--independent`, the
   skills run one after the other ("independent"), replanned from the episode's state when the
@@ -73,8 +73,8 @@ class Config:
     run: str = dataclasses.field(default="", metadata={"help": "a `train` run folder of a pick_place or stack scene"})
     hsmm_skills: str = dataclasses.field(default="", metadata={
         "help": "skills file (`hsmm-scenes`' skills_<scene>.npz); empty: learn them from the run's demonstrations"})
-    hsmm_demos: int = dataclasses.field(default=hsmm_scenes.MAX_DEMOS, metadata={
-        "help": "the first demonstrations the skills are learned from (at most 50)"})
+    hsmm_demos: int = dataclasses.field(default=hsmm_scenes.N_DEMOS, metadata={
+        "help": f"the first demonstrations the skills are learned from (at most {hsmm_scenes.MAX_DEMOS})"})
     independent: bool = dataclasses.field(default=False, metadata={
         "help": "also run the hsmm skills one after the other (the sequencing paper's baseline)"})
     episodes: int = dataclasses.field(default=1000, metadata={"help": "evaluation episodes"})

@@ -51,7 +51,8 @@ from lfd_common.io import savez_atomic
 
 D_DATA = 5  # (x, y, z, gripper, rotation progress)
 MODE_SHARE = 0.25  # a grasp mode often enters a state when at least this share of its demonstrations do
-MAX_DEMOS = 50  # demonstrations per scene the skills are learned from, at most
+N_DEMOS = 50  # demonstrations per scene the skills are learned from by default (a handful, the method's setting)
+MAX_DEMOS = 500  # and at most (the largest budget of the experiments, armdn's too)
 INLIER_ANGLE = 0.25  # rad: demonstrations' grasp rotations this close to their medoid enter its mean
 GRASP_FRAME = "grasp"  # the grasp orientation R_g at the target's origin (`frames_by_name`)
 
@@ -73,11 +74,11 @@ def check_n_demos(n: int) -> int:
 # --------------------------------------------------------------------------- demonstrations
 
 
-def load_demos(scene: str, path: str | Path, n: int = MAX_DEMOS) -> data.Demos:
+def load_demos(scene: str, path: str | Path, n: int = N_DEMOS) -> data.Demos:
     """The first n demonstrations of the scene's dataset at `path` (`envs.data.load`).
 
     Raises:
-      ValueError: unknown scene, n outside 1..50, a missing / invalid file, a dataset of another
+      ValueError: unknown scene, n outside 1..MAX_DEMOS, a missing / invalid file, a dataset of another
         scene or with fewer than n demonstrations.
     """
     check_scene(scene)

@@ -134,9 +134,9 @@ def main(argv=None) -> dict:
     n_all = len(full.lengths)
     if not 1 <= a.episodes <= 500 or a.batch < 1:
         p.error(f"--episodes, --batch: expected 1..500 and >= 1, got {a.episodes}, {a.batch}")
-    bad = [s for s in a.starts if not 0 <= s <= n_all - scenes.MAX_DEMOS]
+    bad = [s for s in a.starts if not 0 <= s <= n_all - scenes.N_DEMOS]
     if bad:
-        p.error(f"--starts: each draw needs {scenes.MAX_DEMOS} demonstrations of the {n_all} in {a.demos}; "
+        p.error(f"--starts: each draw needs {scenes.N_DEMOS} demonstrations of the {n_all} in {a.demos}; "
                 f"starts {bad} run past the end")
     skill_file = lambda d, s, k: Path(d) / f"{a.scene}_{s}_key{k}.npz"
     missing = [str(skill_file(a.load_skills, s, k)) for s in a.starts for k in a.learn_seeds
@@ -144,8 +144,8 @@ def main(argv=None) -> dict:
     if missing:
         p.error(f"--load-skills: no skills file {', '.join(missing)}")
     if a.save_draws:
-        index = np.concatenate([np.arange(s, s + scenes.MAX_DEMOS) for s in a.starts])
-        print(f"wrote {data.save(a.save_draws, data.select(full, index))} ({len(a.starts)} draws of {scenes.MAX_DEMOS})")
+        index = np.concatenate([np.arange(s, s + scenes.N_DEMOS) for s in a.starts])
+        print(f"wrote {data.save(a.save_draws, data.select(full, index))} ({len(a.starts)} draws of {scenes.N_DEMOS})")
         return {"saved": a.save_draws, "starts": a.starts}
     logs.quiet_third_party()
     keys = jax.random.split(jax.random.key(a.seed), 500)[:a.episodes]
@@ -157,7 +157,7 @@ def main(argv=None) -> dict:
         Path(a.save_skills).mkdir(parents=True, exist_ok=True)
     for k, s in itertools.product(a.learn_seeds, a.starts):
         with logs.filtering():
-            r = draw_result(a.scene, data.select(full, slice(s, s + scenes.MAX_DEMOS)), env, keys, a.batch,
+            r = draw_result(a.scene, data.select(full, slice(s, s + scenes.N_DEMOS)), env, keys, a.batch,
                             learn_seed=k, skills=skill_file(a.load_skills, s, k) if a.load_skills else None,
                             save_skills=skill_file(a.save_skills, s, k) if a.save_skills else None)
         res["draws"][str(s) if k == 0 else f"{s}/key{k}"] = r
@@ -165,7 +165,7 @@ def main(argv=None) -> dict:
         line = "  ".join(f"{name} rule: plan {100 * q['success']['rate']:5.1f}% (top {100 * q['by_mode']['top']['rate']:5.1f}%, "
                          f"side {100 * q['by_mode']['side']['rate']:5.1f}%; reach states excluded though entered "
                          f"{q['excluded_but_entered']['reach']})" for name, q in r["rules"].items())
-        print(f"demos {s}:{s + scenes.MAX_DEMOS} key {k} ({r['demos']['side']} side)  {line}", flush=True)
+        print(f"demos {s}:{s + scenes.N_DEMOS} key {k} ({r['demos']['side']} side)  {line}", flush=True)
     print(f"wrote {path}")
     return res
 

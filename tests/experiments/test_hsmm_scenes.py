@@ -45,7 +45,7 @@ def test_bad_config_is_a_value_error():
     with pytest.raises(ValueError, match="n_episodes"):
         hsmm_scenes.Config(n_episodes=0)
     with pytest.raises(ValueError, match="n_demos"):
-        hsmm_scenes.Config(n_demos=51)
+        hsmm_scenes.Config(n_demos=501)
     with pytest.raises(ValueError, match="seed"):
         hsmm_scenes.Config(seed=0, demo_seed=0)
     with pytest.raises(ValueError, match="protocol"):
