@@ -498,10 +498,12 @@ def test_benchmark_baselines_and_batched_suite_run():
     saved = []
     records = bench_hsmm.run_gpu(n_runs=2, size=(16, 3, 4), batches_by_kernel={"viterbi": (3,)}, ceiling_n=1 << 12,
                                  layout_batches=(2,), unrolls=(1,), on_record=lambda r: saved.append(len(r)))
-    assert [r["sizes"]["B"] for r in records] == [3, 2, 2, 2, 2, 2, 2]
-    assert [r["name"] for r in records[1:]] == [f"{k} {lay} layout, unroll 1" for k in ("forward", "viterbi")
-                                                for lay in ("shifted", "ring", "blocked")]
-    assert saved == [1, 2, 3, 4, 5, 6, 7]
+    assert [r["sizes"]["B"] for r in records] == [3, 2, 2, 2, 2, 2, 2, 2]
+    # the window product is a forward layout only (a Viterbi runs it as "blocked")
+    assert [r["name"] for r in records[1:]] == (
+        [f"forward {lay} layout, unroll 1" for lay in ("shifted", "ring", "blocked", "blocked_product")]
+        + [f"viterbi {lay} layout, unroll 1" for lay in ("shifted", "ring", "blocked")])
+    assert saved == [1, 2, 3, 4, 5, 6, 7, 8]
     for r in records:
         assert "error" not in r and r["sequences_per_s"] > 0 and r["flops"] > 0 and r["bytes_floor"] > 0
 
