@@ -61,8 +61,8 @@ def test_bad_config_is_a_value_error():
 def test_demonstrations_are_checked_before_any_generation(tmp_path):
     with pytest.raises(ValueError, match="scene"):
         hsmm_scenes.load_or_generate_demos("pick_and_place", "", n=4)
-    with pytest.raises(ValueError, match="n: expected 1..50"):
-        hsmm_scenes.load_or_generate_demos("pick_place", "", n=51)
+    with pytest.raises(ValueError, match=r"n: expected 1\.\.500 demonstrations, got 501"):
+        hsmm_scenes.load_or_generate_demos("pick_place", "", n=501)
     with pytest.raises(ValueError, match="no such dataset"):
         hsmm_scenes.load_or_generate_demos("pick_place", str(tmp_path / "missing.npz"), n=4)
 

@@ -99,8 +99,8 @@ def test_run_demos_are_the_ones_the_run_was_trained_on(tmp_path):
         side_by_side.run_demos(run)
     with pytest.raises(ValueError, match="run: expected a `train` run folder"):
         side_by_side.Config(run=str(tmp_path))
-    with pytest.raises(ValueError, match=r"hsmm_demos: expected 1\.\.50, got 51"):
-        side_by_side.Config(run=str(run), hsmm_demos=51)
+    with pytest.raises(ValueError, match=r"hsmm_demos: expected 1\.\.500, got 501"):
+        side_by_side.Config(run=str(run), hsmm_demos=501)
     first = scenes.first_demos(got, 2)
     assert all(len(getattr(first, k)) == 2 for k in scenes.PER_DEMO) and np.array_equal(first.phi, got.phi[:2])
 

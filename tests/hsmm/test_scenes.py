@@ -87,8 +87,8 @@ def test_bad_demonstrations_are_a_value_error(tmp_path, example_path):
         scenes.load_demos("stack", example_path, n=4)
     with pytest.raises(ValueError, match="scene"):
         scenes.load_demos("pick_and_place", example_path, n=4)
-    with pytest.raises(ValueError, match="n: expected 1..50"):
-        scenes.load_demos("pick_place", example_path, n=51)
+    with pytest.raises(ValueError, match=r"n: expected 1\.\.500 demonstrations, got 501"):
+        scenes.load_demos("pick_place", example_path, n=501)
     with pytest.raises(ValueError, match="expected at least 5 demonstrations"):
         scenes.load_demos("pick_place", example_path, n=5)
 
