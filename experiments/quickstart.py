@@ -56,14 +56,15 @@ class Config:
     hidden: int = dataclasses.field(default=64, metadata={"help": "LSTM hidden units per layer (3 layers)"})
     n_eval: int = dataclasses.field(default=64, metadata={"help": "evaluation episodes"})
     eval_horizon: int = dataclasses.field(default=160, metadata={"help": "evaluation steps (demos: 120)"})
-    hsmm_demos: int = dataclasses.field(default=50, metadata={"help": "pick_place demonstrations for the hsmm skills"})
+    hsmm_demos: int = dataclasses.field(default=scenes.N_DEMOS, metadata={
+        "help": f"pick_place demonstrations for the hsmm skills (at most {scenes.MAX_DEMOS})"})
     hsmm_eval: int = dataclasses.field(default=32, metadata={"help": "unseen pick_place episodes for the hsmm plan"})
     backend: str = dataclasses.field(default="auto", metadata={
         "help": "MJX backend: auto (warp on CPU, jax on GPU), jax or warp", "choices": ("auto", "jax", "warp")})
 
     def __post_init__(self):
-        if not 1 <= self.hsmm_demos <= 50:
-            raise ValueError(f"hsmm_demos: expected 1..50, got {self.hsmm_demos}")
+        if not 1 <= self.hsmm_demos <= scenes.MAX_DEMOS:
+            raise ValueError(f"hsmm_demos: expected 1..{scenes.MAX_DEMOS}, got {self.hsmm_demos}")
         for name in ("n_demos", "train_steps", "hidden", "n_eval", "eval_horizon", "hsmm_eval"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")

@@ -30,7 +30,7 @@ def test_bad_flag_value_is_a_usage_error():
         build_parser().parse_args(["quickstart", "--seed", "three"])
 
 
-@pytest.mark.parametrize("field,value", [("hsmm_demos", 0), ("hsmm_demos", 51), ("hsmm_eval", 0), ("n_eval", 0)])
+@pytest.mark.parametrize("field,value", [("hsmm_demos", 0), ("hsmm_demos", 501), ("hsmm_eval", 0), ("n_eval", 0)])
 def test_quickstart_rejects_impossible_sizes(field, value):
     from experiments import quickstart
 
