@@ -154,8 +154,6 @@ def plot_ee_path(ee_pos: np.ndarray, goal: np.ndarray, path: str | os.PathLike, 
     ax1.legend(fontsize=7, ncol=2, loc="best")
     fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_palette_png(fig, path, dpi=110)
+    path = save_palette_png(fig, path, dpi=110)  # makes the parent folder
     plt.close(fig)
     return path

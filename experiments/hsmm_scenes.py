@@ -75,7 +75,7 @@ from experiments import demos as demos_cmd
 from experiments.cli import add_config_arguments, config_from_args
 from hsmm import scene_planner, scenes
 from hsmm.scene_planner import Evaluation
-from hsmm.scenes import MAX_DEMOS, N_DEMOS
+from hsmm.scenes import MAX_DEMOS, N_DEMOS  # by name: Config's field `scenes` hides the module in its body
 from lfd_common.io import save_palette_png, write_json_atomic
 from lfd_common.stats import wilson_interval
 
@@ -234,8 +234,7 @@ def plot_paths(out: Path, scene: str, init: dict, evals: dict[str, Evaluation], 
                 ax.legend(fontsize=6)
     fig.suptitle(f"{scene}: executed gripper paths, top view (upper) and side view (lower)", fontsize=10)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_palette_png(fig, out, dpi=100)
+    save_palette_png(fig, out, dpi=100)  # makes the parent folder
     plt.close(fig)
     return out
 

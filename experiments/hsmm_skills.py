@@ -254,8 +254,7 @@ def plot(out: Path, data, fits, results, task, start, goals):
     ax.legend(fontsize=7, loc="upper right")
     ax.set_aspect("equal")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_palette_png(fig, out, dpi=110)
+    save_palette_png(fig, out, dpi=110)  # makes the parent folder
     plt.close(fig)
 
 
