@@ -285,6 +285,20 @@ def plot_success(results: dict[str, Any], path: Path) -> Path:
     return path
 
 
+def chunk_progress(progress: Progress, task, console: Console, label: str):
+    """The `progress(done_steps, n_steps)` of `armdn.scenes.train_programs`: it moves the bar and,
+    where the console is not a terminal (a log file, which shows no bar), prints one line per chunk
+    with the seconds since training began."""
+    t0 = time.perf_counter()
+
+    def report(done: int, total: int) -> None:
+        progress.update(task, completed=done, total=total)
+        if not console.is_terminal:
+            console.print(f"{label}: trained {done} of {total} steps ({time.perf_counter() - t0:.0f} s)")
+
+    return report
+
+
 def run(config: Config) -> dict[str, Any]:
     maybe_initialize()
     main = is_main_process()  # only process 0 writes (and prints); the others compute their shards
@@ -324,7 +338,7 @@ def run(config: Config) -> dict[str, Any]:
             trained_all = scenes.train_programs(
                 [j["program"] for j in mine], mesh=sweep_mesh(), chunk_steps=config.chunk_steps,
                 resume_dir=config.resume_dir or None,
-                progress=lambda done, total, t=task: progress.update(t, completed=done, total=total))
+                progress=chunk_progress(progress, task, console, " + ".join(names)))
             train_s = time.perf_counter() - t0
             if config.resume_dir:  # a resumed program: the seconds of every call that trained it
                 train_s = scenes.checkpoint_train_s([j["program"] for j in mine], config.resume_dir) or train_s

@@ -210,9 +210,10 @@ def test_a_sweep_stopped_between_readings_keeps_the_first(reach_demos, tmp_path,
 
 
 @pytest.mark.slow
-def test_a_resumed_sweep_reports_the_training_seconds_of_every_call(reach_demos, tmp_path, monkeypatch):
+def test_a_resumed_sweep_reports_the_training_seconds_of_every_call(reach_demos, tmp_path, monkeypatch, capsys):
     """A sweep with --resume-dir stopped in its evaluation and run again trains nothing more, and
-    its cell's train_s is the checkpoint's count of the first call's training, not the second's."""
+    its cell's train_s is the checkpoint's count of the first call's training, not the second's.
+    Written to a log (no terminal), the first call reports each chunk it trained."""
     real_evaluate = sweep.evaluation.evaluate
 
     def stop(*args, **kwargs):
@@ -225,6 +226,8 @@ def test_a_resumed_sweep_reports_the_training_seconds_of_every_call(reach_demos,
                        eval_batch=2, out=str(tmp_path / "out"))
     with pytest.raises(KeyboardInterrupt):
         sweep.run(cfg)
+    log = capsys.readouterr().out
+    assert "trained 1 of 2 steps" in log and "trained 2 of 2 steps" in log
     (ckpt,) = resume.glob("program_*.npz")
     with np.load(ckpt) as z:
         first_s = float(z["train_s"])
