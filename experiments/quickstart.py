@@ -51,7 +51,7 @@ from lfd_common.io import write_json_atomic
 class Config:
     out: str = dataclasses.field(default="runs", metadata={"help": "folder in which the run folder is made"})
     seed: int = dataclasses.field(default=0, metadata={"help": "PRNG seed"})
-    n_demos: int = dataclasses.field(default=48, metadata={"help": "reach demonstrations"})
+    n_demos: int = dataclasses.field(default=200, metadata={"help": "reach demonstrations"})
     train_steps: int = dataclasses.field(default=1500, metadata={"help": "armdn optimiser steps"})
     hidden: int = dataclasses.field(default=64, metadata={"help": "LSTM hidden units per layer (3 layers)"})
     n_eval: int = dataclasses.field(default=64, metadata={"help": "evaluation episodes"})
@@ -85,8 +85,14 @@ def stage_demos(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
 
 
 def stage_train(config: Config, run_dir: Path, ctx: dict) -> dict[str, Any]:
-    """Auto-conditioned LSTM-MDN (u = 5, v = 10) trained on the demonstrations."""
-    tcfg = train_config("ac_lstm_mdn", "reach", Hyper(hidden=config.hidden, n_steps=config.train_steps))
+    """Auto-conditioned LSTM-MDN (u = 5, v = 10) trained on the demonstrations with the table's
+    reach recipe: Adam at 3e-3 on a cosine schedule, a sample fed back, sigma >= 0.3, the sequences
+    held at rest to the evaluation horizon (or the longest demonstration, if longer).
+    `experiments/results/quickstart/reach_study.sh` measures it against the plain setting."""
+    hyper = Hyper(hidden=config.hidden, n_steps=config.train_steps, learning_rate=3e-3, lr_schedule="cosine",
+                  feedback="sample", min_scale=0.3,
+                  hold_to=max(config.eval_horizon, int(np.max(ctx["demos"].lengths))))
+    tcfg = train_config("ac_lstm_mdn", "reach", hyper)
     train_data = train.data_from_demos(ctx["demos"], tcfg.model)
     result = jax.jit(train.make_train(tcfg))(jax.random.key(config.seed), train_data)
     loss = np.asarray(result.metrics["loss"])
